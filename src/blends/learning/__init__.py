@@ -1,0 +1,1 @@
+"""BLENDS learning: features, transformer network, differentiable fusion, loss, training."""

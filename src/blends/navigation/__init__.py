@@ -1,0 +1,1 @@
+"""Navigation core: Earth model, mechanization, error-state filters and smoothers."""
