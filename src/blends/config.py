@@ -125,6 +125,8 @@ class Config:
     """The whole configuration; sections are added by the modules that own them."""
 
     filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
+    # A lambda: BlendsConfig is defined after this class (appended section).
+    blends: BlendsConfig = dataclasses.field(default_factory=lambda: BlendsConfig())
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
@@ -150,3 +152,79 @@ class Config:
 def to_dict(obj) -> dict[str, Any]:
     """Human-unit echo of any configuration section."""
     return dataclasses.asdict(obj)
+
+
+@dataclasses.dataclass(frozen=True)
+class BlendsConfig:
+    """BLENDS learning: features, network, fusion output scaling, loss and training.
+
+    Lengths of sequences are in record epochs; times in seconds; the correction scales
+    are the SI size of one unit of the correction head's output, per error-state block
+    (they also serve as the units in which the dx and sigma features are expressed).
+    """
+
+    feature_set: str = "paper"  # "paper": [dx_f, dx_b, P_f, P_b]; "context": plus context
+    feature_log_sigma_max: float = 9.0  # |ln(sigma / block scale)| cap (diffuse P_b)
+    feature_clip: float = 10.0  # normalized features clipped to +-this
+    context_time_since_fix_max_s: float = 600.0
+    context_gnss_sigma_max_m: float = 100.0  # also the value used where no fix was reported
+    d_model: int = 64
+    num_layers: int = 2
+    num_heads: int = 4
+    dim_feedforward: int = 128
+    dropout: float = 0.1
+    window_len: int = 512  # epochs per transformer window (about 100 s at 5 Hz)
+    window_overlap: int = 128  # epochs shared by neighbouring windows, cosine-blended
+    pe_min_period_s: float = 0.4  # time-based positional encoding, shortest period
+    pe_max_period_s: float = 3600.0  # and longest period
+    log_scale_max: float = 3.0  # s = m tanh(raw / m): D = exp(s) within [e^-m, e^m]
+    correction_position_m: float = 1.0
+    correction_velocity_m_s: float = 0.1
+    correction_attitude_deg: float = 0.5
+    correction_accel_bias_mg: float = 1.0
+    correction_gyro_bias_deg_h: float = 10.0
+    lambda_p: float = 1.0  # per m^2 of position error
+    lambda_v: float = 1.0  # per (m/s)^2 of velocity error
+    lambda_r: float = 1.0  # per rad^2 of attitude error
+    lambda_c: float = 0.01  # trace of the smoothed covariance (paper's BCL)
+    lambda_nll: float = 0.1  # Gaussian NLL on the 9 navigation states (consistency)
+    epochs: int = 40
+    batch_size: int = 1  # flights (sample realizations) per optimizer step
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-2
+    warmup_fraction: float = 0.05  # of all optimizer steps, linear warm-up
+    min_lr_fraction: float = 0.05  # cosine decays to this fraction of the peak rate
+    grad_clip_norm: float = 1.0
+    patience_epochs: int = 0  # stop after this many epochs without a better val loss; 0 off
+    num_threads: int = 2
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.feature_set not in ("paper", "context"):
+            raise ConfigError(
+                f"blends.feature_set: {self.feature_set!r}; expected 'paper' or 'context'"
+            )
+        if self.d_model % self.num_heads or self.d_model % 2:
+            raise ConfigError("blends.d_model must be even and divisible by num_heads")
+        if not 0 <= self.window_overlap < self.window_len // 2 + 1:
+            raise ConfigError("blends.window_overlap must be in [0, window_len / 2]")
+        if min(self.num_layers, self.num_heads, self.window_len, self.epochs) < 1:
+            raise ConfigError("blends: num_layers, num_heads, window_len, epochs must be >= 1")
+        if self.batch_size < 1 or self.num_threads < 1:
+            raise ConfigError("blends: batch_size and num_threads must be >= 1")
+        if not 0.0 < self.pe_min_period_s < self.pe_max_period_s:
+            raise ConfigError("blends: need 0 < pe_min_period_s < pe_max_period_s")
+        if self.log_scale_max <= 0.0 or self.feature_log_sigma_max <= 0.0:
+            raise ConfigError("blends: log_scale_max and feature_log_sigma_max must be > 0")
+
+    @property
+    def correction_scale_si(self) -> tuple[float, ...]:
+        """SI size of one unit of the correction head per error state (15 values)."""
+        block = (
+            self.correction_position_m,
+            self.correction_velocity_m_s,
+            self.correction_attitude_deg * DEG,
+            self.correction_accel_bias_mg * 1e-3 * G0,
+            self.correction_gyro_bias_deg_h * DEG / 3600.0,
+        )
+        return tuple(v for v in block for _ in range(3))
