@@ -84,11 +84,17 @@ class FilterConfig:
     max_imu_gap_s: float = 0.05  # IMU intervals above this are reported
     static_duration_s: float = 2.0  # leading rest used for roll/pitch alignment
     initial_heading_deg: float | None = None  # known heading; None aligns in motion
-    heading_alignment_window_s: float = 60.0
+    heading_alignment_window_s: float = 30.0
     initial_sigma_position_m: float = 3.0
     initial_sigma_velocity_m_s: float = 0.5
     initial_sigma_tilt_deg: float = 2.0
     initial_sigma_heading_deg: float = 10.0
+    # Blocks are fed back into the nominal state once their sigma is below these.
+    feedback_max_sigma_attitude_deg: float = 5.0
+    feedback_bias_sigma_factor: float = 3.0  # times the prior bias sigma
+    # The backward filter starts with no information: its covariance is this factor
+    # times the forward initial covariance (the TFS is tested not to depend on it).
+    backward_diffuse_scale: float = 1e6
 
     @property
     def gating_threshold(self) -> float:

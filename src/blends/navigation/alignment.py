@@ -1,0 +1,139 @@
+"""Initial alignment: roll and pitch from gravity at rest, heading in motion.
+
+A quadrotor's heading is not its course, so heading is not taken from the GNSS track.
+Instead the specific force, rotated by the gyro-integrated attitude in a frame with an
+unknown heading offset, is integrated twice from rest and matched to the GNSS
+displacement: the 2-D rotation that best maps one onto the other (a closed-form
+Procrustes solution) is the heading at the start. A known heading can be given instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from blends.config import DEG, FilterConfig
+from blends.data.flight import ImuData, PositionFixes
+from blends.navigation import earth, rotation
+from blends.navigation.mechanization import integrate
+from blends.navigation.state import make_state
+
+
+class AlignmentError(RuntimeError):
+    """The data do not allow an alignment (no rest at the start, no fixes)."""
+
+
+@dataclasses.dataclass
+class Alignment:
+    x0: np.ndarray  # nominal state at imu.t[0]
+    sigma0: np.ndarray  # (15,) initial error sigmas
+    heading_source: str  # "given", "motion" or "none"
+    heading_quality: float  # 0..1, agreement of the motion fit
+    static_accel_std: float  # m/s^2 over the leading rest window
+    warnings: list[str]
+
+
+def _level(accel_mean: np.ndarray) -> tuple[float, float]:
+    fx, fy, fz = accel_mean
+    return float(np.arctan2(-fy, -fz)), float(np.arctan2(fx, np.hypot(fy, fz)))
+
+
+def _motion_heading(imu: ImuData, fixes: PositionFixes, roll: float, pitch: float,
+                    bg: np.ndarray, t_rest_end: float, window_s: float, ref) -> tuple[float, float]:
+    """Heading at imu.t[0] and a fit quality in [0, 1]; NaN heading without motion.
+
+    From the end of the rest window (velocity zero) the IMU, mechanized with heading 0,
+    predicts a horizontal displacement u(t); the GNSS gives d(t). The model
+    d = Rz(yaw) u + b tau^2 / 2 is linear in (cos yaw, sin yaw, b): the constant b absorbs
+    the horizontal acceleration error that a residual tilt (accelerometer bias) causes.
+    """
+    x0 = make_state(ref[0], ref[1], ref[2], np.zeros(3),
+                    rotation.dcm_to_quat(rotation.euler_to_dcm(roll, pitch, 0.0)), bg=bg)
+    rest = imu.t <= t_rest_end
+    x_rest = integrate(x0, imu.t[rest], imu.gyro[rest], imu.accel[rest])[-1]
+    x_rest[:3] = ref
+    x_rest[3:6] = 0.0
+    moving = (imu.t >= imu.t[rest][-1]) & (imu.t <= t_rest_end + window_s)
+    t = imu.t[moving]
+    if t.size < 10:
+        return float("nan"), 0.0
+    xs = integrate(x_rest, t, imu.gyro[moving], imu.accel[moving])
+    p_imu = earth.geodetic_to_ned(xs[:, 0], xs[:, 1], xs[:, 2], ref)[:, :2]
+    p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt, ref)[:, :2]
+    at_rest = fixes.t <= t_rest_end
+    p_pad = p_fix[at_rest].mean(axis=0) if np.any(at_rest) else p_fix[0]
+    sel = (fixes.t > t_rest_end) & (fixes.t <= t[-1])
+    d = p_fix[sel] - p_pad
+    # Only once the vehicle has clearly left the pad does d carry heading information.
+    moved = np.linalg.norm(d, axis=1) > 5.0
+    if np.count_nonzero(moved) < 5:
+        return float("nan"), 0.0
+    tf = fixes.t[sel][moved]
+    d = d[moved]
+    u = np.column_stack([np.interp(tf, t, p_imu[:, j]) for j in range(2)])
+    half_tau2 = 0.5 * (tf - t_rest_end) ** 2
+    zeros = np.zeros_like(half_tau2)
+    a = np.block([[u[:, :1], -u[:, 1:], half_tau2[:, None], zeros[:, None]],
+                  [u[:, 1:], u[:, :1], zeros[:, None], half_tau2[:, None]]])
+    sol = np.linalg.lstsq(a, np.r_[d[:, 0], d[:, 1]], rcond=None)[0]
+    scale = float(np.hypot(sol[0], sol[1]))
+    return float(np.arctan2(sol[1], sol[0])), float(np.clip(1.0 - abs(1.0 - scale), 0.0, 1.0))
+
+
+def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig) -> Alignment:
+    """Initial nominal state and sigmas at the first IMU sample."""
+    if len(fixes) == 0:
+        raise AlignmentError("no GNSS fixes to align with")
+    warnings: list[str] = []
+    imu_model = config.imu
+    rest = imu.t <= imu.t[0] + config.static_duration_s
+    if np.count_nonzero(rest) < 10:
+        raise AlignmentError(
+            f"the leading rest window ({config.static_duration_s} s) holds fewer than 10 IMU "
+            "samples; lower filter.static_duration_s or check the IMU times")
+    accel_rest = imu.accel[rest]
+    static_std = float(np.linalg.norm(accel_rest.std(axis=0)))
+    if static_std > 0.5:
+        warnings.append(f"the first {config.static_duration_s} s do not look static "
+                        f"(accel std {static_std:.2f} m/s^2): roll/pitch alignment degraded")
+    roll, pitch = _level(accel_rest.mean(axis=0))
+    # Gyro turn-on bias from the rest window, less the Earth rate it also senses.
+    first = fixes.t <= max(fixes.t[0], imu.t[0] + config.static_duration_s)
+    ref = (float(np.mean(fixes.lat[first])), float(np.mean(fixes.lon[first])),
+           float(np.mean(fixes.alt[first])))
+    gyro_mean = imu.gyro[rest].mean(axis=0)
+
+    sigma_heading = config.initial_sigma_heading_deg * DEG
+    if config.initial_heading_deg is not None:
+        yaw, source, quality = config.initial_heading_deg * DEG, "given", 1.0
+    else:
+        yaw, quality = _motion_heading(imu, fixes, roll, pitch, gyro_mean,
+                                       imu.t[0] + config.static_duration_s,
+                                       config.heading_alignment_window_s, ref)
+        source = "motion"
+        if not np.isfinite(yaw):
+            yaw, source, sigma_heading = 0.0, "none", np.pi / 2
+            warnings.append("no horizontal motion in the alignment window: heading unknown")
+        elif quality < 0.5:
+            warnings.append(f"heading alignment fit is poor (quality {quality:.2f})")
+    dcm = rotation.euler_to_dcm(roll, pitch, yaw)
+    bg = gyro_mean - dcm.T @ earth.earth_rate_n(ref[0])
+    lever_n = dcm @ np.asarray(config.lever_arm_m)
+    lat, lon, h = earth.ned_to_geodetic(-lever_n, ref)
+    x0 = make_state(float(lat), float(lon), float(h), np.zeros(3), rotation.dcm_to_quat(dcm),
+                    bg=bg)
+    n_rest = np.count_nonzero(rest)
+    dt = float(np.median(np.diff(imu.t)))
+    sigma_bg_rest = np.hypot(imu_model.gyro_arw_si / np.sqrt(n_rest * dt),
+                             imu_model.gyro_bias_gm_sigma_si)
+    sigma_ba = np.hypot(imu_model.accel_bias_constant_si, imu_model.accel_bias_gm_sigma_si)
+    sig_tilt = config.initial_sigma_tilt_deg * DEG
+    sigma0 = np.r_[
+        [config.initial_sigma_position_m] * 3,
+        [config.initial_sigma_velocity_m_s] * 3,
+        [sig_tilt, sig_tilt, sigma_heading],
+        [sigma_ba] * 3,
+        [sigma_bg_rest] * 3,
+    ]
+    return Alignment(x0, sigma0, source, quality, static_std, warnings)

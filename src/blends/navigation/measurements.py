@@ -1,0 +1,58 @@
+"""Measurement models behind one small protocol.
+
+A model gives, at a nominal state, the measurement residual ``z`` (measured minus
+predicted) and its Jacobian ``H`` with respect to the 15 error states, so that
+``z ~ H dx + noise``. The filter engine sees only (z, H, R); the compiled kernel calls
+the numba function of each model directly.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+from numba import njit
+
+from blends.navigation.mechanization import quat_to_dcm1, radii1, skew3
+
+
+class MeasurementModel(Protocol):
+    dim: int
+
+    def residual(self, x: np.ndarray, measurement: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(z, H): measured minus predicted, and d(z)/d(dx) with sign so z = H dx."""
+        ...
+
+
+@njit(cache=True)
+def gnss_position_residual(x, lever_b, lat, lon, h):
+    """Antenna position residual in NED metres at the nominal state x, and its H (3x15).
+
+    z = p_gnss - (p_ins + R_nb l_b); with R_true = Exp(psi) R_nb the antenna moves by
+    psi x (R_nb l_b) = -[(R_nb l_b) x] psi, hence the attitude column of H.
+    """
+    r_m, r_n = radii1(x[0])
+    lever_n = quat_to_dcm1(x[6:10]) @ lever_b
+    z = np.empty(3)
+    z[0] = (lat - x[0]) * (r_m + x[2]) - lever_n[0]
+    z[1] = (lon - x[1]) * (r_n + x[2]) * np.cos(x[0]) - lever_n[1]
+    z[2] = -(h - x[2]) - lever_n[2]
+    H = np.zeros((3, 15))
+    H[0, 0] = 1.0
+    H[1, 1] = 1.0
+    H[2, 2] = 1.0
+    H[:, 6:9] = -skew3(lever_n)
+    return z, H
+
+
+class GnssPosition:
+    """GNSS antenna position fix (lat, lon, h) with the antenna lever arm in body FRD."""
+
+    dim = 3
+
+    def __init__(self, lever_arm_m=(0.0, 0.0, 0.0)):
+        self.lever_b = np.asarray(lever_arm_m, dtype=float)
+
+    def residual(self, x, measurement):
+        lat, lon, h = (float(v) for v in measurement)
+        return gnss_position_residual(np.asarray(x, dtype=float), self.lever_b, lat, lon, h)
