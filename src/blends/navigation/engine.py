@@ -47,6 +47,26 @@ def boxplus1(x, dx):
 
 
 @njit(cache=True)
+def joseph_update(dx, P, z, H, var, gate):
+    """Gated Kalman update in Joseph form with diagonal measurement noise ``var``.
+
+    Returns (dx+, P+, correction, innovation, S, accepted); a fix whose normalized
+    innovation squared exceeds ``gate`` leaves dx and P unchanged.
+    """
+    nu = z - H @ dx
+    R = np.diag(var)
+    S = H @ P @ H.T + R
+    S = 0.5 * (S + S.T)
+    if nu @ np.linalg.solve(S, nu) > gate:
+        return dx, P, np.zeros(dx.size), nu, S, False
+    gain = np.linalg.solve(S, H @ P).T
+    corr = gain @ nu
+    ikh = np.eye(dx.size) - gain @ H
+    P_new = ikh @ P @ ikh.T + gain @ R @ gain.T
+    return dx + corr, 0.5 * (P_new + P_new.T), corr, nu, S, True
+
+
+@njit(cache=True)
 def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
                x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma):
     """Run the filter over the timeline; returns the record arrays (see FilterRecords).
@@ -71,7 +91,6 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
     x = x0.copy()
     dx = dx0.copy()
     P = P0.copy()
-    eye = np.eye(15)
     phi_rec = np.eye(15)
     q_rec = np.zeros((15, 15))
     acc_r = np.zeros((3, 3))
@@ -113,22 +132,11 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
         q_rec = np.zeros((15, 15))
         if fix_ok[k]:
             z, H = gnss_position_residual(x, lever, fix_lat[k], fix_lon[k], fix_h[k])
-            nu = z - H @ dx
-            R = np.diag(fix_var[k])
-            S = H @ P @ H.T + R
-            S = 0.5 * (S + S.T)
+            dx, P, corr, nu, S, accepted = joseph_update(dx, P, z, H, fix_var[k], gate)
             innovation[k] = nu
             S_out[k] = S
-            if nu @ np.linalg.solve(S, nu) > gate:
-                rejected[k] = True
-            else:
-                gain = np.linalg.solve(S, H @ P).T
-                corr = gain @ nu
-                dx = dx + corr
-                ikh = eye - gain @ H
-                P = ikh @ P @ ikh.T + gain @ R @ gain.T
-                P = 0.5 * (P + P.T)
-                correction[k] = corr
+            rejected[k] = not accepted
+            correction[k] = corr
         fb = np.zeros(15)
         for b in range(5):
             ok = True

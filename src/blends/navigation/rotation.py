@@ -138,7 +138,9 @@ def dcm_to_quat(dcm: np.ndarray) -> np.ndarray:
 
 def euler_to_dcm(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """R_nb from roll, pitch, yaw (rad), z-y-x sequence."""
-    roll, pitch, yaw = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (roll, pitch, yaw)))
+    roll, pitch, yaw = np.broadcast_arrays(
+        *(np.asarray(a, dtype=float) for a in (roll, pitch, yaw))
+    )
     cr, sr = np.cos(roll), np.sin(roll)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)

@@ -63,7 +63,8 @@ def boxplus(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     dx = np.asarray(dx, dtype=float)
     out = np.array(np.broadcast_to(x, np.broadcast_shapes(x.shape, dx.shape[:-1] + (NX,))))
-    lat, h = out[..., LAT], out[..., H]
+    # Copies: on a 1-D state these would be 0-d views that the updates below change.
+    lat, h = out[..., LAT].copy(), out[..., H].copy()
     r_m, r_n = earth.radii(lat)
     out[..., LAT] = lat + dx[..., 0] / (r_m + h)
     out[..., LON] = out[..., LON] + dx[..., 1] / ((r_n + h) * np.cos(lat))

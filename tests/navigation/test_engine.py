@@ -1,0 +1,93 @@
+"""The filter engine: Joseph update, compiled/numpy twins, long-run covariance health."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from twin_scenario import scenario_records
+
+from blends.config import FilterConfig
+from blends.data.flight import ImuData, PositionFixes
+from blends.navigation import earth, rotation
+from blends.navigation.engine import joseph_update
+from blends.navigation.filters import forward_filter
+from blends.navigation.mechanization import imu_from_trajectory
+
+
+def _random_spd(rng, n):
+    a = rng.normal(size=(n, n))
+    return a @ a.T + n * np.eye(n)
+
+
+def test_joseph_update_equals_sequential_scalar_updates():
+    rng = np.random.default_rng(0)
+    P = _random_spd(rng, 15) * 0.1
+    dx = rng.normal(size=15) * 0.1
+    H = np.zeros((3, 15))
+    H[:, :3] = np.eye(3)
+    H[:, 6:9] = rng.normal(size=(3, 3)) * 0.3
+    z = rng.normal(size=3)
+    var = np.array([0.5, 0.7, 1.3])
+    dx_j, P_j, corr, nu, S, ok = joseph_update(dx, P, z, H, var, 1e9)
+    assert ok
+    dx_s, P_s = dx.copy(), P.copy()
+    for i in range(3):
+        h = H[i]
+        s = h @ P_s @ h + var[i]
+        k = P_s @ h / s
+        dx_s = dx_s + k * (z[i] - h @ dx_s)
+        P_s = P_s - np.outer(k, h @ P_s)
+    np.testing.assert_allclose(dx_j, dx_s, atol=1e-12)
+    np.testing.assert_allclose(P_j, P_s, atol=1e-12)
+    np.testing.assert_allclose(corr, dx_j - dx, atol=1e-15)
+    np.testing.assert_allclose(S, H @ P @ H.T + np.diag(var), atol=1e-12)
+
+
+def test_gate_rejects_outlier_and_leaves_state_unchanged():
+    P = np.eye(15)
+    H = np.zeros((3, 15))
+    H[:, :3] = np.eye(3)
+    dx, P2, corr, nu, S, ok = joseph_update(np.zeros(15), P, np.array([50.0, 0, 0]), H,
+                                            np.ones(3), 21.1)
+    assert not ok
+    np.testing.assert_array_equal(P2, P)
+    np.testing.assert_array_equal(dx, 0.0)
+
+
+def test_compiled_kernel_equals_numpy_twin(tmp_path):
+    compiled = scenario_records()
+    out = tmp_path / "twin.npz"
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    here = Path(__file__).parent
+    subprocess.run([sys.executable, str(here / "twin_scenario.py"), str(out)], check=True,
+                   env=env, cwd=here, timeout=600)
+    plain = np.load(out)
+    for key, value in compiled.items():
+        np.testing.assert_allclose(value, plain[key], rtol=1e-9, atol=1e-9, equal_nan=True,
+                                   err_msg=key)
+
+
+@pytest.mark.slow
+def test_covariance_symmetric_positive_definite_after_an_hour_with_outage():
+    rng = np.random.default_rng(5)
+    rate, hours = 200.0, 1.0
+    n = int(3600 * hours * rate)
+    t = np.arange(n) / rate
+    lat, lon, h = np.radians(30.6), np.radians(34.87), 520.0
+    dcm = rotation.euler_to_dcm(0.01, -0.02, 0.8)
+    gyro, accel = imu_from_trajectory(lat, lon, h, np.zeros(3), np.zeros(3), dcm, np.zeros(3))
+    gyro = gyro + 1e-3 + rng.normal(0, 2e-3, (n, 3))
+    accel = accel + 0.03 + rng.normal(0, 4e-2, (n, 3))
+    tg = np.arange(0.1, t[-1], 0.2)
+    ned = rng.normal(0, 0.5, (tg.size, 3))
+    glat, glon, gh = earth.ned_to_geodetic(ned, (lat, lon, h))
+    fixes = PositionFixes(tg, glat, glon, gh, np.full((tg.size, 3), 0.25))
+    config = FilterConfig(initial_heading_deg=45.0)
+    res = forward_filter(ImuData(t, gyro, accel), fixes, config, outages=((1800.0, 1920.0),))
+    for P in (res.records.P_prior, res.records.P_post):
+        np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))
+        assert np.linalg.eigvalsh(P).min() > 0.0
+    assert np.all(np.isfinite(res.records.x_post))

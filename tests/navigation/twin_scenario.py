@@ -1,0 +1,38 @@
+"""A small filter scenario run both compiled and as plain numpy (NUMBA_DISABLE_JIT=1).
+
+Run as a script it writes the records to the .npz path given on the command line.
+"""
+
+import sys
+
+import numpy as np
+from motion import synthesize
+
+from blends.config import FilterConfig
+from blends.data.flight import ImuData, PositionFixes
+from blends.navigation import earth
+from blends.navigation.filters import backward_filter, forward_filter
+
+
+def scenario_records():
+    rng = np.random.default_rng(11)
+    t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, 12 * 200)])
+    x0, gyro, accel, (lat, lon, h, _, _) = synthesize(t)
+    gyro = gyro + rng.normal(0, 2e-3, gyro.shape) + 1e-3
+    accel = accel + rng.normal(0, 4e-2, accel.shape) + 0.02
+    tg = np.arange(0.1, t[-1], 0.2)
+    ref = (lat[0], lon[0], h[0])
+    ned = np.column_stack([np.interp(tg, t, c) for c in earth.geodetic_to_ned(lat, lon, h, ref).T])
+    ned += rng.normal(0, 0.5, ned.shape)
+    glat, glon, gh = earth.ned_to_geodetic(ned, ref)
+    fixes = PositionFixes(tg, glat, glon, gh, np.full((tg.size, 3), 0.25))
+    config = FilterConfig(initial_heading_deg=0.0, static_duration_s=0.5)
+    fwd = forward_filter(ImuData(t, gyro, accel), fixes, config, outages=((5.0, 7.0),))
+    bwd = backward_filter(ImuData(t, gyro, accel), fwd, config)
+    return {f"f_{k}": getattr(fwd.records, k) for k in ("x_prior", "x_post", "P_post", "Phi",
+                                                         "Qd", "innovation")} | {
+        f"b_{k}": getattr(bwd, k) for k in ("x_prior", "dx_prior", "P_prior")}
+
+
+if __name__ == "__main__":
+    np.savez(sys.argv[1], **scenario_records())
