@@ -490,3 +490,20 @@ def test_smoothers_on_ins_manifold_match_linear_solution():
     ex, _ = sigma_scaled_errors(state.boxminus(a.x, b.x), a.P, np.zeros((len(base), 15)), b.P)
     assert ex < 5e-3
     np.testing.assert_array_equal(b.x[-1], state.boxplus(fwd_m.x_post[-1], np.zeros(15)))
+
+
+def test_batched_triangular_solves_equal_lapack():
+    """The vectorized substitution used by the smoothers equals LAPACK's triangular solve."""
+    import scipy.linalg as sla
+
+    rng = np.random.default_rng(31)
+    P = random_spd(rng, (9,), 15)
+    chol = smoothers.spd_cholesky(P)
+    b = rng.normal(size=(9, 15, 4))
+    for trans in (False, True):
+        ours = smoothers._tri_solve(chol, b, trans=trans)
+        ref = np.stack([sla.solve_triangular(c, bb, lower=True, trans="T" if trans else "N")
+                        for c, bb in zip(chol, b, strict=True)])
+        np.testing.assert_allclose(ours, ref, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(smoothers.spd_inverse(P) @ P, np.broadcast_to(np.eye(15), P.shape),
+                               atol=1e-11)

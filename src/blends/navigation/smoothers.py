@@ -19,7 +19,6 @@ import dataclasses
 from collections.abc import Callable
 
 import numpy as np
-import scipy.linalg as sla
 
 from blends.navigation import state
 from blends.navigation.records import FilterRecords, Trajectory
@@ -104,10 +103,31 @@ def spd_cholesky(a: np.ndarray, what: str = "matrix") -> np.ndarray:
         ) from None
 
 
+def _tri_solve(chol: np.ndarray, b: np.ndarray, trans: bool = False) -> np.ndarray:
+    """Solve L X = B (or L^T X = B) by substitution, vectorized over the stacked epochs.
+
+    The same arithmetic as LAPACK's triangular solve, but one numpy call per row instead of
+    one Python-level LAPACK call per epoch (SciPy's batched solve_triangular loops).
+    """
+    chol = np.asarray(chol, dtype=float)
+    n = chol.shape[-1]
+    shape = np.broadcast_shapes(chol.shape[:-2], b.shape[:-2]) + b.shape[-2:]
+    x = np.zeros(shape)
+    b = np.broadcast_to(b, shape)
+    lt = np.swapaxes(chol, -1, -2) if trans else chol  # solve with U = L^T from the bottom
+    rows = range(n - 1, -1, -1) if trans else range(n)
+    for i in rows:
+        if trans:
+            acc = lt[..., i:i + 1, i + 1:] @ x[..., i + 1:, :]
+        else:
+            acc = lt[..., i:i + 1, :i] @ x[..., :i, :]
+        x[..., i, :] = (b[..., i, :] - acc[..., 0, :]) / chol[..., i, i, None]
+    return x
+
+
 def _tri_inv(chol: np.ndarray) -> np.ndarray:
     """inv(L) of stacked lower-triangular factors."""
-    eye = np.broadcast_to(np.eye(chol.shape[-1]), chol.shape)
-    return sla.solve_triangular(chol, eye, lower=True)
+    return _tri_solve(chol, np.broadcast_to(np.eye(chol.shape[-1]), chol.shape))
 
 
 def _spd_inverse_from_chol(chol: np.ndarray) -> np.ndarray:
@@ -118,14 +138,12 @@ def _spd_inverse_from_chol(chol: np.ndarray) -> np.ndarray:
 
 def _cho_solve_vec(chol: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Solve (L L^T) x = b for stacked vectors b (..., n)."""
-    y = sla.solve_triangular(chol, b[..., None], lower=True)
-    return sla.solve_triangular(chol, y, lower=True, trans="T")[..., 0]
+    return _cho_solve_mat(chol, np.asarray(b, dtype=float)[..., None])[..., 0]
 
 
 def _cho_solve_mat(chol: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Solve (L L^T) X = B for stacked matrices B (..., n, m)."""
-    y = sla.solve_triangular(chol, b, lower=True)
-    return sla.solve_triangular(chol, y, lower=True, trans="T")
+    return _tri_solve(chol, _tri_solve(chol, np.asarray(b, dtype=float)), trans=True)
 
 
 def spd_inverse(a: np.ndarray, what: str = "matrix") -> np.ndarray:
