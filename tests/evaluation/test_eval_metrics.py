@@ -365,3 +365,15 @@ def test_summaries_over_runs():
     assert drift[10.0]["ekf"] == pytest.approx([1.0, 3.0], abs=1e-6)
     json.dumps(M.to_jsonable(mc), allow_nan=False)
     assert M.describe([])["mean"] is None and M.describe([1.0])["std"] is None
+
+
+def test_two_outages_rms_of_max_drift_and_mean_final():
+    flight, t, (a, b), inside, err, tr = ramp_case()
+    second = (T0 + 70.0, T0 + 75.0)  # no error growth here: drift 0
+    res = M.evaluate_methods(flight, {"ekf": tr}, outages=[(a, b), second])
+    o = res["methods"]["ekf"]["outage"]
+    d1 = o["per_outage"][0]["max_horizontal_drift_m"]
+    assert o["per_outage"][1]["max_horizontal_drift_m"] == pytest.approx(0.0, abs=1e-6)
+    assert o["rms_max_horizontal_drift_m"] == pytest.approx(d1 / math.sqrt(2), abs=1e-6)
+    assert o["mean_final_horizontal_drift_m"] == pytest.approx(d1 / 2, abs=1e-6)
+    assert o["prmse"]["n_epochs"] == 50 + 25

@@ -54,10 +54,27 @@ from blends.navigation.records import Trajectory
 from blends.navigation.rotation import quat_from_rotvec, quat_multiply, quat_to_rotvec
 
 AXES = ("n", "e", "d", "h", "3d")
+METHOD_ORDER = ("ekf", "tfs", "rtss", "blends")
+_METHOD_LABELS = {"ekf": "EKF", "tfs": "TFS", "rtss": "RTSS", "blends": "BLENDS",
+                  "truth": "Truth"}
 DEFAULT_MAX_TRUTH_GAP_S = 0.5
 NAV = slice(0, 9)  # dp, dv, psi: the navigation block of the error state
 EPOCH_MATCH_TOL_S = 1e-4  # record epochs of two passes over one IMU log coincide to float noise
 Interval = tuple[float, float]
+
+
+
+
+def method_label(method: str) -> str:
+    """Display name of a method key (``ekf`` -> ``EKF``; unknown keys as given)."""
+    return _METHOD_LABELS.get(method.lower(), method)
+
+
+def order_methods(methods: Iterable[str]) -> list[str]:
+    """Methods in the paper's order (EKF, TFS, RTSS, BLENDS), others after, sorted."""
+    methods = list(methods)
+    known = [m for o in METHOD_ORDER for m in methods if m.lower() == o]
+    return known + sorted(m for m in methods if m not in known)
 
 
 # --------------------------------------------------------------------------- truth
@@ -399,6 +416,8 @@ def _summarize_method(s: MethodSeries, outages: Sequence[Interval]) -> dict:
     per_outage = [outage_drift(s.t, s.e_ned, a, b) for a, b in outages]
     drifts = [o["max_horizontal_drift_m"] for o in per_outage
               if math.isfinite(o["max_horizontal_drift_m"])]
+    finals = [o["final_horizontal_drift_m"] for o in per_outage
+              if math.isfinite(o["final_horizontal_drift_m"])]
     nees_block = {
         "position": nees_statistics(s.nees_position, 3),
         "attitude": nees_statistics(s.nees_attitude, 3),
@@ -414,6 +433,10 @@ def _summarize_method(s: MethodSeries, outages: Sequence[Interval]) -> dict:
         "outage": {
             "prmse": prmse(s.e_ned[in_out]),
             "max_horizontal_drift_m": max(drifts) if drifts else math.nan,
+            # RMS over outages of the maximum drift in each (the KF-GINS protocol).
+            "rms_max_horizontal_drift_m": (float(np.sqrt(np.mean(np.square(drifts))))
+                                           if drifts else math.nan),
+            "mean_final_horizontal_drift_m": float(np.mean(finals)) if finals else math.nan,
             "per_outage": per_outage,
         },
         "nees": nees_block,
@@ -483,6 +506,7 @@ RUN_FIGURES = {
     "outage_prmse_3d": ("outage", "prmse", "3d"),
     "outage_improvement_3d_pct": ("outage", "improvement_pct", "3d"),
     "outage_max_horizontal_drift_m": ("outage", "max_horizontal_drift_m"),
+    "outage_final_horizontal_drift_m": ("outage", "mean_final_horizontal_drift_m"),
     "pci_position_mean": ("pci", "position", "mean"),
     "pci_full_mean": ("pci", "full", "mean"),
     "nees_position_mean": ("nees", "position", "mean"),
