@@ -243,7 +243,7 @@ def tfs(
     The backward prior at k has not seen measurement k, so no measurement counts twice.
     The reference is the forward posterior nominal ``x_ref = forward.x_post`` with
     ``dx_f = forward.dx_post`` (zero under full feedback), the point ``P_post`` is defined
-    about. The backward estimate is ``dx_b = boxminus(boxplus(x_prior_b, dx_prior_b), x_ref)``
+    about. The backward estimate is ``dx_b = boxminus(x_prior_b, x_ref) + dx_prior_b``
     for covariance records; for :class:`InformationRecords` the information vector is moved
     to ``x_ref`` as ``y_b + I_b boxminus(x_prior_b, x_ref)`` (no backward mean needed).
     """
@@ -258,8 +258,9 @@ def tfs(
                                         boxplus=boxplus)
         kind = "information"
     else:
-        x_b = boxplus(backward.x_prior, backward.dx_prior)
-        dx_b = boxminus(x_b, x_ref)
+        # Add the carried error in the error space: a block the backward filter has not yet
+        # fed back can be far outside the range where composing it by boxplus is linear.
+        dx_b = boxminus(backward.x_prior, x_ref) + backward.dx_prior
         x_s, _, P_s = two_filter_fusion(x_ref, dx_f, forward.P_post, dx_b, P_b=backward.P_prior,
                                         boxplus=boxplus)
         kind = "covariance"
