@@ -30,7 +30,8 @@ def parse_outage(text: str) -> tuple[float, float]:
         start_s, dur_s = text.split(":")
         start, duration = float(start_s), float(dur_s)
     except ValueError:
-        raise ValueError(f"outage {text!r}: expected START:DURATION in seconds, e.g. 60:10")
+        raise ValueError(
+            f"outage {text!r}: expected START:DURATION in seconds, e.g. 60:10") from None
     if not (np.isfinite(start) and np.isfinite(duration)) or start < 0 or duration <= 0:
         raise ValueError(f"outage {text!r}: START must be >= 0 and DURATION > 0")
     return start, duration

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from blends.navigation.mechanization import nav_rates, radii1, gravity1, skew3
+from blends.navigation.mechanization import gravity1, nav_rates, radii1, skew3
 
 
 @njit(cache=True)
