@@ -463,6 +463,17 @@ def _read_reference(root: Path) -> tuple[float, float, float]:
                             "alt' giving the ENU reference, found none", path=path)
 
 
+def _finite(value) -> float | None:
+    """``value`` as a finite float if it is a JSON/YAML number (not a bool), else None."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        out = float(value)
+    except OverflowError:
+        return None
+    return out if math.isfinite(out) else None
+
+
 _TIME_KEYS_REQUIRED = ("t_pximu_imugt",)
 _TIME_KEYS_OPTIONAL = ("t_mag_gps", "t_total", "t_begin", "t_end")
 
@@ -471,9 +482,9 @@ def _read_time_info(root: Path) -> dict[str, float]:
     path, text = _read_text(root, TIME_INFO)
     try:
         doc = yaml.safe_load(text)
-    except yaml.YAMLError as err:
+    except Exception as err:  # PyYAML also raises ValueError etc. on bad scalars
         mark = getattr(err, "problem_mark", None)
-        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        problem = getattr(err, "problem", None) or (str(err).splitlines() or [repr(err)])[0]
         raise InsaneFormatError(TIME_INFO, f"expected YAML 'key: value' lines, got a syntax "
                                 f"error ({problem})", line=None if mark is None else mark.line + 1,
                                 path=path) from None
@@ -494,13 +505,12 @@ def _read_time_info(root: Path) -> dict[str, float]:
                 raise InsaneFormatError(TIME_INFO, f"expected a key '{key}' (seconds), found none",
                                         column=key, path=path)
             continue
-        value = doc[key]
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
-                value):
+        value = _finite(doc[key])
+        if value is None:
             raise InsaneFormatError(TIME_INFO, f"expected a finite number of seconds, got "
-                                    f"{_show(str(value))}", line=line_of(key), column=key,
+                                    f"{_show(str(doc[key]))}", line=line_of(key), column=key,
                                     path=path)
-        out[key] = float(value)
+        out[key] = value
     return out
 
 
@@ -534,6 +544,8 @@ def load_campaign(directory: str | os.PathLike, *, check_runs: bool = True
     except json.JSONDecodeError as err:
         raise InsaneFormatError(CAMPAIGN, f"expected JSON, got a syntax error ({err.msg})",
                                 line=err.lineno, column=err.colno, path=path) from None
+    except (ValueError, RecursionError) as err:  # e.g. an integer of over 4300 digits
+        raise InsaneFormatError(CAMPAIGN, f"expected JSON, got {err}", path=path) from None
 
     def fail(column: str, message: str) -> InsaneFormatError:
         return InsaneFormatError(CAMPAIGN, message, column=column, path=path)
@@ -562,14 +574,13 @@ def load_campaign(directory: str | os.PathLike, *, check_runs: bool = True
         if split not in SPLITS:
             raise fail(f"{where}.split", f"expected one of {', '.join(map(repr, SPLITS))}, "
                        f"got {_show(json.dumps(split))}")
-        dur = item.get("duration_s")
-        if (isinstance(dur, bool) or not isinstance(dur, int | float) or not math.isfinite(dur)
-                or dur < 0):
+        dur = _finite(item.get("duration_s"))
+        if dur is None or dur < 0:
             raise fail(f"{where}.duration_s", f"expected a duration >= 0 in seconds, got "
-                       f"{_show(json.dumps(dur))}")
+                       f"{_show(json.dumps(item.get('duration_s')))}")
         if check_runs and _sensors_dir_of(root / name) is None:
             raise fail(f"{where}.name", f"expected a run folder '{name}' beside {CAMPAIGN}")
-        entries.append(CampaignEntry(name, zone, split, float(dur)))
+        entries.append(CampaignEntry(name, zone, split, dur))
     return entries
 
 
