@@ -40,6 +40,11 @@ def color(method: str) -> str:
     return _EXTRA_COLORS[sum(map(ord, key)) % len(_EXTRA_COLORS)]  # stable across runs
 
 
+def style(method: str) -> str:
+    """Line style: RTSS dashed, so that it stays visible on top of a near-identical TFS."""
+    return "--" if method.lower() == "rtss" else "-"
+
+
 def _figure(width: float, height: float) -> Figure:
     fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
@@ -87,8 +92,8 @@ def plot_trajectory(flight: Flight, trajectories: Mapping[str, Trajectory],
                 ax.plot(truth.p_ned[under, 1], truth.p_ned[under, 0], color=_OUTAGE_COLOR,
                         lw=7, alpha=0.6, zorder=0, label="GNSS outage" if i == 0 else None)
         for m, p in est.items():
-            ax.plot(p[sels[m], 1], p[sels[m], 0], color=color(m), lw=1.1, label=label(m),
-                    zorder=2)
+            ax.plot(p[sels[m], 1], p[sels[m], 0], color=color(m), ls=style(m), lw=1.1,
+                    label=label(m), zorder=2)
         ax.set_xlabel("East [m]")
         ax.set_ylabel("North [m]")
         ax.set_aspect("equal", adjustable="datalim")
@@ -112,7 +117,8 @@ def plot_trajectory(flight: Flight, trajectories: Mapping[str, Trajectory],
     if truth is not None:
         ax_h.plot(truth.t - t0, -truth.p_ned[:, 2], color="black", lw=2.2, label="Truth")
     for m, p in est.items():
-        ax_h.plot(trajectories[m].t - t0, -p[:, 2], color=color(m), lw=1.1, label=label(m))
+        ax_h.plot(trajectories[m].t - t0, -p[:, 2], color=color(m), ls=style(m), lw=1.1,
+                  label=label(m))
     _shade_outages(ax_h, outages, t0)
     ax_h.set_xlabel(f"Time since first IMU sample [s] (t0 = {t0:.3f})")
     ax_h.set_ylabel("Height above reference [m]")
@@ -182,7 +188,7 @@ def plot_pci(series: Mapping[str, MethodSeries], path: str | os.PathLike, *, t0:
         for m in methods:
             s = series[m]
             v = getattr(s, attr)
-            ax.plot(s.t - t0, v, color=color(m), lw=1.2, label=label(m))
+            ax.plot(s.t - t0, v, color=color(m), ls=style(m), lw=1.2, label=label(m))
             if np.any(np.isfinite(v)):
                 low = min(low, float(np.nanmin(v)))
         _shade_outages(ax, outages, t0, first=ax is axes[0])
@@ -196,7 +202,7 @@ def plot_pci(series: Mapping[str, MethodSeries], path: str | os.PathLike, *, t0:
         ax.set_ylabel("PCI [%]")
         ax.set_title(f"PCI against {label(reference)}, {what}")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="lower right", fontsize=9)
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=9)
     axes[1].set_xlabel("Time since first IMU sample [s]")
     fig.suptitle(_title("percent covariance improvement (higher is better)", flight_name))
     return _save(fig, path)
