@@ -662,6 +662,36 @@ def test_writer_is_atomic(tmp_path, flight, monkeypatch):
     assert [p.name for p in (tmp_path / "existing").iterdir()] == ["mars_fx_sensors"]
 
 
+def test_failed_overwrite_keeps_the_previous_run(tmp_path, flight, monkeypatch):
+    target = write_insane(flight, tmp_path)
+    (target / "marker").write_text("old")
+    real_rename = insane.os.rename
+
+    def rename(src, dst):
+        if str(src).endswith(".tmp"):
+            raise OSError("rename refused")
+        return real_rename(src, dst)
+
+    monkeypatch.setattr(insane.os, "rename", rename)
+    with pytest.raises(OSError, match="rename refused"):
+        write_insane(flight, tmp_path, overwrite=True)
+    monkeypatch.undo()
+    assert (target / "marker").read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["mars_fx_sensors"]
+
+
+def test_writer_rtk_velocity_from_truth_velocity(tmp_path, flight):
+    tr = flight.truth
+    v_ned = np.tile([1.0, 2.0, -0.5], (len(tr), 1))
+    rtk = flight.rtk.select((flight.rtk.t > tr.t[0]) & (flight.rtk.t < tr.t[-1]))
+    moving = Flight(flight.name, flight.imu, flight.gnss, flight.ref, rtk,
+                    GroundTruth(tr.t, tr.p_ned, tr.q_nb, v_ned), meta=flight.meta)
+    sensors = write_insane(moving, tmp_path / "run")
+    names, data = read_csv(sensors / "rtk_gps1.csv")
+    v_enu = data[:, [names.index(n) for n in ("v_x", "v_y", "v_z")]]
+    np.testing.assert_allclose(v_enu, np.tile([2.0, 1.0, 0.5], (len(rtk), 1)), atol=1e-12)
+
+
 def test_writer_refuses_bad_names_and_offsets(tmp_path, flight):
     bad = Flight("a/b", flight.imu, flight.gnss, flight.ref)
     with pytest.raises(ValueError, match="flight.name"):

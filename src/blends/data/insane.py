@@ -787,7 +787,9 @@ def load_insane(path: str | os.PathLike, timestamp_policy: str = "error", *,
 
     ``path`` is a run folder ``<run>/`` holding ``<run>_sensors/``, or the sensors folder.
     ``timestamp_policy``: "error" raises at the first duplicate or backward time step;
-    "drop" drops those rows (kept rows keep their order) and reports them.
+    "drop" drops those rows (kept rows keep their order) and reports them. A row is kept
+    only if it is later than every earlier row, so one spurious far-future stamp drops all
+    rows up to that time; the report's ``dropped`` count shows it.
     IMU gaps above ``max_gap_s`` and GNSS/RTK/truth gaps above ``max_fix_gap_s`` are
     reported. The load report (a plain, JSON-able dict) is ``flight.meta["load_report"]``;
     pass a dict as ``report`` to have it filled in place, which also works when the load
@@ -881,6 +883,19 @@ def _decimate(t: np.ndarray, period: float) -> np.ndarray:
     return np.flatnonzero(np.concatenate([[True], np.diff(bins) > 0]))
 
 
+def _rtk_velocity_enu(r: PositionFixes, r_enu: np.ndarray, truth: GroundTruth | None
+                      ) -> np.ndarray:
+    """PositionFixes carry no velocity: the truth velocity where known (simulation), else
+    the time derivative of the RTK track."""
+    if (truth is not None and truth.v_ned is not None and len(truth) > 1
+            and truth.t[0] <= r.t[0] and r.t[-1] <= truth.t[-1]):
+        v_ned = np.column_stack([np.interp(r.t, truth.t, truth.v_ned[:, k]) for k in range(3)])
+        return earth.ned_to_enu(v_ned)
+    if len(r) > 1:
+        return np.gradient(r_enu, r.t, axis=0)
+    return np.zeros((len(r), 3))
+
+
 def _render(flight: Flight, t_shift: float, t_mag_gps: float) -> dict[str, str]:
     ref_deg = (math.degrees(flight.ref[0]), math.degrees(flight.ref[1]), flight.ref[2])
     ref_txt = "{:f}, {:f}, {:f}".format(*ref_deg)  # MATLAB's %f
@@ -917,8 +932,7 @@ def _render(flight: Flight, t_shift: float, t_mag_gps: float) -> dict[str, str]:
     r = flight.rtk
     if r is not None and len(r):
         r_enu = enu_of(r)
-        # PositionFixes carries no velocity: write the derivative of the RTK track.
-        v_enu = (np.gradient(r_enu, r.t, axis=0) if len(r) > 1 else np.zeros((len(r), 3)))
+        v_enu = _rtk_velocity_enu(r, r_enu, flight.truth)
         status = (np.zeros(len(r)) if r.status is None else r.status.astype(np.float64))
         t_gnss = r.t + t_shift
         files[RTK_SPEC.rel] = _csv(RTK_SPEC, np.column_stack(
@@ -972,9 +986,11 @@ def write_insane(flight: Flight, run_dir: str | os.PathLike, *,
 
     Details a reader of the output should know: the README reference has 6 decimals, so
     positions are written about that rounded point (truth converted geodetically when it
-    differs from ``flight.ref``); the RTK velocity columns are the time derivative of the
-    RTK track; gps_fix_type is 3; an RTK track without status is written as float (0);
-    the 8 Hz truth lane is the first truth sample in each 0.125 s bin.
+    differs from ``flight.ref``); the RTK velocity columns are the truth velocity when the
+    truth has one, else the time derivative of the RTK track; gps_fix_type is 3; an RTK
+    track without status is written as float (0); the 8 Hz truth lane is the first truth
+    sample in each 0.125 s bin; truth velocity itself is not written (INSANE has none),
+    so it does not survive a round trip.
 
     The folder is built under a hidden temporary name beside its destination and renamed
     into place, so a failure leaves nothing behind. An existing sensors folder is replaced
@@ -1014,7 +1030,12 @@ def write_insane(flight: Flight, run_dir: str | os.PathLike, *,
                 old = Path(tempfile.mkdtemp(prefix=f".{sensors_name}.", suffix=".old",
                                             dir=run_dir))
                 os.rename(target, old / sensors_name)
-                os.rename(tmp, target)
+                try:
+                    os.rename(tmp, target)
+                except BaseException:
+                    os.rename(old / sensors_name, target)  # put the previous run back
+                    shutil.rmtree(old, ignore_errors=True)
+                    raise
                 shutil.rmtree(old, ignore_errors=True)
             else:
                 os.rename(tmp, target)
