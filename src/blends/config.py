@@ -202,7 +202,7 @@ class BlendsConfig:
     min_lr_fraction: float = 0.05  # cosine decays to this fraction of the peak rate
     grad_clip_norm: float = 1.0
     patience_epochs: int = 0  # stop after this many epochs without a better val loss; 0 off
-    num_threads: int = 2
+    num_threads: int = 1  # torch threads (<= 2); 2 measured up to 4x slower on a busy 2-core box
     seed: int = 0
 
     def __post_init__(self):
