@@ -1,0 +1,145 @@
+"""Per-epoch input features u_k of the BLENDS network, and their normalization.
+
+The paper's input is u_k = [dx_f, dx_b, vec(P_f), vec(P_b)]. Raw covariances span many
+orders of magnitude (and P_b is diffuse near the end of a flight), so each term enters
+as a bounded, scale-free re-expression of the same information:
+
+* dx terms: ``asinh(dx / scale)`` per component, with ``scale`` the block's correction
+  unit (``BlendsConfig.correction_scale_si``: m, m/s, rad, m/s^2, rad/s). Linear near
+  zero, logarithmic for outliers (an unconverged backward heading, say), so the feature
+  never explodes. They are not divided by sigma: the absolute size of dx carries the
+  systematic offsets BLENDS is meant to learn, and sigma enters separately.
+* covariance terms: per matrix, the 15 log standard deviations ``ln(sigma / scale)``
+  clipped to +-``feature_log_sigma_max`` (a diffuse P_b saturates at the cap instead of
+  growing without bound), then the 105 correlation coefficients of the strict upper
+  triangle (row-major), clipped to [-1, 1]. Nothing is inverted here.
+
+``feature_set = "context"`` appends 12 context features: v_n, v_e, v_d of x_ref [m/s],
+roll, pitch [rad], sin and cos of yaw, gnss_available (0/1), ln(1 + time since the last
+fix [s], capped), and ln of the reported GNSS NED sigma [m] (capped; the cap where no
+fix was reported, i.e. "no fix" reads as "a useless fix").
+
+Normalization (per-feature mean and std) is fitted on training samples only and saved
+with the model; normalized features are clipped to +-``feature_clip`` so that a feature
+that was constant in training cannot blow up on new data.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from blends.config import BlendsConfig
+from blends.learning.dataset import BlendsSample
+from blends.navigation.rotation import dcm_to_euler
+from blends.navigation.state import ERROR_STATE_NAMES, NE, VEL, dcm_nb
+
+FEATURE_SETS = ("paper", "context")
+_IU = np.triu_indices(NE, 1)
+N_CONTEXT = 12
+
+
+def feature_names(feature_set: str) -> list[str]:
+    """Names of the feature columns, in order."""
+    if feature_set not in FEATURE_SETS:
+        raise ValueError(f"feature_set {feature_set!r}; expected one of {FEATURE_SETS}")
+    names = [f"dx_f.{n}" for n in ERROR_STATE_NAMES] + [f"dx_b.{n}" for n in ERROR_STATE_NAMES]
+    for which in ("P_f", "P_b"):
+        names += [f"{which}.logsig.{n}" for n in ERROR_STATE_NAMES]
+        names += [
+            f"{which}.rho.{ERROR_STATE_NAMES[i]}.{ERROR_STATE_NAMES[j]}"
+            for i, j in zip(*_IU, strict=True)
+        ]
+    if feature_set == "context":
+        names += [
+            "ctx.v_n", "ctx.v_e", "ctx.v_d", "ctx.roll", "ctx.pitch", "ctx.sin_yaw",
+            "ctx.cos_yaw", "ctx.gnss_available", "ctx.log1p_time_since_fix",
+            "ctx.log_gnss_sigma_n", "ctx.log_gnss_sigma_e", "ctx.log_gnss_sigma_d",
+        ]
+    return names
+
+
+def n_features(feature_set: str) -> int:
+    return len(feature_names(feature_set))
+
+
+def covariance_features(P: np.ndarray, scale: np.ndarray, log_sigma_max: float) -> np.ndarray:
+    """(K, 15 + 105): clipped ln(sigma/scale) and upper-triangle correlations of P."""
+    var = np.diagonal(P, axis1=-2, axis2=-1)
+    # The smallest positive double keeps log and division finite for a degenerate input.
+    sigma = np.sqrt(np.maximum(var, np.finfo(np.float64).tiny))
+    log_sig = np.clip(np.log(sigma / scale), -log_sigma_max, log_sigma_max)
+    rho = P[..., _IU[0], _IU[1]] / (sigma[..., _IU[0]] * sigma[..., _IU[1]])
+    rho = np.clip(np.nan_to_num(rho, nan=0.0, posinf=1.0, neginf=-1.0), -1.0, 1.0)
+    return np.concatenate([log_sig, rho], axis=-1)
+
+
+def context_features(sample: BlendsSample, config: BlendsConfig) -> np.ndarray:
+    """(K, 12) context features, see the module docstring."""
+    roll, pitch, yaw = dcm_to_euler(dcm_nb(sample.x_ref))
+    since = np.minimum(sample.time_since_fix, config.context_time_since_fix_max_s)
+    cap = config.context_gnss_sigma_max_m
+    sig = np.where(np.isfinite(sample.gnss_sigma), sample.gnss_sigma, cap)
+    sig = np.clip(sig, 1e-3, cap)
+    return np.column_stack(
+        [
+            sample.x_ref[:, VEL],
+            roll,
+            pitch,
+            np.sin(yaw),
+            np.cos(yaw),
+            sample.gnss_available.astype(np.float64),
+            np.log1p(since),
+            np.log(sig),
+        ]
+    )
+
+
+def compute_features(sample: BlendsSample, config: BlendsConfig) -> np.ndarray:
+    """Un-normalized features (K, F) float64 of one sample, F = n_features(feature_set)."""
+    scale = np.asarray(config.correction_scale_si)
+    parts = [
+        np.arcsinh(sample.dx_f / scale),
+        np.arcsinh(sample.dx_b / scale),
+        covariance_features(sample.P_f, scale, config.feature_log_sigma_max),
+        covariance_features(sample.P_b, scale, config.feature_log_sigma_max),
+    ]
+    if config.feature_set == "context":
+        parts.append(context_features(sample, config))
+    out = np.concatenate(parts, axis=-1)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"non-finite features in sample {sample.name!r}")
+    return out
+
+
+class FeatureNormalizer:
+    """Per-feature affine normalization ``clip((u - mean) / std)``."""
+
+    def __init__(self, mean: np.ndarray, std: np.ndarray, clip: float):
+        self.mean = np.asarray(mean, dtype=np.float64)
+        self.std = np.asarray(std, dtype=np.float64)
+        self.clip = float(clip)
+        if self.mean.shape != self.std.shape or self.mean.ndim != 1:
+            raise ValueError("mean and std must be 1-D arrays of one length")
+        if not (np.all(np.isfinite(self.mean)) and np.all(self.std > 0.0)):
+            raise ValueError("normalization statistics must be finite with std > 0")
+
+    @classmethod
+    def fit(cls, features: list[np.ndarray], clip: float) -> FeatureNormalizer:
+        """Statistics over all epochs of the given (training) feature arrays."""
+        if not features:
+            raise ValueError("cannot fit normalization on no samples")
+        allf = np.concatenate(features, axis=0)
+        mean = allf.mean(axis=0)
+        std = allf.std(axis=0)
+        # Constant features (dx_f == 0 in practice) are centred, not amplified.
+        std = np.where(std > 1e-9 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+        return cls(mean, std, clip)
+
+    @property
+    def size(self) -> int:
+        return self.mean.size
+
+    def apply(self, features: np.ndarray) -> np.ndarray:
+        if features.shape[-1] != self.size:
+            raise ValueError(f"{features.shape[-1]} features, normalizer expects {self.size}")
+        return np.clip((features - self.mean) / self.std, -self.clip, self.clip)

@@ -1,0 +1,181 @@
+"""Sample interface and features: validation, bounded scale-free covariance features,
+context switch, and normalization fitted on training data only."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from blends.config import BlendsConfig, Config, ConfigError
+from blends.learning.dataset import (
+    BlendsSample,
+    SampleError,
+    context_from_fixes,
+    label_from_state,
+    sample_from_states,
+    synthetic_sample,
+)
+from blends.learning.features import (
+    FeatureNormalizer,
+    compute_features,
+    covariance_features,
+    feature_names,
+)
+from blends.navigation.state import boxminus, boxplus
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return synthetic_sample(np.random.default_rng(0), k=400, outage=(30.0, 15.0))
+
+
+def test_feature_names_and_shapes(sample):
+    paper, ctx = feature_names("paper"), feature_names("context")
+    assert len(paper) == 2 * 15 + 2 * (15 + 105) == 270
+    assert len(ctx) == 282 and ctx[:270] == paper
+    assert len(set(ctx)) == len(ctx)
+    f = compute_features(sample, BlendsConfig())
+    assert f.shape == (400, 270) and f.dtype == np.float64
+    g = compute_features(sample, BlendsConfig(feature_set="context"))
+    np.testing.assert_array_equal(g[:, :270], f)
+    with pytest.raises(ValueError):
+        feature_names("everything")
+
+
+def test_covariance_features_bounded_and_scale_free(sample):
+    cfg = BlendsConfig(feature_log_sigma_max=9.0)
+    scale = np.asarray(cfg.correction_scale_si)
+    # Diffuse to the point of overflow-prone values: 1e24 variance, and a tiny one.
+    P = sample.P_b.copy()
+    P[-1] *= 1e14
+    P[0] *= 1e-30
+    f = covariance_features(P, scale, 9.0)
+    assert np.all(np.isfinite(f))
+    assert np.abs(f[:, :15]).max() <= 9.0 and np.abs(f[:, 15:]).max() <= 1.0
+    assert np.all(f[-1, :15] == 9.0) and np.all(f[0, :15] == -9.0)
+    # Correlations do not change under per-state rescaling; log sigma shifts by ln(a).
+    a = np.exp(np.random.default_rng(1).uniform(-2, 2, 15))
+    f1 = covariance_features(sample.P_f, scale, 50.0)
+    f2 = covariance_features(a[:, None] * sample.P_f * a[None, :], scale, 50.0)
+    np.testing.assert_allclose(f2[:, 15:], f1[:, 15:], atol=1e-12)
+    np.testing.assert_allclose(f2[:, :15] - f1[:, :15], np.broadcast_to(np.log(a), (400, 15)),
+                               atol=1e-12)
+    # Upper-triangle order: (0,1) first, (13,14) last.
+    i, j = 2, 7
+    name = feature_names("paper")[30 + 15 + [(r, c) for r in range(15)
+                                              for c in range(r + 1, 15)].index((i, j))]
+    assert name == "P_f.rho.dp_d.psi_e"
+    rho = sample.P_f[:, i, j] / np.sqrt(sample.P_f[:, i, i] * sample.P_f[:, j, j])
+    np.testing.assert_allclose(f1[:, 15 + [(r, c) for r in range(15)
+                                            for c in range(r + 1, 15)].index((i, j))], rho)
+
+
+def test_dx_features_signed_log(sample):
+    cfg = BlendsConfig()
+    big = dataclasses.replace(sample, dx_b=sample.dx_b * 1e6)
+    f = compute_features(big, cfg)
+    assert np.abs(f[:, 15:30]).max() < 40.0  # asinh: logarithmic for outliers
+    small = compute_features(sample, cfg)[:, 15:30]
+    np.testing.assert_allclose(small, np.arcsinh(sample.dx_b / np.asarray(
+        cfg.correction_scale_si)))
+
+
+def test_context_features(sample):
+    cfg = BlendsConfig(feature_set="context", context_time_since_fix_max_s=5.0,
+                       context_gnss_sigma_max_m=50.0)
+    s = dataclasses.replace(sample, time_since_fix=sample.time_since_fix.copy())
+    s.time_since_fix[:3] = np.inf  # before the first fix
+    f = compute_features(s, cfg)[:, 270:]
+    names = feature_names("context")[270:]
+    col = {n: f[:, i] for i, n in enumerate(names)}
+    np.testing.assert_allclose(col["ctx.v_n"], s.x_ref[:, 3])
+    np.testing.assert_allclose(col["ctx.sin_yaw"] ** 2 + col["ctx.cos_yaw"] ** 2, 1.0)
+    np.testing.assert_array_equal(col["ctx.gnss_available"], s.gnss_available.astype(float))
+    assert col["ctx.log1p_time_since_fix"].max() == pytest.approx(np.log1p(5.0))
+    out = ~s.gnss_available
+    assert np.all(col["ctx.log_gnss_sigma_n"][out] == pytest.approx(np.log(50.0)))
+    np.testing.assert_allclose(col["ctx.log_gnss_sigma_d"][~out], np.log(s.gnss_sigma[~out, 2]))
+
+
+def test_normalizer_fit_on_train_only(sample):
+    cfg = BlendsConfig()
+    other = synthetic_sample(np.random.default_rng(9), k=300)
+    ftr = [compute_features(sample, cfg), compute_features(other, cfg)]
+    norm = FeatureNormalizer.fit(ftr, clip=10.0)
+    allf = np.concatenate(ftr)
+    varying = allf.std(0) > 1e-6
+    np.testing.assert_allclose(norm.mean, allf.mean(0))
+    np.testing.assert_allclose(norm.std[varying], allf.std(0)[varying])
+    assert np.all(norm.std[:15] == 1.0)  # dx_f == 0: constant, centred, not amplified
+    z = norm.apply(allf)
+    np.testing.assert_allclose(z[:, varying].mean(0), 0.0, atol=1e-9)
+    np.testing.assert_allclose(z[:, varying].std(0), 1.0, atol=1e-6)
+    shifted = allf.copy()
+    shifted[:, :15] = 1e3
+    assert norm.apply(shifted).max() == 10.0
+    with pytest.raises(ValueError):
+        norm.apply(allf[:, :100])
+    with pytest.raises(ValueError):
+        FeatureNormalizer.fit([], clip=10.0)
+
+
+def test_sample_validation(sample):
+    base = dict(sample.__dict__)
+    bad_shape = dict(base, P_b=base["P_b"][:, :14, :14])
+    with pytest.raises(SampleError, match="P_b"):
+        BlendsSample(**bad_shape)
+    t = base["t"].copy()
+    t[5] = t[4]
+    with pytest.raises(SampleError, match="increasing"):
+        BlendsSample(**dict(base, t=t))
+    P_b = base["P_b"].copy()
+    P_b[-1, 0, 0] = np.inf
+    with pytest.raises(SampleError, match="non-finite"):
+        BlendsSample(**dict(base, P_b=P_b))
+    P_f = base["P_f"].copy()
+    P_f[3, 4, 4] = 0.0
+    with pytest.raises(SampleError, match="variances"):
+        BlendsSample(**dict(base, P_f=P_f))
+    with pytest.raises(SampleError, match="d_label"):
+        BlendsSample(**dict(base, d_label=np.zeros((3, 15))))
+    s = BlendsSample(**dict(base, d_label=None, gnss_available=base["gnss_available"].astype(int)))
+    assert s.gnss_available.dtype == bool and not s.has_label and len(s) == 400
+
+
+def test_label_and_state_helpers(sample):
+    rng = np.random.default_rng(2)
+    d = sample.d_label
+    x_label = boxplus(sample.x_ref, d)
+    np.testing.assert_allclose(label_from_state(x_label, sample.x_ref), d, atol=1e-8)
+    x_b = boxplus(sample.x_ref, sample.dx_b)
+    built = sample_from_states(sample.t, sample.x_ref, sample.P_f, x_b, sample.P_b,
+                               sample.gnss_available, sample.time_since_fix, sample.gnss_sigma,
+                               x_label=x_label, name="n", outages=sample.outages)
+    np.testing.assert_array_equal(built.dx_f, 0.0)
+    np.testing.assert_allclose(built.dx_b, boxminus(x_b, sample.x_ref))
+    np.testing.assert_allclose(built.d_label, d, atol=1e-8)
+    used = rng.random(10) < 0.5
+    used[0] = False
+    used[1] = True
+    t = np.arange(10) * 0.2
+    sig = rng.uniform(1, 2, (10, 3))
+    avail, since, gs = context_from_fixes(t, used, sig)
+    assert since[0] == np.inf and since[1] == 0.0
+    for k in range(1, 10):
+        last = max(i for i in range(k + 1) if used[i])
+        assert since[k] == pytest.approx(t[k] - t[last])
+    assert np.all(np.isnan(gs[~used])) and np.all(gs[used] == sig[used])
+
+
+def test_config_section():
+    c = Config.from_dict({"blends": {"feature_set": "context", "d_model": 32}})
+    assert c.blends.feature_set == "context" and c.blends.d_model == 32
+    assert Config().blends == BlendsConfig()
+    with pytest.raises(ConfigError, match="feature_set"):
+        Config.from_dict({"blends": {"feature_set": "all"}})
+    with pytest.raises(ConfigError, match="unknown key"):
+        Config.from_dict({"blends": {"d_modle": 32}})
+    with pytest.raises(ConfigError):
+        BlendsConfig(window_len=100, window_overlap=60)
+    scale = BlendsConfig(correction_attitude_deg=1.0).correction_scale_si
+    assert len(scale) == 15 and scale[6] == pytest.approx(np.pi / 180)
