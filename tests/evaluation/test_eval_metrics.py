@@ -258,6 +258,8 @@ def test_nees_without_truth_velocity_has_no_nav9_and_bad_covariance_is_nan():
     np.testing.assert_allclose(np.delete(s.nees_position, 3), 9.0, rtol=1e-6)
     res = M.evaluate_methods(flight, {"ekf": tr})
     assert res["methods"]["ekf"]["nees"]["nav9"] is None
+    assert res["methods"]["ekf"]["nees"]["position"]["n_not_pd"] == 1
+    assert res["methods"]["ekf"]["nees"]["position"]["n_epochs"] == t.size - 1
 
 
 def test_chi2_band_contains_dof():
@@ -343,6 +345,8 @@ def test_bad_shapes_and_missing_truth_are_refused():
     no_truth = Flight("x", flight.imu, flight.gnss, REF)
     with pytest.raises(ValueError, match="no ground truth"):
         M.method_series(no_truth, tr)
+    with pytest.raises(ValueError, match="no ground truth"):
+        M.evaluate_methods(no_truth, {"ekf": tr}, series=M.compute_series(flight, {"ekf": tr}))
 
 
 def test_summaries_over_runs():

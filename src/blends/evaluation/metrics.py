@@ -418,11 +418,17 @@ def _summarize_method(s: MethodSeries, outages: Sequence[Interval]) -> dict:
               if math.isfinite(o["max_horizontal_drift_m"])]
     finals = [o["final_horizontal_drift_m"] for o in per_outage
               if math.isfinite(o["final_horizontal_drift_m"])]
+    def nees_stats(values, dof, where=s.scored):
+        out = nees_statistics(np.where(where, values, np.nan), dof)
+        # Scored epochs without a NEES: the covariance block was not positive definite.
+        out["n_not_pd"] = int(np.count_nonzero(where & ~np.isfinite(values)))
+        return out
+
     nees_block = {
-        "position": nees_statistics(s.nees_position, 3),
-        "attitude": nees_statistics(s.nees_attitude, 3),
-        "nav9": None if s.nees_nav is None else nees_statistics(s.nees_nav, 9),
-        "position_outage": nees_statistics(np.where(in_out, s.nees_position, np.nan), 3),
+        "position": nees_stats(s.nees_position, 3),
+        "attitude": nees_stats(s.nees_attitude, 3),
+        "nav9": None if s.nees_nav is None else nees_stats(s.nees_nav, 9),
+        "position_outage": nees_stats(s.nees_position, 3, s.scored & in_out),
     }
     return {
         "n_epochs": int(s.t.size),
@@ -457,6 +463,8 @@ def evaluate_methods(flight: Flight, trajectories: Mapping[str, Trajectory],
     ``timings_s`` and, where a key is a method, to that method's ``timing_s``.
     ``series``: precomputed :func:`compute_series` output, to avoid recomputing it.
     """
+    if flight.truth is None:
+        raise ValueError(f"flight {flight.name!r} has no ground truth to evaluate against")
     outages = [(float(a), float(b)) for a, b in outages]
     for a, b in outages:
         if not b > a:

@@ -254,10 +254,12 @@ def nees_table(metrics: Mapping) -> Table:
                          if pos.get("fraction_in_epoch_band") is not None else _DASH,
                          _f((n.get("position_outage") or {}).get("mean"), 2),
                          _f(att.get("mean"), 2),
-                         _f(nav.get("mean"), 2) if nav else "no truth velocity"])
+                         _f(nav.get("mean"), 2) if nav else "no truth velocity",
+                         str(pos.get("n_not_pd", _DASH))])
     return Table(["Flight", "Method", "position (3 dof) mean", "95 % band for the mean",
                   "inside", "epochs in 1-epoch band [%]", "position in outage",
-                  "attitude (3 dof) mean", "dp, dv, psi (9 dof) mean"], rows)
+                  "attitude (3 dof) mean", "dp, dv, psi (9 dof) mean",
+                  "epochs with P not PD"], rows)
 
 
 def monte_carlo_table(monte_carlo: Mapping) -> Table:
@@ -456,6 +458,10 @@ figcaption{font-size:0.9em;color:#555}
 """
 
 
+_MIME = {".png": "image/png", ".svg": "image/svg+xml", ".jpg": "image/jpeg",
+         ".jpeg": "image/jpeg"}
+
+
 def render_html(blocks: list) -> str:
     esc = html.escape
     title = next((b.text for b in blocks if isinstance(b, Heading)), "report")
@@ -479,7 +485,8 @@ def render_html(blocks: list) -> str:
                 out.append(f"<p><i>Figure {esc(b.name)}: file missing.</i></p>")
             else:
                 data = base64.b64encode(b.path.read_bytes()).decode("ascii")
-                out.append(f'<figure><img alt="{esc(b.name)}" src="data:image/png;base64,'
+                mime = _MIME.get(b.path.suffix.lower(), "image/png")
+                out.append(f'<figure><img alt="{esc(b.name)}" src="data:{mime};base64,'
                            f'{data}"><figcaption>{esc(b.name)}</figcaption></figure>')
     out.append("</body></html>")
     return "\n".join(out)
