@@ -1,0 +1,121 @@
+"""Training: learns a systematic offset the TFS cannot remove, is reproducible, keeps the
+best validation state, leaves global torch state alone, and writes a loadable checkpoint."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from blends.config import BlendsConfig, Config
+from blends.learning.checkpoint import load_checkpoint
+from blends.learning.dataset import synthetic_sample
+from blends.learning.training import evaluate, predict, tfs_fusion, train
+
+TINY = BlendsConfig(d_model=32, num_layers=1, num_heads=4, dim_feedforward=64, window_len=128,
+                    window_overlap=32, dropout=0.0, epochs=6, learning_rate=3e-3,
+                    lambda_c=0.01, lambda_nll=0.1)
+BIAS = np.array([0.8, -0.6, 0.4])  # metres, NED
+
+
+def biased_samples(seed, n, k=300):
+    """Label = TFS estimate minus a constant NED position offset (the RTK datum case)."""
+    out = []
+    for i in range(n):
+        rng = np.random.default_rng([seed, i])
+        s = synthetic_sample(rng, k=k, outage=(rng.uniform(10.0, k / 5 - 20.0), 10.0),
+                             name=f"f{seed}_{i}")
+        dx_tfs, _ = tfs_fusion(s)
+        label = dx_tfs.copy()
+        label[:, :3] -= BIAS
+        out.append(dataclasses.replace(s, d_label=label))
+    return out
+
+
+@pytest.fixture(scope="module")
+def data():
+    return biased_samples(1, 8), biased_samples(2, 3)
+
+
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    calls = []
+    out = tmp_path_factory.mktemp("run")
+    res = train(data[0], data[1], TINY, out_dir=out,
+                progress=lambda e, a, b: calls.append((e, a, b)), seed=3)
+    return res, calls, out
+
+
+def test_learns_systematic_offset(data, trained):
+    res, _, _ = trained
+    val = data[1]
+    ev = evaluate(res.model, val)
+    tfs_rmse = ev["tfs"]["pos_rmse_m"]
+    assert tfs_rmse == pytest.approx(np.linalg.norm(BIAS), rel=1e-6)
+    print(f"\n[blends] val pos RMSE TFS {tfs_rmse:.3f} m -> BLENDS {ev['blends']['pos_rmse_m']:.3f}"
+          f" m; val loss {res.history[0]['val']['loss']:.3f} -> {res.best_val_loss:.3f}; "
+          f"{res.steps_per_second:.1f} steps/s")
+    assert ev["blends"]["pos_rmse_m"] < 0.5 * tfs_rmse
+    assert res.best_val_loss < res.history[0]["val"]["loss"] - 0.5
+    assert ev["blends"]["loss"] == pytest.approx(res.best_val_loss, rel=1e-6, abs=1e-9)
+    # The correction learned is the offset, in metres.
+    dx_s, _ = predict(res.model, val[0])
+    dx_t, _ = tfs_fusion(val[0])
+    np.testing.assert_allclose(np.median(dx_s[:, :3] - dx_t[:, :3], axis=0), -BIAS, atol=0.3)
+
+
+def test_progress_history_and_best_state(trained):
+    res, calls, _ = trained
+    assert [c[0] for c in calls] == list(range(1, TINY.epochs + 1))
+    assert all(math.isfinite(a) and math.isfinite(b) for _, a, b in calls)
+    vals = [h["val"]["loss"] for h in res.history]
+    assert res.history[0]["epoch"] == 0 and len(vals) == TINY.epochs + 1
+    assert res.best_epoch == int(np.argmin(vals)) and res.best_val_loss == min(vals)
+    assert [c[2] for c in calls] == vals[1:]
+    assert res.steps == TINY.epochs * 8 and res.steps_per_second > 0
+
+
+def test_checkpoint_written_and_identical(data, trained):
+    res, _, out = trained
+    loaded = load_checkpoint(out, expected_feature_set="paper")
+    a, pa = predict(res.model, data[1][0])
+    b, pb = predict(loaded, data[1][0])
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(pa, pb)
+
+
+def test_same_seed_same_weights_and_global_state_untouched(data):
+    cfg = dataclasses.replace(TINY, epochs=2, dropout=0.1)
+    tr, va = data[0][:3], data[1][:1]
+    threads = torch.get_num_threads()
+    det = torch.are_deterministic_algorithms_enabled()
+    rng_state = torch.random.get_rng_state()
+    a = train(tr, va, Config(blends=cfg), seed=5).model.net.state_dict()
+    b = train(tr, va, cfg, seed=5).model.net.state_dict()
+    c = train(tr, va, cfg, seed=6).model.net.state_dict()
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+    assert torch.get_num_threads() == threads
+    assert torch.are_deterministic_algorithms_enabled() == det
+    assert torch.equal(torch.random.get_rng_state(), rng_state)
+
+
+def test_no_validation_keeps_final_and_inputs_checked(data):
+    cfg = dataclasses.replace(TINY, epochs=1)
+    res = train(data[0][:2], [], cfg, seed=0)
+    assert res.best_epoch == 1 and math.isnan(res.best_val_loss)
+    unlabeled = dataclasses.replace(data[0][0], d_label=None)
+    with pytest.raises(ValueError, match="no label"):
+        train([unlabeled], [], cfg)
+    with pytest.raises(ValueError, match="no training samples"):
+        train([], data[1], cfg)
+
+
+def test_context_feature_set_trains(data):
+    cfg = dataclasses.replace(TINY, epochs=1, feature_set="context")
+    res = train(data[0][:2], data[1][:1], cfg, seed=0)
+    assert res.model.feature_set == "context" and len(res.model.feature_names) == 282
+    dx_s, _ = predict(res.model, data[1][0])
+    assert np.all(np.isfinite(dx_s))
