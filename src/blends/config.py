@@ -117,7 +117,8 @@ def _build(cls, data: dict[str, Any], path: str):
         if dataclasses.is_dataclass(default):
             kwargs[key] = _build(type(default), value, f"{path}.{key}")
         elif isinstance(default, tuple):
-            kwargs[key] = tuple(float(v) for v in value)
+            # Numbers become floats; strings (names, tags) are kept as they are.
+            kwargs[key] = tuple(v if isinstance(v, str) else float(v) for v in value)
         else:
             kwargs[key] = value
     try:
@@ -133,6 +134,7 @@ class Config:
     filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
     # A lambda: BlendsConfig is defined after this class (appended section).
     blends: BlendsConfig = dataclasses.field(default_factory=lambda: BlendsConfig())
+    simulator: SimulatorConfig = dataclasses.field(default_factory=lambda: SimulatorConfig())
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
@@ -234,3 +236,291 @@ class BlendsConfig:
             self.correction_gyro_bias_deg_h * DEG / 3600.0,
         )
         return tuple(v for v in block for _ in range(3))
+
+
+# --------------------------------------------------------------------------- simulator
+# The built-in INSANE-like campaign (DESIGN section 9). Sources are named per field; the
+# reference is shared/reference/insane-format.md ("fmt 4.2" = its section 4.2, and so on).
+# Where no source gives a number, the value is an engineering choice for consumer MEMS and
+# a u-blox M8 receiver, and says so.
+
+
+def _floats(obj, name: str, n: int | None = None, optional: bool = False) -> None:
+    value = getattr(obj, name)
+    if value is None and optional:
+        return
+    try:
+        value = tuple(float(v) for v in value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"simulator.{name}: expected numbers, got {value!r}") from exc
+    if n is not None and len(value) != n:
+        raise ConfigError(f"simulator.{name}: expected {n} values, got {len(value)}")
+    if not all(math.isfinite(v) for v in value):
+        raise ConfigError(f"simulator.{name}: expected finite values, got {value!r}")
+    object.__setattr__(obj, name, value)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimTrajectoryConfig:
+    """Quadrotor trajectories (DESIGN 9: 1-6 m/s, 5-40 m above ground).
+
+    Positions are a degree-5 B-spline (C4) through a control polygon sampled from the
+    primitives every ``control_interval_s``; yaw likewise; tilt follows the specific force.
+    """
+
+    static_s: float = 5.0  # rest on the ground, motors off, at the start (alignment)
+    spinup_s: float = 1.0  # motors spin up on the ground before lift-off
+    end_rest_s: float = 3.0  # on the ground after touchdown (spin-down included)
+    spindown_s: float = 1.0
+    control_interval_s: float = 0.5  # B-spline knot spacing
+    speed_min_m_s: float = 1.0
+    speed_max_m_s: float = 6.0
+    altitude_min_m: float = 5.0  # above ground
+    altitude_max_m: float = 40.0
+    climb_speed_m_s: float = 1.5  # vertical; below PX4's 3 m/s default climb limit
+    ramp_accel_m_s2: float = 1.5  # peak along-track acceleration of speed ramps
+    lateral_accel_max_m_s2: float = 3.0  # speed capped by path curvature (tilt < ~17 deg)
+    hover_s: float = 3.0  # hover after take-off and before the descent
+    yaw_align_rate_deg_s: float = 30.0  # yaw re-orientation rate in hovers
+    yaw_rotate_min_deg_s: float = 3.0  # "rotate" yaw mode: slow constant yaw rate
+    yaw_rotate_max_deg_s: float = 12.0
+    ground_tilt_deg: float = 1.0  # sigma of roll/pitch when resting on uneven ground
+    zone_radius_m: float = 60.0  # patterns stay about this close to the zone centre
+    altitude_change_probability: float = 0.5  # new altitude before a pattern
+
+    def __post_init__(self):
+        if not 0.0 < self.speed_min_m_s <= self.speed_max_m_s:
+            raise ConfigError("simulator.trajectory: need 0 < speed_min_m_s <= speed_max_m_s")
+        if not 0.0 < self.altitude_min_m <= self.altitude_max_m:
+            raise ConfigError("simulator.trajectory: need 0 < altitude_min_m <= altitude_max_m")
+        if self.static_s < 0.0 or self.control_interval_s <= 0.0:
+            raise ConfigError("simulator.trajectory: static_s >= 0, control_interval_s > 0")
+        for name in ("climb_speed_m_s", "ramp_accel_m_s2", "lateral_accel_max_m_s2",
+                     "yaw_align_rate_deg_s", "zone_radius_m"):
+            if getattr(self, name) <= 0.0:
+                raise ConfigError(f"simulator.trajectory.{name}: expected > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimImuConfig:
+    """PX4 IMU (TDK ICM-20689, fmt 2.1 and 5.1), body FRD.
+
+    DESIGN 9 asks for, per sample at 200 Hz, gyro ~2e-3 rad/s and accel ~4e-2 m/s^2 in
+    flight including vibration; these match the MaRS GPS-node tuning on this vehicle
+    (gyro 0.0023, accel 0.039, fmt 5.1). Split: sensor white noise gyro 0.4 deg/sqrt(h)
+    (1.6e-3 rad/s per sample at 200 Hz), accel 0.06 m/s/sqrt(h) (1.4e-2 m/s^2, ~100
+    ug/sqrt(Hz), typical consumer MEMS); the rest is vibration, only with motors on
+    (broadband plus rotor harmonics), giving ~2e-3 rad/s and 3.5-4e-2 m/s^2 in flight.
+    Biases: the ICM-20689 datasheet values were not retrieved (fmt 5.1); turn-on residuals
+    are an engineering choice of the order of the vehicle's PX4 calibration offsets
+    (CAL_GYRO0_ZOFF 0.011 rad/s, CAL_ACC0_*OFF 0.03-0.13 m/s^2, fmt 5.1), a fraction of
+    them left after calibration. The accel Gauss-Markov (3 mg, 200 s) has the random-walk
+    density sqrt(2 s^2 / tau) = 3e-3 m/s^3/sqrt(Hz) of PX4's EKF2_ACC_B_NOISE 0.003 on
+    this vehicle (fmt 5.1); the gyro drift 30 deg/h is a consumer-MEMS in-run instability
+    (EKF2_GYR_B_NOISE is a deliberately loose tuning value, not used).
+    """
+
+    rate_min_hz: float = 191.0  # per-flight mean rate drawn in [min, max] (fmt 2.1, 6.1)
+    rate_max_hz: float = 199.0
+    jitter_ms: float = 0.3  # sigma of the sample-instant jitter (software stamps, fmt 2)
+    jitter_clip_ms: float = 1.0
+    gyro_arw_deg_rt_h: float = 0.4
+    accel_vrw_m_s_rt_h: float = 0.06
+    gyro_bias_constant_deg_h: float = 180.0  # 0.05 deg/s turn-on residual
+    gyro_bias_gm_sigma_deg_h: float = 30.0
+    gyro_bias_gm_tau_s: float = 200.0
+    accel_bias_constant_mg: float = 5.0
+    accel_bias_gm_sigma_mg: float = 3.0
+    accel_bias_gm_tau_s: float = 200.0
+    vib_accel_broadband_m_s2: float = 0.03  # per sample, white (aliased wide-band)
+    vib_gyro_broadband_rad_s: float = 8e-4
+    vib_accel_harmonic_rms_m_s2: tuple[float, float, float] = (0.01, 0.01, 0.02)  # FRD
+    vib_gyro_harmonic_rms_rad_s: tuple[float, float, float] = (6e-4, 6e-4, 3e-4)
+    vib_second_harmonic_ratio: float = 0.5  # blade-pass (2x rotor) relative amplitude
+    rotor_hover_hz: float = 95.0  # rotor frequency at hover thrust (~5700 rpm)
+    rotor_hover_spread_hz: float = 5.0  # per-flight sigma (payload, battery)
+    rotor_drift_sigma_hz: float = 2.0  # Gauss-Markov wander of the rotor frequency
+    rotor_drift_tau_s: float = 5.0
+    rotor_idle_ratio: float = 0.6  # spinning on the ground, relative to hover
+
+    def __post_init__(self):
+        _floats(self, "vib_accel_harmonic_rms_m_s2", 3)
+        _floats(self, "vib_gyro_harmonic_rms_rad_s", 3)
+        if not 0.0 < self.rate_min_hz <= self.rate_max_hz:
+            raise ConfigError("simulator.imu: need 0 < rate_min_hz <= rate_max_hz")
+        if self.jitter_clip_ms * 2e-3 >= 1.0 / self.rate_max_hz:
+            raise ConfigError("simulator.imu.jitter_clip_ms: must be below half the interval")
+
+    def error_model(self) -> ImuErrorModel:
+        """The white-noise and bias part as the filter's own model type."""
+        return ImuErrorModel(
+            gyro_arw_deg_rt_h=self.gyro_arw_deg_rt_h,
+            accel_vrw_m_s_rt_h=self.accel_vrw_m_s_rt_h,
+            gyro_bias_constant_deg_h=self.gyro_bias_constant_deg_h,
+            gyro_bias_gm_sigma_deg_h=self.gyro_bias_gm_sigma_deg_h,
+            gyro_bias_gm_tau_s=self.gyro_bias_gm_tau_s,
+            accel_bias_constant_mg=self.accel_bias_constant_mg,
+            accel_bias_gm_sigma_mg=self.accel_bias_gm_sigma_mg,
+            accel_bias_gm_tau_s=self.accel_bias_gm_tau_s,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class SimGnssConfig:
+    """PX4 conventional GNSS (u-blox M8N class, fmt 2.2, 4, 5.2), errors in NED (N, E, D).
+
+    Error against the truth antenna position = campaign offset + zone offset +
+    Gauss-Markov + white, the fix reporting the position ``latency_s`` before its stamp.
+    Campaign offset: the RTK base's survey-in datum, limited to 3.0 m accuracy in the
+    flight-stack base config (fmt 2.4, 4.2): sigma (1.3, 1.3, 2.2) m is 2.9 m 3-D. Zone
+    offset (receiver error differing between sites and sessions: satellite geometry,
+    multipath near cliffs), Gauss-Markov and white noise are engineering choices giving a
+    horizontal error of ~2.3 m RMS (mars_1: 1.86 m RMS, fmt 4.2) and ~3.5 m 3-D (the seed
+    paper: GNSS 2-5 m). Reported accuracy: h_acc 0.8-1.5 m (mars_1 reported 0.77 m while
+    its error was 1.86 m RMS; real-fix sigma 0.8-4 m, fmt 4.2), cov_x == cov_y as MAVROS
+    writes it (fmt 2.2); v_acc about 1.7 h_acc. Latency 0.11 s = EKF2_GPS_DELAY on the
+    vehicle (fmt 4.1). Lever arm: 0.21 m above the IMU as the dataset authors assume
+    (fmt 2.8, 4.1), FRD (0, 0, -0.21).
+    """
+
+    rate_hz: float = 5.0  # GPS_RAW_INT at 5 Hz (fmt 2.2)
+    latency_s: float = 0.11
+    stamp_jitter_ms: float = 2.0  # sigma of the arrival-stamp jitter on the system clock
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, -0.21)
+    campaign_offset_sigma_m: tuple[float, float, float] = (1.3, 1.3, 2.2)
+    campaign_offset_m: tuple[float, float, float] | None = None  # explicit, else drawn
+    zone_offset_sigma_m: tuple[float, float, float] = (0.7, 0.7, 1.0)
+    # explicit per-zone offsets, flat (n1, e1, d1, n2, e2, d2, ...), else drawn
+    zone_offsets_m: tuple[float, ...] | None = None
+    gm_sigma_m: tuple[float, float, float] = (0.6, 0.6, 1.0)
+    gm_tau_s: float = 180.0
+    white_sigma_m: tuple[float, float, float] = (0.25, 0.25, 0.4)
+    reported_h_min_m: float = 0.8  # per-flight level of h_acc, uniform in [min, max]
+    reported_h_max_m: float = 1.5
+    reported_v_ratio: float = 1.7  # v_acc / h_acc
+    reported_wander: float = 0.1  # log-sigma of the slow wander of the reported accuracy
+    reported_wander_tau_s: float = 60.0
+
+    def __post_init__(self):
+        for name in ("lever_arm_m", "campaign_offset_sigma_m", "zone_offset_sigma_m",
+                     "gm_sigma_m", "white_sigma_m"):
+            _floats(self, name, 3)
+        _floats(self, "campaign_offset_m", 3, optional=True)
+        _floats(self, "zone_offsets_m", None, optional=True)
+        if self.zone_offsets_m is not None and len(self.zone_offsets_m) % 3:
+            raise ConfigError("simulator.gnss.zone_offsets_m: expected 3 values per zone")
+        if self.rate_hz <= 0.0 or self.gm_tau_s <= 0.0 or self.latency_s < 0.0:
+            raise ConfigError("simulator.gnss: rate_hz > 0, gm_tau_s > 0, latency_s >= 0")
+        if not 0.0 < self.reported_h_min_m <= self.reported_h_max_m:
+            raise ConfigError("simulator.gnss: need 0 < reported_h_min_m <= reported_h_max_m")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimRtkConfig:
+    """RTK receiver 1 (u-blox C94-M8P, 8 Hz, fmt 2.4) and the ground-truth lanes (fmt 2.6).
+
+    Fixed: sigma 1.4 cm horizontal, 1.0 cm vertical (the reported floor); float: ~12 cm
+    (fmt 2.4, 4.2). Reported variances are these sigmas squared. The RTK fix is of the
+    point ``lever_arm_m`` from the IMU (default the IMU point itself, as the dataset's
+    truth is, so RTK-based labels need no antenna geometry).
+    """
+
+    rate_hz: float = 8.0
+    sigma_fixed_h_m: float = 0.014
+    sigma_fixed_v_m: float = 0.010
+    sigma_float_h_m: float = 0.12
+    sigma_float_v_m: float = 0.12
+    mean_fixed_s: float = 90.0  # mean dwell in RTK-fixed (rtk_status 1)
+    mean_float_s: float = 5.0  # mean dwell in float (rtk_status 0)
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    truth_rate_hz: float = 100.0  # "ground_truth_80hz" is a ~100 Hz grid (fmt 2.6)
+
+    def __post_init__(self):
+        _floats(self, "lever_arm_m", 3)
+        if min(self.rate_hz, self.truth_rate_hz, self.mean_fixed_s, self.mean_float_s) <= 0:
+            raise ConfigError("simulator.rtk: rates and dwell times must be > 0")
+
+
+_DEFAULT_FLIGHTS = tuple(f"mars_{i}" for i in range(1, 14))
+
+
+@dataclasses.dataclass(frozen=True)
+class SimCampaignConfig:
+    """The campaign: ENU reference, flight zones, the flight table and the clocks.
+
+    Reference: the dataset's "negev" ENU origin (fmt 4.3). Flights are ~1 km from it
+    (mars_1 starts near ENU (-865, -463, 16), fmt 2.6); zones are a few hundred metres
+    apart. Flight table (seed paper, dataset section): 13 flights, training 23.7 min from
+    zones 1 and 2 (one of them the validation flight), two test flights of 4.8 min, one
+    from the unseen zone 3. Patterns are "+"-joined primitive names (circle, figure8,
+    lawnmower, waypoints, hover). Absolute times are Unix seconds around 2021-10-06
+    (the AMADEE-20 campaign, fmt 2).
+    """
+
+    ref_lat_deg: float = 30.599929
+    ref_lon_deg: float = 34.867308
+    ref_alt_m: float = 526.594
+    zone_east_m: tuple[float, ...] = (-865.0, -610.0, -1160.0)  # zone centres, ENU
+    zone_north_m: tuple[float, ...] = (-463.0, -720.0, -250.0)
+    zone_ground_up_m: tuple[float, ...] = (16.0, 12.0, 21.0)  # IMU height at rest, ENU up
+    flight_names: tuple[str, ...] = _DEFAULT_FLIGHTS
+    flight_zones: tuple[int, ...] = (1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 3)
+    flight_splits: tuple[str, ...] = ("train",) * 5 + ("val",) + ("train",) * 5 + ("test",) * 2
+    flight_durations_s: tuple[float, ...] = (142.0, 118.0, 156.0, 104.0, 131.0, 127.0, 138.0,
+                                             112.0, 149.0, 121.0, 124.0, 137.0, 151.0)
+    flight_patterns: tuple[str, ...] = (
+        "circle", "figure8+hover", "lawnmower", "waypoints", "circle+figure8",
+        "lawnmower+circle", "figure8", "waypoints+hover", "lawnmower+figure8",
+        "circle+waypoints", "hover+circle", "figure8+waypoints", "lawnmower+circle")
+    # quick campaign: 4 train + 1 val + 2 test flights of 45-65 s, same zones and patterns
+    quick_flights: tuple[str, ...] = ("mars_1", "mars_2", "mars_6", "mars_7", "mars_8",
+                                      "mars_12", "mars_13")
+    quick_durations_s: tuple[float, ...] = (50.0, 45.0, 52.0, 55.0, 48.0, 60.0, 65.0)
+    start_unix_s: float = 1633500000.0  # first flight's first IMU sample
+    flight_spacing_s: float = 1800.0  # start-to-start, plus up to a quarter of it at random
+    t_pximu_imugt_min_s: float = 0.05  # GNSS clock - IMU clock, drawn per run
+    t_pximu_imugt_max_s: float = 0.25
+    t_mag_gps_extra_max_s: float = 0.2  # t_mag_gps - t_pximu_imugt in (0.007, max] (fmt 6.1)
+
+    def __post_init__(self):
+        for name in ("zone_east_m", "zone_north_m", "zone_ground_up_m", "flight_zones",
+                     "flight_durations_s", "quick_durations_s"):
+            _floats(self, name)
+        object.__setattr__(self, "flight_zones", tuple(int(z) for z in self.flight_zones))
+        nz = len(self.zone_east_m)
+        if len(self.zone_north_m) != nz or len(self.zone_ground_up_m) != nz:
+            raise ConfigError("simulator.campaign: zone_east_m, zone_north_m and "
+                              "zone_ground_up_m need one value per zone")
+        n = len(self.flight_names)
+        for name in ("flight_zones", "flight_splits", "flight_durations_s", "flight_patterns"):
+            if len(getattr(self, name)) != n:
+                raise ConfigError(f"simulator.campaign.{name}: expected {n} entries, one per "
+                                  "flight name")
+        if len(set(self.flight_names)) != n:
+            raise ConfigError("simulator.campaign.flight_names: names must be unique")
+        bad = [z for z in self.flight_zones if not 1 <= z <= nz]
+        if bad:
+            raise ConfigError(f"simulator.campaign.flight_zones: zone {bad[0]} outside 1..{nz}")
+        bad = [s for s in self.flight_splits if s not in ("train", "val", "test")]
+        if bad:
+            raise ConfigError(f"simulator.campaign.flight_splits: {bad[0]!r}; expected "
+                              "'train', 'val' or 'test'")
+        if len(self.quick_flights) != len(self.quick_durations_s):
+            raise ConfigError("simulator.campaign: quick_flights and quick_durations_s differ "
+                              "in length")
+        unknown = [q for q in self.quick_flights if q not in self.flight_names]
+        if unknown:
+            raise ConfigError(f"simulator.campaign.quick_flights: unknown flight {unknown[0]!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulatorConfig:
+    """Every parameter of the built-in campaign simulator, in human units."""
+
+    seed: int = 2021
+    trajectory: SimTrajectoryConfig = dataclasses.field(default_factory=SimTrajectoryConfig)
+    imu: SimImuConfig = dataclasses.field(default_factory=SimImuConfig)
+    gnss: SimGnssConfig = dataclasses.field(default_factory=SimGnssConfig)
+    rtk: SimRtkConfig = dataclasses.field(default_factory=SimRtkConfig)
+    campaign: SimCampaignConfig = dataclasses.field(default_factory=SimCampaignConfig)
+
