@@ -43,40 +43,44 @@ def _motion_heading(imu: ImuData, fixes: PositionFixes, roll: float, pitch: floa
                     bg: np.ndarray, t_rest_end: float, window_s: float, ref) -> tuple[float, float]:
     """Heading at imu.t[0] and a fit quality in [0, 1]; NaN heading without motion.
 
-    From the end of the rest window (velocity zero) the IMU, mechanized with heading 0,
-    predicts a horizontal displacement u(t); the GNSS gives d(t). The model
-    d = Rz(yaw) u + b tau^2 / 2 is linear in (cos yaw, sin yaw, b): the constant b absorbs
-    the horizontal acceleration error that a residual tilt (accelerometer bias) causes.
+    The IMU is mechanized from the start with heading 0. From shortly before the vehicle
+    first leaves the pad horizontally, over ``window_s``, it predicts a horizontal
+    displacement u(tau); the GNSS gives positions p(tau). The model
+    p = p0 + v0 tau + b tau^2 / 2 + Rz(yaw) u is linear in (cos yaw, sin yaw, p0, v0, b):
+    v0 absorbs a slow drift at the window start, b the horizontal acceleration error of a
+    residual tilt (accelerometer bias). Rz(yaw) is the heading offset of the whole
+    gyro-propagated attitude, hence the heading at the start.
     """
-    x0 = make_state(ref[0], ref[1], ref[2], np.zeros(3),
-                    rotation.dcm_to_quat(rotation.euler_to_dcm(roll, pitch, 0.0)), bg=bg)
-    rest = imu.t <= t_rest_end
-    x_rest = integrate(x0, imu.t[rest], imu.gyro[rest], imu.accel[rest])[-1]
-    x_rest[:3] = ref
-    x_rest[3:6] = 0.0
-    moving = (imu.t >= imu.t[rest][-1]) & (imu.t <= t_rest_end + window_s)
-    t = imu.t[moving]
-    if t.size < 10:
-        return float("nan"), 0.0
-    xs = integrate(x_rest, t, imu.gyro[moving], imu.accel[moving])
-    p_imu = earth.geodetic_to_ned(xs[:, 0], xs[:, 1], xs[:, 2], ref)[:, :2]
     p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt, ref)[:, :2]
     at_rest = fixes.t <= t_rest_end
     p_pad = p_fix[at_rest].mean(axis=0) if np.any(at_rest) else p_fix[0]
-    sel = (fixes.t > t_rest_end) & (fixes.t <= t[-1])
-    d = p_fix[sel] - p_pad
-    # Only once the vehicle has clearly left the pad does d carry heading information.
-    moved = np.linalg.norm(d, axis=1) > 5.0
-    if np.count_nonzero(moved) < 5:
+    away = (fixes.t > t_rest_end) & (np.linalg.norm(p_fix - p_pad, axis=1) > 3.0)
+    if not np.any(away):
         return float("nan"), 0.0
-    tf = fixes.t[sel][moved]
-    d = d[moved]
-    u = np.column_stack([np.interp(tf, t, p_imu[:, j]) for j in range(2)])
-    half_tau2 = 0.5 * (tf - t_rest_end) ** 2
-    zeros = np.zeros_like(half_tau2)
-    a = np.block([[u[:, :1], -u[:, 1:], half_tau2[:, None], zeros[:, None]],
-                  [u[:, 1:], u[:, :1], zeros[:, None], half_tau2[:, None]]])
-    sol = np.linalg.lstsq(a, np.r_[d[:, 0], d[:, 1]], rcond=None)[0]
+    t_s = max(t_rest_end, float(fixes.t[np.argmax(away)]) - 3.0)
+    x0 = make_state(ref[0], ref[1], ref[2], np.zeros(3),
+                    rotation.dcm_to_quat(rotation.euler_to_dcm(roll, pitch, 0.0)), bg=bg)
+    before = imu.t <= t_s
+    x_s = integrate(x0, imu.t[before], imu.gyro[before], imu.accel[before])[-1]
+    x_s[:3] = ref
+    x_s[3:6] = 0.0
+    window = (imu.t >= imu.t[before][-1]) & (imu.t <= t_s + window_s)
+    t = imu.t[window]
+    sel = (fixes.t > t_s) & (fixes.t <= t[-1])
+    if t.size < 10 or np.count_nonzero(sel) < 10:
+        return float("nan"), 0.0
+    xs = integrate(x_s, t, imu.gyro[window], imu.accel[window])
+    p_imu = earth.geodetic_to_ned(xs[:, 0], xs[:, 1], xs[:, 2], ref)[:, :2]
+    tau = fixes.t[sel] - t_s
+    u = np.column_stack([np.interp(fixes.t[sel], t, p_imu[:, j]) for j in range(2)])
+    one, zero = np.ones_like(tau), np.zeros_like(tau)
+    a = np.block([
+        [u[:, :1], -u[:, 1:], one[:, None], zero[:, None], tau[:, None], zero[:, None],
+         0.5 * tau[:, None] ** 2, zero[:, None]],
+        [u[:, 1:], u[:, :1], zero[:, None], one[:, None], zero[:, None], tau[:, None],
+         zero[:, None], 0.5 * tau[:, None] ** 2],
+    ])
+    sol = np.linalg.lstsq(a, np.r_[p_fix[sel, 0], p_fix[sel, 1]], rcond=None)[0]
     scale = float(np.hypot(sol[0], sol[1]))
     return float(np.arctan2(sol[1], sol[0])), float(np.clip(1.0 - abs(1.0 - scale), 0.0, 1.0))
 
