@@ -172,7 +172,8 @@ class BlendsConfig:
     """
 
     feature_set: str = "paper"  # "paper": [dx_f, dx_b, P_f, P_b]; "context": plus context
-    feature_log_sigma_max: float = 9.0  # |ln(sigma / block scale)| cap (diffuse P_b)
+    # |ln(sigma / block scale)| cap: ~1000x the block unit; a diffuse P_b saturates here
+    feature_log_sigma_max: float = 6.9
     feature_clip: float = 10.0  # normalized features clipped to +-this
     context_time_since_fix_max_s: float = 600.0
     context_gnss_sigma_max_m: float = 100.0  # also the value used where no fix was reported
