@@ -21,7 +21,10 @@ relative to the reference point's ENU frame, as INSANE defines it.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 
@@ -30,7 +33,7 @@ from blends.data import sensors
 from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
 from blends.data.trajectories import PATTERNS, Trajectory, build_trajectory
 from blends.navigation import earth
-from blends.navigation.rotation import dcm_to_quat
+from blends.navigation.rotation import dcm_to_quat, quat_to_dcm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -301,6 +304,7 @@ def simulate_flight(plan: FlightPlan, config: SimulatorConfig | None = None, rng
         "segments": [list(s) for s in traj.segments],
         "truth_imu_bias": {"t": imu.t, "accel": ba, "gyro": bg},
         "gnss_error_parts": parts,
+        "trajectory": traj,  # in memory only: the exact trajectory, relative time
     }
     return Flight(name=plan.name, imu=imu, gnss=gnss, ref=ref, rtk=rtk, truth=truth,
                   zone=plan.zone, source="simulator", meta=meta)
@@ -392,10 +396,149 @@ def consistent_flight(duration_s: float, filter_config: FilterConfig | None = No
         "segments": [list(s) for s in traj.segments],
         "truth_imu_bias": {"t": imu.t, "accel": ba, "gyro": bg},
         "gnss_error_ned": err,
+        "trajectory": traj,
     }
     return Flight(name=f"consistent_{motion}", imu=imu, gnss=gnss, ref=ref, rtk=rtk,
                   truth=truth, zone=zone, source="simulator:consistent", meta=meta)
 
 
-__all__ = ["FlightPlan", "simulate_flight", "consistent_flight", "draw_gnss_offsets",
-           "imu_errors", "imu_times", "reference"]
+# ----------------------------------------------------------------------------- campaign
+
+CAMPAIGN_FILE = "campaign.json"
+
+
+def _config_of(config) -> SimulatorConfig:
+    if config is None:
+        return SimulatorConfig()
+    if isinstance(config, SimulatorConfig):
+        return config
+    sim = getattr(config, "simulator", None)
+    if isinstance(sim, SimulatorConfig):
+        return sim
+    raise TypeError(f"config: expected a SimulatorConfig or a Config, got {type(config).__name__}")
+
+
+def _seed_sequence(seed: int, *key: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence(int(seed), spawn_key=key)
+
+
+def campaign_plans(config=None, *, seed: int | None = None, quick: bool = False,
+                   flights=None) -> list[FlightPlan]:
+    """The campaign's flight plans in table order (``quick``: the short campaign).
+
+    ``flights``: names (a list, or a comma-separated string) selecting a subset of the
+    table; a flight gets the same plan and data whatever subset is asked for. Start times
+    are Unix seconds, one flight per ``flight_spacing_s`` with a random delay.
+    """
+    cfg = _config_of(config)
+    cc = cfg.campaign
+    seed = cfg.seed if seed is None else int(seed)
+    rng = np.random.default_rng(_seed_sequence(seed, 0, 1))
+    delays = rng.uniform(0.0, 0.25 * cc.flight_spacing_s, len(cc.flight_names))
+    table = {name: i for i, name in enumerate(cc.flight_names)}
+    if quick:
+        chosen = list(cc.quick_flights)
+        durations = dict(zip(cc.quick_flights, cc.quick_durations_s, strict=True))
+    else:
+        chosen = list(cc.flight_names)
+        durations = dict(zip(cc.flight_names, cc.flight_durations_s, strict=True))
+    if flights is not None:
+        wanted = [f.strip() for f in flights.split(",")] if isinstance(flights, str) else list(
+            flights)
+        wanted = [w for w in wanted if w]
+        unknown = [w for w in wanted if w not in chosen]
+        if unknown or not wanted:
+            raise ValueError(f"flights: unknown flight {unknown[0]!r}; expected names among "
+                             f"{', '.join(chosen)}" if unknown else "flights: no names given")
+        chosen = [c for c in chosen if c in set(wanted)]
+    plans = []
+    for name in chosen:
+        i = table[name]
+        plans.append(FlightPlan(
+            name=name, zone=cc.flight_zones[i], duration_s=float(durations[name]),
+            patterns=tuple(cc.flight_patterns[i].split("+")), split=cc.flight_splits[i],
+            t_start=float(cc.start_unix_s + i * cc.flight_spacing_s + delays[i])))
+    return plans
+
+
+def _file_truth(flight: Flight) -> Flight:
+    """The flight as the files hold it: truth attitude relative to the ENU (here NED)
+    frame at the reference point, as INSANE defines it, instead of the local level."""
+    tr = flight.truth
+    lat, lon, _ = earth.ned_to_geodetic(tr.p_ned, flight.ref)
+    r_n0e = earth.dcm_ecef_to_ned(flight.ref[0], flight.ref[1])
+    r_ne = earth.dcm_ecef_to_ned(lat, lon)
+    dcm = r_n0e[None] @ np.swapaxes(r_ne, -1, -2) @ quat_to_dcm(tr.q_nb)
+    truth = GroundTruth(tr.t, tr.p_ned, dcm_to_quat(dcm), None)
+    return dataclasses.replace(flight, truth=truth)
+
+
+def simulate_campaign(out_dir, config=None, seed: int | None = None, flights=None,
+                      oracle: bool = False, quick: bool = False, progress=None,
+                      overwrite: bool = False) -> dict:
+    """Simulate the campaign and write it as INSANE run folders plus ``campaign.json``.
+
+    ``config``: a SimulatorConfig or a Config (its ``simulator`` section); ``seed``
+    overrides ``config.seed``; ``flights`` selects a subset by name (list or
+    comma-separated); ``oracle`` drops the systematic GNSS terms and latency; ``quick``
+    flies the short campaign. ``progress(done, total, name)`` is called before each
+    flight (done = flights finished so far) and once at the end with done == total.
+    Existing run folders are replaced only with ``overwrite``. The same seed and
+    arguments give the same bytes. Returns the manifest written to campaign.json.
+    """
+    from blends.config import to_dict
+    from blends.data.insane import write_insane
+
+    cfg = _config_of(config)
+    seed = cfg.seed if seed is None else int(seed)
+    plans = campaign_plans(cfg, seed=seed, quick=quick, flights=flights)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a folder")
+    clash = [p.name for p in plans if (out / p.name).exists()]
+    if clash and not overwrite:
+        raise FileExistsError(f"{out / clash[0]} exists (pass overwrite=True to replace the "
+                              "run folders)")
+    offsets = draw_gnss_offsets(cfg, np.random.default_rng(_seed_sequence(seed, 0, 0)))
+    table = {name: i for i, name in enumerate(cfg.campaign.flight_names)}
+    out.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for k, plan in enumerate(plans):
+        if progress is not None:
+            progress(k, len(plans), plan.name)
+        rng = np.random.default_rng(_seed_sequence(seed, 1, table[plan.name]))
+        offset = offsets["campaign"] + offsets["zones"][plan.zone - 1]
+        flight = simulate_flight(plan, cfg, rng, oracle=oracle, gnss_offset_ned_m=offset)
+        write_insane(_file_truth(flight), out / plan.name, overwrite=overwrite)
+        entries.append({"name": plan.name, "zone": plan.zone, "split": plan.split,
+                        "duration_s": round(flight.duration_s, 6)})
+    zones = sorted({p.zone for p in plans})
+    manifest = {
+        "flights": entries,
+        "seed": seed,
+        "oracle": bool(oracle),
+        "quick": bool(quick),
+        "config": to_dict(cfg),
+        "truth_gnss_offsets": {
+            "frame": "NED about the campaign reference, metres; GNSS minus truth antenna",
+            "applied": not oracle,
+            "campaign_ned_m": [round(float(v), 6) for v in offsets["campaign"]],
+            "zones_ned_m": {str(z): [round(float(v), 6) for v in offsets["zones"][z - 1]]
+                            for z in zones},
+            "total_ned_m": {str(z): [round(float(v), 6) for v in
+                                     offsets["campaign"] + offsets["zones"][z - 1]]
+                            for z in zones},
+        },
+    }
+    text = json.dumps(manifest, indent=2) + "\n"
+    tmp = out / (CAMPAIGN_FILE + ".tmp")
+    tmp.write_text(text, encoding="ascii")
+    os.replace(tmp, out / CAMPAIGN_FILE)
+    if progress is not None:
+        progress(len(plans), len(plans), "")
+    return manifest
+
+
+__all__ = ["FlightPlan", "simulate_flight", "consistent_flight", "simulate_campaign",
+           "campaign_plans", "draw_gnss_offsets", "imu_errors", "imu_times", "reference",
+           "CAMPAIGN_FILE"]

@@ -480,7 +480,7 @@ def _pattern_path(name: str, length: float, b: _Builder, centre_ne: np.ndarray,
         path = figure8_path(length, size, int(rng.choice([-1, 1])), head)
     elif name == "lawnmower":
         leg = rng.uniform(30.0, 70.0)
-        spacing = rng.uniform(max(8.0, 2 * speed**2 / lat_max), 16.0)
+        spacing = rng.uniform(min(max(8.0, 2 * speed**2 / lat_max), 24.0), 24.0)
         path = lawnmower_path(length, leg, spacing, int(rng.choice([-1, 1])), head)
     elif name == "waypoints":
         path = waypoint_path(length, b.p[:2], centre_ne, cfg.zone_radius_m, rng)
