@@ -150,3 +150,15 @@ def test_inference_one_hour_flight_under_5_s(capsys):
         print(f"\n[blends] inference on 18000 epochs: {elapsed:.2f} s")
     assert dx_s.shape == (18000, 15) and np.all(np.isfinite(P_s))
     assert elapsed < 5.0
+
+
+def test_chunked_inference_equals_one_batch():
+    cfg = BlendsConfig(**{**SMALL.__dict__, "window_len": 32, "window_overlap": 8})
+    s = synthetic_sample(np.random.default_rng(4), k=600)
+    model = make_model([s], cfg, random_heads=True)
+    p = model.prepare(s)
+    assert len(p.windows) > 16  # more than one inference chunk
+    with torch.no_grad():
+        chunked = model.raw_outputs([p])
+    one_batch = model.raw_outputs([p]).detach()  # with gradients: all windows at once
+    np.testing.assert_allclose(chunked.numpy(), one_batch.numpy(), rtol=0, atol=1e-5)

@@ -32,6 +32,8 @@ from blends.learning.features import FeatureNormalizer, compute_features
 from blends.learning.fusion import blends_fusion, information_from_covariance
 from blends.navigation.state import NE
 
+INFERENCE_WINDOWS_PER_BATCH = 16
+
 
 class TimeEncoding(nn.Module):
     """Sinusoidal encoding of epoch times (s), geometric periods in [min, max]."""
@@ -194,7 +196,14 @@ class BlendsModel:
         valid_t = torch.as_tensor(valid)
         t_rel = t_all[idx_t] - t_all[idx_t[:, :1]]
         pad_mask = None if valid.all() else ~valid_t
-        out = self.net(u_all[idx_t], t_rel, pad_mask=pad_mask)
+        # Without gradients, windows go through in chunks: attention memory stays bounded
+        # (windows x heads x T^2) however long the flight.
+        chunk = n_win if torch.is_grad_enabled() else INFERENCE_WINDOWS_PER_BATCH
+        out = torch.cat([
+            self.net(u_all[idx_t[i:i + chunk]], t_rel[i:i + chunk],
+                     pad_mask=None if pad_mask is None else pad_mask[i:i + chunk])
+            for i in range(0, n_win, chunk)
+        ])
         flat_idx = idx_t[valid_t]
         w_flat = torch.as_tensor(weight[valid])
         acc = torch.zeros((int(offsets[-1]), out.shape[-1]), dtype=torch.float64)
