@@ -118,6 +118,70 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps):
         console.print(f"[yellow]warning:[/] {warning}")
 
 
+@cli.command("simulate")
+@click.argument("out_dir", type=click.Path(file_okay=False))
+@click.option("--seed", type=int, default=None,
+              help="Random seed (default: simulator.seed of the configuration).")
+@click.option("--flights", default=None, metavar="NAMES",
+              help="Comma-separated subset of the campaign's flight names (mars_1,...).")
+@click.option("--quick", is_flag=True, help="The short campaign (7 flights of about a minute).")
+@click.option("--oracle", is_flag=True,
+              help="No systematic GNSS errors and no latency: the accuracy limit.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units); its 'simulator' section.")
+@click.option("--overwrite", is_flag=True, help="Replace existing run folders in OUT_DIR.")
+def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwrite):
+    """Simulate the INSANE-like campaign into OUT_DIR (run folders and campaign.json)."""
+    import time
+
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from blends.data.simulator import campaign_plans, simulate_campaign
+
+    console = Console(stderr=True)
+    config = _load_config(config_file)
+    try:
+        n = len(campaign_plans(config, seed=seed, quick=quick, flights=flights))
+    except ValueError as exc:
+        raise UserError(f"--{exc}" if str(exc).startswith("flights:") else str(exc)) from exc
+    start = time.perf_counter()
+    with Progress(TextColumn("{task.description}"), BarColumn(),
+                  TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
+                  console=console, transient=True) as bar:
+        task = bar.add_task("simulating", total=n)
+
+        def progress(done, total, name):
+            bar.update(task, completed=done,
+                       description=f"simulating {name}" if name else "done")
+
+        try:
+            manifest = simulate_campaign(out_dir, config, seed=seed, flights=flights,
+                                         oracle=oracle, quick=quick, progress=progress,
+                                         overwrite=overwrite)
+        except FileExistsError as exc:
+            raise UserError(f"{exc.filename or exc} exists; use --overwrite to replace the run "
+                            "folders") from exc
+        except (NotADirectoryError, ValueError) as exc:
+            raise UserError(str(exc)) from exc
+    elapsed = time.perf_counter() - start
+    out = Console()
+    out.print(f"Simulated campaign in {out_dir} (seed {manifest['seed']}"
+              f"{', oracle' if oracle else ''}{', quick' if quick else ''})")
+    table = Table()
+    for col, justify in (("flight", "left"), ("zone", "right"), ("split", "left"),
+                         ("duration (s)", "right")):
+        table.add_column(col, justify=justify)
+    totals: dict[str, float] = {}
+    for f in manifest["flights"]:
+        table.add_row(f["name"], str(f["zone"]), f["split"], f"{f['duration_s']:.1f}")
+        totals[f["split"]] = totals.get(f["split"], 0.0) + f["duration_s"]
+    out.print(table)
+    out.print("  ".join(f"{k}: {v / 60:.1f} min" for k, v in totals.items())
+                  + f"  ({elapsed:.1f} s)")
+
+
 def main() -> None:
     try:
         cli(standalone_mode=True)

@@ -21,6 +21,7 @@ relative to the reference point's ENU frame, as INSANE defines it.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import math
 import os
@@ -497,8 +498,8 @@ def simulate_campaign(out_dir, config=None, seed: int | None = None, flights=Non
         raise FileExistsError(f"{out}: exists and is not a folder")
     clash = [p.name for p in plans if (out / p.name).exists()]
     if clash and not overwrite:
-        raise FileExistsError(f"{out / clash[0]} exists (pass overwrite=True to replace the "
-                              "run folders)")
+        raise FileExistsError(errno.EEXIST, "run folder exists (overwrite=True replaces the run "
+                              "folders)", str(out / clash[0]))
     offsets = draw_gnss_offsets(cfg, np.random.default_rng(_seed_sequence(seed, 0, 0)))
     table = {name: i for i, name in enumerate(cfg.campaign.flight_names)}
     out.mkdir(parents=True, exist_ok=True)
