@@ -15,7 +15,7 @@ from blends.learning.fusion import (
     to_state,
 )
 from blends.learning.network import BlendsModel
-from blends.learning.training import predict, smooth_sample
+from blends.learning.training import predict, smooth_sample, torch_settings
 from blends.navigation.state import boxminus
 
 
@@ -146,9 +146,11 @@ def test_scaling_semantics():
     np.testing.assert_allclose((dx_c - dx_0).numpy(), c.numpy(), atol=1e-12)
 
 
-def test_fusion_gradcheck():
+@pytest.mark.parametrize("n, fast", [(6, False), (15, True)])
+def test_fusion_gradcheck(n, fast):
+    """Full Jacobians for a small state; random projections (fast mode) for the 15 states."""
     rng = np.random.default_rng(2)
-    k, n = 2, 15
+    k = 2
     dx_f, P_f, dx_b, P_b = _random_problem(rng, k, n)
 
     def t(x):
@@ -165,8 +167,10 @@ def test_fusion_gradcheck():
     def f_cov(dxf, dxb, sf, sb, c):
         return blends_fusion_cov(dxf, P_f, dxb, P_b, sf, sb, c)
 
-    assert torch.autograd.gradcheck(f_info, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
-    assert torch.autograd.gradcheck(f_cov, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+    with torch_settings(1):
+        for f in (f_info, f_cov):
+            assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4,
+                                            fast_mode=fast)
 
 
 def test_information_of_diffuse_and_singular_covariances():
