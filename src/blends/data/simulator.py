@@ -519,7 +519,7 @@ def simulate_campaign(out_dir, config=None, seed: int | None = None, flights=Non
         "seed": seed,
         "oracle": bool(oracle),
         "quick": bool(quick),
-        "config": to_dict(cfg),
+        "config": to_dict(dataclasses.replace(cfg, seed=seed)),
         "truth_gnss_offsets": {
             "frame": "NED about the campaign reference, metres; GNSS minus truth antenna",
             "applied": not oracle,
@@ -537,7 +537,7 @@ def simulate_campaign(out_dir, config=None, seed: int | None = None, flights=Non
     os.replace(tmp, out / CAMPAIGN_FILE)
     if progress is not None:
         progress(len(plans), len(plans), "")
-    return manifest
+    return json.loads(text)
 
 
 __all__ = ["FlightPlan", "simulate_flight", "consistent_flight", "simulate_campaign",
