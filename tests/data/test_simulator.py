@@ -192,7 +192,7 @@ def test_latency_and_lever_arm_are_exactly_as_configured():
 
 def test_gnss_error_decomposes_into_offset_gauss_markov_and_white():
     # A short GM correlation time makes the within-flight mean a sharp offset estimate.
-    g = dataclasses.replace(CFG.gnss, gm_tau_s=3.0)
+    g = dataclasses.replace(CFG.gnss, gm_tau_s=1.0)
     cfg = dataclasses.replace(CFG, gnss=g)
     f = simulate_flight(FlightPlan("x", 1, 300.0, ("waypoints", "lawnmower")), cfg, 8)
     tau = f.gnss.t - f.t0 - g.latency_s  # latency as configured
@@ -205,7 +205,8 @@ def test_gnss_error_decomposes_into_offset_gauss_markov_and_white():
     tol = 3.0 * (gm * np.sqrt(2.0 * g.gm_tau_s / 300.0) + wn / np.sqrt(n))
     assert np.all(np.abs(err.mean(axis=0) - offset) < tol)
     rem = err - offset
-    np.testing.assert_allclose(rem.std(axis=0), np.hypot(gm, wn), rtol=0.12)
+    # ~T / (2 tau) = 150 independent GM values: the sample std is good to ~6 %.
+    np.testing.assert_allclose(rem.std(axis=0), np.hypot(gm, wn), rtol=0.18)
     # Lag-one correlation of GM + white: gm^2 exp(-dt/tau) / (gm^2 + white^2).
     dt = 1.0 / g.rate_hz
     rho = np.sum(rem[1:] * rem[:-1], axis=0) / np.sum(rem**2, axis=0)
@@ -445,3 +446,25 @@ def test_oracle_campaign_and_explicit_offsets_in_config(tmp_path):
     p[:, 2] -= 0.21  # the antenna above the IMU (tilt neglected)
     ok = (t > f.truth.t[0]) & (t < f.truth.t[-1])
     np.testing.assert_allclose((g - p)[ok].mean(axis=0), [1.0, -2.0, 0.5], atol=0.6)
+
+
+def test_cli_simulate(tmp_path):
+    from click.testing import CliRunner
+
+    from blends.cli import cli
+
+    runner = CliRunner()
+    res = runner.invoke(cli, ["simulate", str(tmp_path / "c"), "--quick", "--flights",
+                              "mars_13", "--seed", "5"])
+    assert res.exit_code == 0, res.output
+    assert "mars_13" in res.output and "test" in res.output
+    assert json.loads((tmp_path / "c" / "campaign.json").read_text())["seed"] == 5
+    res = runner.invoke(cli, ["simulate", str(tmp_path / "c"), "--quick", "--flights",
+                              "mars_13"])
+    assert res.exit_code == 2 and "--overwrite" in res.output
+    res = runner.invoke(cli, ["simulate", str(tmp_path / "d"), "--flights", "mars_1,nope"])
+    assert res.exit_code == 2 and "nope" in res.output
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("simulator:\n  gnss:\n    latncy_s: 1\n")
+    res = runner.invoke(cli, ["simulate", str(tmp_path / "e"), "--config", str(bad)])
+    assert res.exit_code == 2 and "latncy_s" in res.output

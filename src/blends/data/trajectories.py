@@ -27,7 +27,7 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy.interpolate import BSpline, CubicSpline
+from scipy.interpolate import BSpline
 
 from blends.config import DEG, SimTrajectoryConfig
 from blends.data.sensors import smootherstep
@@ -209,24 +209,59 @@ def lawnmower_path(length: float, leg: float, spacing: float, side: int,
 
 
 def waypoint_path(length: float, start_ne: np.ndarray, centre_ne: np.ndarray, radius: float,
-                  rng: np.random.Generator, min_leg: float = 20.0) -> DensePath:
-    """A cubic spline through random waypoints in the disc (centre, radius) from start."""
+                  rng: np.random.Generator, turn_radius: float, min_leg: float = 20.0,
+                  max_turn: float = 2.0 * np.pi / 3.0) -> DensePath:
+    """Random waypoints in the disc (centre, radius), flown as straight legs joined by
+    circular fillets of ``turn_radius`` (smaller where the legs are too short for it).
+
+    Legs are at least ``min_leg`` long and turns at most ``max_turn``, so the path is
+    smooth (continuous heading) without cusps.
+    """
     wps = [np.asarray(start_ne, dtype=float)]
     total = 0.0
-    while total < 1.3 * length + 2 * min_leg:
-        for _ in range(100):
+    while total < length + 2 * min_leg:
+        for _ in range(500):
             rho = radius * math.sqrt(rng.uniform())
             phi = rng.uniform(0.0, 2.0 * np.pi)
-            cand = centre_ne + rho * np.array([math.cos(phi), math.sin(phi)])
-            if np.linalg.norm(cand - wps[-1]) >= min_leg:
-                break
+            cand = np.asarray(centre_ne, dtype=float) + rho * np.array([math.cos(phi),
+                                                                        math.sin(phi)])
+            leg = cand - wps[-1]
+            if np.linalg.norm(leg) < min_leg:
+                continue
+            if len(wps) >= 2:
+                prev = wps[-1] - wps[-2]
+                cosang = np.dot(prev, leg) / (np.linalg.norm(prev) * np.linalg.norm(leg))
+                if math.acos(max(-1.0, min(1.0, cosang))) > max_turn:
+                    continue
+            break
         total += float(np.linalg.norm(cand - wps[-1]))
         wps.append(cand)
     wps = np.array(wps)
-    chord = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(wps, axis=0), axis=1))]
-    spline = CubicSpline(chord, wps, bc_type="natural")
-    u = np.linspace(0.0, chord[-1], max(16, int(chord[-1] * 1.5 / _PATH_STEP_M)))
-    return DensePath.from_points(spline(u)).truncate(length)
+    legs = np.diff(wps, axis=0)
+    lens = np.linalg.norm(legs, axis=1)
+    units = legs / lens[:, None]
+    pts = [wps[:1]]
+    cursor = wps[0]
+    for k in range(1, len(wps) - 1):
+        u_in, u_out = units[k - 1], units[k]
+        theta = math.acos(max(-1.0, min(1.0, float(np.dot(u_in, u_out)))))
+        if theta < 1e-6:
+            continue
+        r = min(turn_radius, 0.45 * min(lens[k - 1], lens[k]) / math.tan(theta / 2))
+        d = r * math.tan(theta / 2)
+        t1 = wps[k] - d * u_in
+        turn = 1.0 if u_in[0] * u_out[1] - u_in[1] * u_out[0] > 0 else -1.0
+        centre = t1 + r * turn * np.array([-u_in[1], u_in[0]])
+        n_line = max(2, int(np.linalg.norm(t1 - cursor) / _PATH_STEP_M) + 1)
+        pts.append(cursor + np.linspace(0.0, 1.0, n_line)[1:, None] * (t1 - cursor))
+        a = np.linspace(0.0, theta, max(4, int(theta * r / _PATH_STEP_M) + 2))[1:]
+        v = t1 - centre
+        pts.append(centre + np.column_stack([v[0] * np.cos(turn * a) - v[1] * np.sin(turn * a),
+                                             v[0] * np.sin(turn * a) + v[1] * np.cos(turn * a)]))
+        cursor = pts[-1][-1]
+    n_line = max(2, int(np.linalg.norm(wps[-1] - cursor) / _PATH_STEP_M) + 1)
+    pts.append(cursor + np.linspace(0.0, 1.0, n_line)[1:, None] * (wps[-1] - cursor))
+    return DensePath.from_points(np.vstack(pts)).truncate(length)
 
 
 # ----------------------------------------------------------------------------- segments
@@ -483,7 +518,8 @@ def _pattern_path(name: str, length: float, b: _Builder, centre_ne: np.ndarray,
         spacing = rng.uniform(min(max(8.0, 2 * speed**2 / lat_max), 24.0), 24.0)
         path = lawnmower_path(length, leg, spacing, int(rng.choice([-1, 1])), head)
     elif name == "waypoints":
-        path = waypoint_path(length, b.p[:2], centre_ne, cfg.zone_radius_m, rng)
+        path = waypoint_path(length, b.p[:2], centre_ne, cfg.zone_radius_m, rng,
+                             turn_radius=max(6.0, speed**2 / lat_max))
         path = DensePath.from_points(path.ne)  # offsets from the start
     else:
         raise ValueError(f"unknown pattern {name!r}; expected one of {', '.join(PATTERNS)}")
@@ -636,7 +672,7 @@ def _fly_pattern(b: _Builder, name: str, t_end: float, centre: np.ndarray,
     path = path.truncate(length) if length < path.length else path
     prof = SpeedProfile.make(path.length, v, c.ramp_accel_m_s2)
     b.hold(need, yaw_to=target if yaw_mode in ("course", "centre") else None)
-    b.path(path, prof, yaw_mode, yaw_param, name)
+    b.path(path, prof, yaw_mode, yaw_param, f"{name}:{yaw_mode}")
     b.hold(t_end - b.t)
 
 
@@ -660,7 +696,10 @@ def _spline(b: _Builder, origin, tilt_off, tilt_land, duration, t_on, t_lift, t_
         tau = np.clip(xi[m] - seg.t0, 0.0, seg.duration)
         ned[m] = seg.p0 + seg.offset(tau)
         yaw[m] = seg.yaw(tau)
-    # Continuity of the unwrapped yaw across segments is by construction; check it.
+    # The unwrapped yaw is continuous across segments by construction: a jump would mean
+    # a 2-pi slip, which the spline would turn into a spurious fast spin.
+    if yaw.size > 1 and np.max(np.abs(np.diff(yaw))) > np.pi / 2:
+        raise AssertionError("yaw control polygon jumps; segment yaw functions disagree")
     knot0 = xi[0] - 0.5 * (_DEGREE + 1) * dt
     return Trajectory(origin=tuple(float(v) for v in origin), knot0=float(knot0),
                       dt_ctrl=dt, ctrl_ned=ned, ctrl_yaw=yaw, tilt_takeoff=tilt_off,
