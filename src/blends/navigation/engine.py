@@ -12,6 +12,11 @@ information (the backward filter) never injects a correction that its linearizat
 cannot carry. Blocks not fed back stay in the error estimate ``dx`` and propagate with
 Phi; with a converged filter every block is fed back and ``dx`` is reset to zero.
 
+Cost model (what keeps a one-hour 200 Hz log to well under a second): per IMU sample
+only scalar arithmetic (no array allocated); per covariance interval a structured Phi/Qd
+that skips F's zero blocks, folded into the composite transition since the last record;
+per record one congruence for P and a Joseph update over H's non-zero columns only.
+
 With ``NUMBA_DISABLE_JIT=1`` this same source runs as plain numpy (the tested twin).
 """
 
@@ -20,14 +25,18 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from blends.navigation.error_model import discretize, error_dynamics
+from blends.navigation.error_model import (
+    compose_into,
+    congruence_into,
+    discretize_into,
+    error_dynamics_into,
+)
 from blends.navigation.measurements import gnss_position_residual
 from blends.navigation.mechanization import (
     quat_from_rotvec1,
     quat_mul,
-    quat_to_dcm1,
     radii1,
-    strapdown_step,
+    strapdown_into,
 )
 
 
@@ -67,12 +76,120 @@ def joseph_update(dx, P, z, H, var, gate):
 
 
 @njit(cache=True)
+def joseph_update_into(dx, P, z, H, var, gate, corr, nu, S, work):
+    """In-place twin of :func:`joseph_update`: same Joseph-form arithmetic, skipping the
+    all-zero columns of H (for the GNSS position model 9 of 15), without allocations
+    beyond a few small arrays per update.
+
+    On acceptance ``dx`` and ``P`` are updated and ``corr`` holds the correction; ``nu``
+    and ``S`` are always written. ``work``: (2, 15, 15) scratch. Returns accepted.
+    """
+    n = dx.size
+    m_dim = z.size
+    cols = np.empty(n, dtype=np.int64)
+    nc = 0
+    for j in range(n):
+        nz = False
+        for r in range(m_dim):
+            if H[r, j] != 0.0:
+                nz = True
+        if nz:
+            cols[nc] = j
+            nc += 1
+    hp = np.zeros((m_dim, n))  # H P
+    for r in range(m_dim):
+        nu[r] = z[r]
+        for c in range(nc):
+            j = cols[c]
+            nu[r] -= H[r, j] * dx[j]
+            for q in range(n):
+                hp[r, q] += H[r, j] * P[j, q]
+    for r in range(m_dim):
+        for q in range(m_dim):
+            v = 0.0
+            for c in range(nc):
+                v += hp[r, cols[c]] * H[q, cols[c]]
+            S[r, q] = v
+        S[r, r] += var[r]
+    for r in range(m_dim):
+        for q in range(r + 1, m_dim):
+            v = 0.5 * (S[r, q] + S[q, r])
+            S[r, q] = v
+            S[q, r] = v
+    if nu @ np.linalg.solve(S, nu) > gate:
+        for j in range(n):
+            corr[j] = 0.0
+        return False
+    gain = np.linalg.solve(S, hp).T  # K = P H^T S^-1 (n x m)
+    for j in range(n):
+        v = 0.0
+        for r in range(m_dim):
+            v += gain[j, r] * nu[r]
+        corr[j] = v
+    # (I - K H) P (I - K H)^T + K R K^T, with K H non-zero only in H's columns.
+    kh = np.zeros((n, nc))
+    for i in range(n):
+        for c in range(nc):
+            v = 0.0
+            for r in range(m_dim):
+                v += gain[i, r] * H[r, cols[c]]
+            kh[i, c] = v
+    a = work[0]  # (I - K H) P
+    for i in range(n):
+        for q in range(n):
+            a[i, q] = P[i, q]
+        for c in range(nc):
+            k = kh[i, c]
+            if k != 0.0:
+                row = cols[c]
+                for q in range(n):
+                    a[i, q] -= k * P[row, q]
+    for i in range(n):
+        for j in range(i, n):
+            v = a[i, j]
+            for c in range(nc):
+                v -= a[i, cols[c]] * kh[j, c]
+            krk = 0.0
+            for r in range(m_dim):
+                krk += gain[i, r] * var[r] * gain[j, r]
+            v = v + krk
+            P[i, j] = v
+            P[j, i] = v
+    for j in range(n):
+        dx[j] += corr[j]
+    return True
+
+
+@njit(cache=True)
+def _feedback(x, dx, P, feedback_sigma, x_out):
+    """Feed back every block whose sigmas are all below the thresholds; reset it in dx."""
+    fb = np.zeros(15)
+    for b in range(5):
+        ok = True
+        for j in range(3 * b, 3 * b + 3):
+            if P[j, j] > feedback_sigma[j] ** 2:
+                ok = False
+        if ok:
+            fb[3 * b:3 * b + 3] = 1.0
+    x_out[:] = boxplus1(x, dx * fb)
+    for j in range(15):
+        dx[j] = dx[j] * (1.0 - fb[j])
+
+
+@njit(cache=True)
 def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
                x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma):
     """Run the filter over the timeline; returns the record arrays (see FilterRecords).
 
     noise = (arw, vrw, sigma_ba_gm, tau_ba, sigma_bg_gm, tau_bg) in SI;
     feedback_sigma (15,): a block is fed back once all its sigmas are below these.
+
+    Per sample: one allocation-free strapdown step and the scalar accumulation of the
+    interval means of R_nb and f_n. Per covariance interval: Phi and Qd of the interval
+    (structured, :func:`discretize_into`), folded into the composite transition and
+    noise since the last record. At a record: P- = Phi_rec P+ Phi_rec^T + Q_rec, which
+    equals the interval-by-interval propagation in exact arithmetic and costs one
+    congruence per record instead of one per interval.
     """
     K = n_epochs
     x_prior = np.full((K, 16), np.nan)
@@ -90,9 +207,25 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
 
     x = x0.copy()
     dx = dx0.copy()
-    P = P0.copy()
+    P = 0.5 * (P0 + P0.T)  # bit-identical for the symmetric P0 callers pass
+    # Composite transition and noise since the last record, and their scratch buffers;
+    # every buffer that holds a transition keeps the structural zeros of its form.
     phi_rec = np.eye(15)
     q_rec = np.zeros((15, 15))
+    phi = np.zeros((15, 15))
+    qd = np.zeros((15, 15))
+    phi_tmp = np.zeros((15, 15))  # compose_into writes only the structure's non-zeros
+    tmp = np.zeros((15, 15))  # congruence scratch (dense)
+    F = np.zeros((15, 15))
+    work = np.zeros((3, 9, 15))
+    work2 = np.zeros((2, 15, 15))
+    dx_tmp = np.empty(15)
+    r_avg = np.empty((3, 3))
+    f_avg = np.empty(3)
+    nu = np.empty(3)
+    S = np.empty((3, 3))
+    corr = np.empty(15)
+    n_steps = 0  # covariance intervals since the last record
     acc_r = np.zeros((3, 3))
     acc_f = np.zeros(3)
     acc_tau = 0.0
@@ -101,53 +234,85 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
     for i in range(n):
         if i > 0:
             dt = t[i] - t[i - 1]
-            r_nb = quat_to_dcm1(x[6:10])
-            f_b = 0.5 * (accel[i - 1] + accel[i]) - x[10:13]
-            acc_r += r_nb * dt
-            acc_f += (r_nb @ f_b) * dt
+            # Interval sums of R_nb dt and R_nb f_b dt at the start of each step.
+            qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+            r00 = 1 - 2 * (qy * qy + qz * qz)
+            r01 = 2 * (qx * qy - qw * qz)
+            r02 = 2 * (qx * qz + qw * qy)
+            r10 = 2 * (qx * qy + qw * qz)
+            r11 = 1 - 2 * (qx * qx + qz * qz)
+            r12 = 2 * (qy * qz - qw * qx)
+            r20 = 2 * (qx * qz - qw * qy)
+            r21 = 2 * (qy * qz + qw * qx)
+            r22 = 1 - 2 * (qx * qx + qy * qy)
+            fb0 = 0.5 * (accel[i - 1, 0] + accel[i, 0]) - x[10]
+            fb1 = 0.5 * (accel[i - 1, 1] + accel[i, 1]) - x[11]
+            fb2 = 0.5 * (accel[i - 1, 2] + accel[i, 2]) - x[12]
+            acc_r[0, 0] += r00 * dt
+            acc_r[0, 1] += r01 * dt
+            acc_r[0, 2] += r02 * dt
+            acc_r[1, 0] += r10 * dt
+            acc_r[1, 1] += r11 * dt
+            acc_r[1, 2] += r12 * dt
+            acc_r[2, 0] += r20 * dt
+            acc_r[2, 1] += r21 * dt
+            acc_r[2, 2] += r22 * dt
+            acc_f[0] += (r00 * fb0 + r01 * fb1 + r02 * fb2) * dt
+            acc_f[1] += (r10 * fb0 + r11 * fb1 + r12 * fb2) * dt
+            acc_f[2] += (r20 * fb0 + r21 * fb1 + r22 * fb2) * dt
             acc_tau += dt
-            x = strapdown_step(x, gyro[i - 1], gyro[i], accel[i - 1], accel[i], dt)
+            strapdown_into(x, gyro[i - 1], gyro[i], accel[i - 1], accel[i], dt, x)
         k = node_epoch[i]
         if acc_tau != 0.0 and (abs(acc_tau) >= cov_dt or k >= 0):
-            F = error_dynamics(x_start, acc_r / acc_tau, acc_f / acc_tau)
-            phi, qd = discretize(F, acc_tau, noise[0], noise[1], noise[2], noise[3], noise[4],
-                                 noise[5])
-            P = phi @ P @ phi.T + qd
-            P = 0.5 * (P + P.T)
-            dx = phi @ dx
-            phi_rec = phi @ phi_rec
-            q_rec = phi @ q_rec @ phi.T + qd
+            for a in range(3):
+                for b in range(3):
+                    r_avg[a, b] = acc_r[a, b] / acc_tau
+                f_avg[a] = acc_f[a] / acc_tau
+            error_dynamics_into(x_start, r_avg, f_avg, F)
+            discretize_into(F, acc_tau, noise[0], noise[1], noise[2], noise[3], noise[4],
+                            noise[5], phi, qd, work)
+            if n_steps == 0:
+                # Identity and zero since the record: the products are phi and qd exactly.
+                phi_rec[:] = phi
+                q_rec[:] = qd
+            else:
+                compose_into(phi, phi_rec, phi_tmp)
+                phi_rec[:] = phi_tmp
+                congruence_into(phi, q_rec, qd, q_rec, tmp)
+            n_steps += 1
             acc_r[:] = 0.0
             acc_f[:] = 0.0
             acc_tau = 0.0
-            x_start = x.copy()
+            x_start[:] = x
         if k < 0:
             continue
+        if n_steps > 0:
+            congruence_into(phi_rec, P, q_rec, P, tmp)
+            for a in range(15):
+                v = 0.0
+                for b in range(15):
+                    v += phi_rec[a, b] * dx[b]
+                dx_tmp[a] = v
+            dx[:] = dx_tmp
         x_prior[k] = x
         dx_prior[k] = dx
         P_prior[k] = P
         Phi[k] = phi_rec
-        Qd[k] = 0.5 * (q_rec + q_rec.T)
-        phi_rec = np.eye(15)
-        q_rec = np.zeros((15, 15))
+        Qd[k] = q_rec
+        phi_rec[:] = 0.0
+        for a in range(15):
+            phi_rec[a, a] = 1.0
+        q_rec[:] = 0.0
+        n_steps = 0
         if fix_ok[k]:
             z, H = gnss_position_residual(x, lever, fix_lat[k], fix_lon[k], fix_h[k])
-            dx, P, corr, nu, S, accepted = joseph_update(dx, P, z, H, fix_var[k], gate)
+            accepted = joseph_update_into(dx, P, z, H, fix_var[k], gate, corr, nu, S, work2)
             innovation[k] = nu
             S_out[k] = S
             rejected[k] = not accepted
             correction[k] = corr
-        fb = np.zeros(15)
-        for b in range(5):
-            ok = True
-            for j in range(3 * b, 3 * b + 3):
-                if P[j, j] > feedback_sigma[j] ** 2:
-                    ok = False
-            if ok:
-                fb[3 * b:3 * b + 3] = 1.0
-        x = boxplus1(x, dx * fb)
-        dx = dx * (1.0 - fb)
-        x_start = x.copy()
+        _feedback(x, dx, P, feedback_sigma, x)
+        x_start[:] = x
         x_post[k] = x
         dx_post[k] = dx
         P_post[k] = P

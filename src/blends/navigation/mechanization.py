@@ -120,66 +120,136 @@ def nav_rates(lat, h, v):
 # --- the strapdown step -------------------------------------------------------------------
 
 @njit(cache=True)
+def strapdown_into(x, gyro_a, gyro_b, accel_a, accel_b, dt, out):
+    """Write into ``out`` the state after one step from ``x`` (see :func:`strapdown_step`).
+
+    Scalar arithmetic only: the per-sample hot path allocates nothing. ``out`` may be
+    ``x`` itself (everything is read before anything is written). Same formulas as the
+    vector form they replace, term by term.
+    """
+    lat, lon, h = x[0], x[1], x[2]
+    v0, v1, v2 = x[3], x[4], x[5]
+    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+    ba0, ba1, ba2 = x[10], x[11], x[12]
+    bg0, bg1, bg2 = x[13], x[14], x[15]
+    w00, w01, w02 = gyro_a[0] - bg0, gyro_a[1] - bg1, gyro_a[2] - bg2
+    w10, w11, w12 = gyro_b[0] - bg0, gyro_b[1] - bg1, gyro_b[2] - bg2
+    f00, f01, f02 = accel_a[0] - ba0, accel_a[1] - ba1, accel_a[2] - ba2
+    f10, f11, f12 = accel_b[0] - ba0, accel_b[1] - ba1, accel_b[2] - ba2
+
+    # Body increments of the linear-in-time rate model, with coning and sculling.
+    al0, al1, al2 = w10 - w00, w11 - w01, w12 - w02
+    be0, be1, be2 = f10 - f00, f11 - f01, f12 - f02
+    c12 = dt * dt / 12.0
+    th0 = 0.5 * (w00 + w10) * dt + (w01 * w12 - w02 * w11) * c12
+    th1 = 0.5 * (w01 + w11) * dt + (w02 * w10 - w00 * w12) * c12
+    th2 = 0.5 * (w02 + w12) * dt + (w00 * w11 - w01 * w10) * c12
+    c2, c3, c6, c8 = dt * dt / 2.0, dt * dt / 3.0, dt * dt / 6.0, dt * dt / 8.0
+    db0 = 0.5 * (f00 + f10) * dt + (
+        (w01 * f02 - w02 * f01) * c2 + (w01 * be2 - w02 * be1) * c3
+        + (al1 * f02 - al2 * f01) * c6 + (al1 * be2 - al2 * be1) * c8)
+    db1 = 0.5 * (f01 + f11) * dt + (
+        (w02 * f00 - w00 * f02) * c2 + (w02 * be0 - w00 * be2) * c3
+        + (al2 * f00 - al0 * f02) * c6 + (al2 * be0 - al0 * be2) * c8)
+    db2 = 0.5 * (f02 + f12) * dt + (
+        (w00 * f01 - w01 * f00) * c2 + (w00 * be1 - w01 * be0) * c3
+        + (al0 * f01 - al1 * f00) * c6 + (al0 * be1 - al1 * be0) * c8)
+
+    # Earth and transport rates at the start (sin/cos of lat shared by every term).
+    sin_l, cos_l = np.sin(lat), np.cos(lat)
+    tan_l = np.tan(lat)
+    wrad = np.sqrt(1.0 - _E2 * sin_l * sin_l)
+    r_m = _A * (1.0 - _E2) / wrad**3
+    r_n = _A / wrad
+    wie0, wie2 = _OMEGA * cos_l, -_OMEGA * sin_l
+    wi0 = wie0 + v1 / (r_n + h)
+    wi1 = -v0 / (r_m + h)
+    wi2 = wie2 - v1 * tan_l / (r_n + h)
+
+    # R_nb dv_b, then the navigation-frame rotation over the step, to first order
+    # (|w_in dt| < 1e-6 rad).
+    r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+    r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+    r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+    u0 = r00 * db0 + r01 * db1 + r02 * db2
+    u1 = r10 * db0 + r11 * db1 + r12 * db2
+    u2 = r20 * db0 + r21 * db1 + r22 * db2
+    a0, a1, a2 = wi0 * dt, wi1 * dt, wi2 * dt
+    dvn0 = u0 - 0.5 * (a1 * u2 - a2 * u1)
+    dvn1 = u1 - 0.5 * (a2 * u0 - a0 * u2)
+    dvn2 = u2 - 0.5 * (a0 * u1 - a1 * u0)
+
+    # Gravity and Coriolis at the mid-point keep the step symmetric in time.
+    h_mid = h - 0.5 * v2 * dt
+    g = _GAMMA_E * (1.0 + _K_SOM * sin_l * sin_l) / wrad * (
+        1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * sin_l * sin_l) * h_mid
+        + 3.0 / _A**2 * h_mid * h_mid)
+    vm0 = v0 + 0.5 * dvn0
+    vm1 = v1 + 0.5 * dvn1
+    vm2 = v2 + 0.5 * dvn2 + 0.5 * g * dt
+    wen0 = vm1 / (r_n + h_mid)
+    wen1 = -vm0 / (r_m + h_mid)
+    wen2 = -vm1 * tan_l / (r_n + h_mid)
+    k0, k1, k2 = 2.0 * wie0 + wen0, wen1, 2.0 * wie2 + wen2
+    vn0 = v0 + dvn0 - (k1 * vm2 - k2 * vm1) * dt
+    vn1 = v1 + dvn1 - (k2 * vm0 - k0 * vm2) * dt
+    vn2 = v2 + dvn2 + g * dt - (k0 * vm1 - k1 * vm0) * dt
+
+    h_new = h - 0.5 * (v2 + vn2) * dt
+    h_mid = 0.5 * (h + h_new)
+    lat_new = lat + 0.5 * (v0 + vn0) * dt / (r_m + h_mid)
+    lat_mid = 0.5 * (lat + lat_new)
+    s_mid = np.sin(lat_mid)
+    r_n_mid = _A / np.sqrt(1.0 - _E2 * s_mid * s_mid)
+    lon_new = lon + 0.5 * (v1 + vn1) * dt / ((r_n_mid + h_mid) * np.cos(lat_mid))
+
+    # q_new = Exp(-w_in dt) * q * Exp(dtheta), normalized.
+    pw, px, py, pz = _quat_exp(-a0, -a1, -a2)
+    ew, ex, ey, ez = _quat_exp(th0, th1, th2)
+    tw = pw * qw - px * qx - py * qy - pz * qz
+    tx = pw * qx + px * qw + py * qz - pz * qy
+    ty = pw * qy - px * qz + py * qw + pz * qx
+    tz = pw * qz + px * qy - py * qx + pz * qw
+    nw = tw * ew - tx * ex - ty * ey - tz * ez
+    nx = tw * ex + tx * ew + ty * ez - tz * ey
+    ny = tw * ey - tx * ez + ty * ew + tz * ex
+    nz = tw * ez + tx * ey - ty * ex + tz * ew
+    norm = np.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+
+    for j in range(10, 16):
+        out[j] = x[j]
+    out[0] = lat_new
+    out[1] = lon_new
+    out[2] = h_new
+    out[3] = vn0
+    out[4] = vn1
+    out[5] = vn2
+    out[6] = nw / norm
+    out[7] = nx / norm
+    out[8] = ny / norm
+    out[9] = nz / norm
+
+
+@njit(cache=True)
+def _quat_exp(r0, r1, r2):
+    """Scalar twin of quat_from_rotvec1."""
+    theta = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    if theta < 1e-8:
+        s = 0.5 - theta * theta / 48.0
+    else:
+        s = np.sin(0.5 * theta) / theta
+    return np.cos(0.5 * theta), s * r0, s * r1, s * r2
+
+
+@njit(cache=True)
 def strapdown_step(x, gyro_a, gyro_b, accel_a, accel_b, dt):
     """Nominal state after integrating raw IMU readings from node a to node b.
 
     ``x`` is the 16-vector at node a; biases in ``x`` are removed from the readings; ``dt``
     is t_b - t_a and may be negative (backward integration). Returns a new array.
     """
-    ba = x[10:13]
-    bg = x[13:16]
-    w0 = gyro_a - bg
-    w1 = gyro_b - bg
-    f0 = accel_a - ba
-    f1 = accel_b - ba
-    lat, lon, h = x[0], x[1], x[2]
-    v = x[3:6].copy()
-
-    # Body increments of the linear-in-time rate model, with coning and sculling.
-    alpha = w1 - w0
-    beta = f1 - f0
-    dtheta = 0.5 * (w0 + w1) * dt + cross3(w0, w1) * (dt * dt / 12.0)
-    dv_b = 0.5 * (f0 + f1) * dt + (
-        cross3(w0, f0) * (dt * dt / 2.0)
-        + cross3(w0, beta) * (dt * dt / 3.0)
-        + cross3(alpha, f0) * (dt * dt / 6.0)
-        + cross3(alpha, beta) * (dt * dt / 8.0)
-    )
-
-    w_ie, w_en = nav_rates(lat, h, v)
-    w_in = w_ie + w_en
-    r_nb = quat_to_dcm1(x[6:10])
-    # Navigation-frame rotation over the step, to first order (|w_in dt| < 1e-6 rad).
-    dv_n = r_nb @ dv_b - 0.5 * cross3(w_in * dt, r_nb @ dv_b)
-
-    # Gravity and Coriolis at the mid-point keep the step symmetric in time.
-    h_mid = h - 0.5 * v[2] * dt
-    g = gravity1(lat, h_mid)
-    v_mid = v + 0.5 * dv_n
-    v_mid[2] += 0.5 * g * dt
-    w_ie, w_en = nav_rates(lat, h_mid, v_mid)
-    cor = cross3(2.0 * w_ie + w_en, v_mid)
-    v_new = v + dv_n
-    v_new[2] += g * dt
-    v_new -= cor * dt
-
-    h_new = h - 0.5 * (v[2] + v_new[2]) * dt
-    h_mid = 0.5 * (h + h_new)
-    r_m, r_n = radii1(lat)
-    lat_new = lat + 0.5 * (v[0] + v_new[0]) * dt / (r_m + h_mid)
-    lat_mid = 0.5 * (lat + lat_new)
-    r_m, r_n = radii1(lat_mid)
-    lon_new = lon + 0.5 * (v[1] + v_new[1]) * dt / ((r_n + h_mid) * np.cos(lat_mid))
-
-    q = quat_mul(quat_mul(quat_from_rotvec1(-w_in * dt), x[6:10]), quat_from_rotvec1(dtheta))
-    q /= np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-
-    out = x.copy()
-    out[0] = lat_new
-    out[1] = lon_new
-    out[2] = h_new
-    out[3:6] = v_new
-    out[6:10] = q
+    out = np.empty(16)
+    strapdown_into(x, gyro_a, gyro_b, accel_a, accel_b, dt, out)
     return out
 
 
@@ -193,8 +263,8 @@ def integrate(x0, t, gyro, accel):
     out = np.empty((n, x0.size))
     out[0] = x0
     for i in range(1, n):
-        out[i] = strapdown_step(out[i - 1], gyro[i - 1], gyro[i], accel[i - 1], accel[i],
-                                t[i] - t[i - 1])
+        strapdown_into(out[i - 1], gyro[i - 1], gyro[i], accel[i - 1], accel[i],
+                       t[i] - t[i - 1], out[i])
     return out
 
 

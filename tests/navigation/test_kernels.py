@@ -1,0 +1,129 @@
+"""Compiled kernels against their dense references: structured Phi/Qd, composite
+transitions, the sparse Joseph update, the in-place strapdown step, the compiled RTSS."""
+
+import numpy as np
+import pytest
+from motion import synthesize
+
+from blends.navigation import rotation
+from blends.navigation.engine import joseph_update, joseph_update_into, run_kernel
+from blends.navigation.error_model import (
+    compose_into,
+    congruence_into,
+    discretize,
+    discretize_into,
+    error_dynamics,
+)
+from blends.navigation.measurements import gnss_position_residual
+from blends.navigation.mechanization import strapdown_into, strapdown_step
+from blends.navigation.state import make_state
+
+
+def _random_spd(rng, n):
+    a = rng.normal(size=(n, n))
+    return a @ a.T + n * np.eye(n)
+
+
+def _model_F(rng):
+    x = make_state(0.6, 0.2, 300.0, rng.normal(size=3) * 5, rng.normal(size=4))
+    return error_dynamics(x, rotation.quat_to_dcm(rng.normal(size=4)), rng.normal(size=3) * 5)
+
+
+@pytest.mark.parametrize("tau", [0.005, 0.02, 0.2, -0.02, -0.2])
+def test_structured_discretization_equals_dense(tau):
+    rng = np.random.default_rng(1)
+    F = _model_F(rng)
+    noise = (2.4e-4, 3e-3, 2e-3, 300.0, 1e-4, 150.0)
+    phi_d, qd_d = discretize(F.copy(), tau, *noise)
+    phi, qd = np.zeros((15, 15)), np.zeros((15, 15))
+    discretize_into(F, tau, *noise, phi, qd, np.zeros((3, 9, 15)))
+    np.testing.assert_allclose(phi, phi_d, rtol=0, atol=1e-15 * np.abs(phi_d).max())
+    np.testing.assert_allclose(qd, qd_d, rtol=0, atol=1e-14 * np.abs(qd_d).max())
+    np.testing.assert_array_equal(qd, qd.T)
+    # The structural zeros the kernels skip really are zero in the dense result.
+    assert np.all(phi_d[9:, :][~np.eye(15, dtype=bool)[9:, :]] == 0.0)
+
+
+def test_composite_transition_and_congruence_equal_dense_products():
+    rng = np.random.default_rng(2)
+    noise = (2.4e-4, 3e-3, 2e-3, 300.0, 1e-4, 150.0)
+    phis, qds = [], []
+    for tau in (0.02, 0.015, 0.025):
+        phi, qd = discretize(_model_F(rng), tau, *noise)
+        phis.append(phi)
+        qds.append(qd)
+    acc, q = np.eye(15), np.zeros((15, 15))
+    acc_k, q_k = np.eye(15), np.zeros((15, 15))
+    for phi, qd in zip(phis, qds, strict=True):
+        acc, q = phi @ acc, phi @ q @ phi.T + qd
+        out = np.zeros((15, 15))
+        compose_into(phi, acc_k, out)
+        acc_k = out
+        congruence_into(phi, q_k, qd, q_k, np.zeros((15, 15)))
+    np.testing.assert_allclose(acc_k, acc, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(q_k, 0.5 * (q + q.T), rtol=1e-12, atol=1e-22)
+    P = _random_spd(rng, 15)
+    P_k = P.copy()
+    congruence_into(acc_k, P_k, q_k, P_k, np.zeros((15, 15)))
+    np.testing.assert_allclose(P_k, acc @ P @ acc.T + q, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(P_k, P_k.T)
+
+
+@pytest.mark.parametrize("lever", [(0.0, 0.0, 0.0), (0.12, -0.05, -0.2)])
+@pytest.mark.parametrize("gate", [1e9, 1e-3])
+def test_sparse_joseph_update_equals_dense(lever, gate):
+    rng = np.random.default_rng(3)
+    P = _random_spd(rng, 15) * 0.1
+    dx = rng.normal(size=15) * 0.1
+    x = make_state(0.6, 0.2, 300.0, [1.0, 2.0, 0.0], rng.normal(size=4))
+    z, H = gnss_position_residual(x, np.asarray(lever), x[0] + 3e-7, x[1] - 2e-7, x[2] + 1.0)
+    var = np.array([0.5, 0.7, 1.3])
+    dx_d, P_d, corr_d, nu_d, S_d, ok_d = joseph_update(dx, P, z, H, var, gate)
+    dx_k, P_k = dx.copy(), P.copy()
+    corr, nu, S = np.empty(15), np.empty(3), np.empty((3, 3))
+    ok = joseph_update_into(dx_k, P_k, z, H, var, gate, corr, nu, S, np.zeros((2, 15, 15)))
+    assert ok == ok_d
+    np.testing.assert_allclose(dx_k, dx_d, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(P_k, P_d, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(corr, corr_d, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(nu, nu_d, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(S, S_d, rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(P_k, P_k.T)
+
+
+@pytest.mark.parametrize("dt", [0.005, -0.005])
+def test_in_place_strapdown_step_equals_allocating_step(dt):
+    x = make_state(0.5, 0.6, 10.0, [1.0, 2.0, -0.5], [0.9, 0.1, -0.2, 0.3], [0.1] * 3, [0.01] * 3)
+    args = (np.array([0.1, 0.2, 0.3]), np.array([0.12, 0.2, 0.28]), np.array([0.0, 0.0, -9.8]),
+            np.array([0.1, 0.0, -9.7]), dt)
+    y = strapdown_step(x, *args)
+    x_in = x.copy()
+    strapdown_into(x_in, *args, x_in)  # aliased input and output
+    np.testing.assert_array_equal(x_in, y)
+
+
+def _kernel_priors(t, gyro, accel, x0, epochs, rate):
+    node_epoch = np.full(t.size, -1)
+    node_epoch[np.searchsorted(t, epochs)] = np.arange(epochs.size)
+    k = epochs.size
+    noise = np.array([2.4e-4, 3e-3, 2e-3, 300.0, 1e-4, 300.0])
+    P0 = np.diag(np.r_[[1.0] * 3, [0.1] * 3, [1e-3] * 3, [1e-3] * 3, [1e-7] * 3])
+    return run_kernel(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
+                      np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15), P0,
+                      np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf))
+
+
+def test_default_and_record_rate_covariance_agree_with_per_sample():
+    """The lower-rate test of test_error_model, at the default rate and at one covariance
+    interval per record (5 Hz), with records at the 5 Hz GNSS rate."""
+    from blends.config import FilterConfig
+
+    rng = np.random.default_rng(2)
+    t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, 30 * 200)])
+    x0, gyro, accel, _ = synthesize(t)
+    epochs = t[::40][1:]
+    per_sample = _kernel_priors(t, gyro, accel, x0, epochs, 1000.0)
+    sig_hi = np.sqrt(np.einsum("kii->ki", per_sample[2]))
+    for rate in (FilterConfig().covariance_rate_hz, 5.0):
+        low = _kernel_priors(t, gyro, accel, x0, epochs, rate)
+        np.testing.assert_allclose(np.sqrt(np.einsum("kii->ki", low[2])), sig_hi, rtol=0.01)
