@@ -65,6 +65,9 @@ class FlightPlan:
 
 
 def _rng(rng) -> np.random.Generator:
+    if rng is None:
+        # Fresh OS entropy would make a run unrepeatable: a seed is always required.
+        raise TypeError("rng: expected a numpy Generator or an integer seed, got None")
     return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
 
 
@@ -237,7 +240,7 @@ def _start_point(config: SimulatorConfig, zone: int, rng: np.random.Generator):
 # ----------------------------------------------------------------------------- flights
 
 
-def simulate_flight(plan: FlightPlan, config: SimulatorConfig | None = None, rng=None, *,
+def simulate_flight(plan: FlightPlan, config: SimulatorConfig | None, rng, *,
                     oracle: bool = False, gnss_offset_ned_m=None,
                     t_pximu_imugt: float | None = None) -> Flight:
     """One campaign flight in memory.

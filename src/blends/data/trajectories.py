@@ -632,7 +632,9 @@ def _fly_pattern(b: _Builder, name: str, t_end: float, centre: np.ndarray,
         if yaw_mode == "rotate" and budget > 4.0:
             b.rotate(budget, rate)
         else:
-            b.hold(budget, yaw_to=b.yaw + rng.uniform(-np.pi, np.pi))
+            # A yaw change no faster than the alignment rate allows within the hover.
+            most = min(np.pi, c.yaw_align_rate_deg_s * DEG * budget / _SMOOTHERSTEP_PEAK)
+            b.hold(budget, yaw_to=b.yaw + rng.uniform(-most, most))
         return
     away = b.p[:2] - centre
     if np.linalg.norm(away) > c.zone_radius_m and budget > 30.0:
@@ -649,7 +651,7 @@ def _fly_pattern(b: _Builder, name: str, t_end: float, centre: np.ndarray,
     offset = rng.normal(0.0, 20.0 * DEG) if yaw_mode == "course" else 0.0
     yaw_param = rate if yaw_mode == "rotate" else offset
     # Length from the budget: duration = length / v + ramp, less the yaw alignment (which
-    # depends on the path's initial heading: iterate once).
+    # depends on the path's initial heading: retry with the alignment time found).
     turn = 4.0
     for _ in range(3):
         path, v = _pattern_path(name, max(speed * (budget - turn), 1.0), b, centre, rng, c,
