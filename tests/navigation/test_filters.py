@@ -1,0 +1,136 @@
+"""The forward filter on seeded simulations that follow the filter's own noise model."""
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from blends.config import FilterConfig
+from blends.data.simulator import consistent_flight
+from blends.navigation import earth
+from blends.navigation.alignment import align
+from blends.navigation.filters import forward_filter, prepare_fixes, record_epochs
+from blends.navigation.state import boxminus, boxplus
+
+CONFIG = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.5, gnss_sigma_vertical_m=1.0)
+N_RUNS = 6
+DURATION = 150.0
+OUTAGE = (80.0, 90.0)  # seconds after the first IMU sample
+SETTLE = 30.0  # alignment transient excluded from the consistency figures
+
+
+def true_states(flight, t):
+    tr = flight.truth
+    p = np.column_stack([np.interp(t, tr.t, tr.p_ned[:, j]) for j in range(3)])
+    x = np.zeros((t.size, 16))
+    x[:, 0], x[:, 1], x[:, 2] = earth.ned_to_geodetic(p, flight.ref)
+    x[:, 3:6] = np.column_stack([np.interp(t, tr.t, tr.v_ned[:, j]) for j in range(3)])
+    x[:, 6:10] = tr.q_nb[np.clip(np.searchsorted(tr.t, t), 0, tr.t.size - 1)]
+    bias = flight.meta["truth_imu_bias"]
+    idx = np.clip(np.searchsorted(bias["t"], t), 0, bias["t"].size - 1)
+    x[:, 10:13] = bias["accel"][idx]
+    x[:, 13:16] = bias["gyro"][idx]
+    return x
+
+
+@pytest.fixture(scope="module")
+def monte_carlo():
+    runs = []
+    for seed in range(N_RUNS):
+        flight = consistent_flight(DURATION, CONFIG, seed + 100, motion="mixed")
+        t0 = flight.t0
+        res = forward_filter(flight.imu, flight.gnss, CONFIG,
+                             outages=((t0 + OUTAGE[0], t0 + OUTAGE[1]),))
+        r = res.records
+        err = boxminus(true_states(flight, r.t), boxplus(r.x_post, r.dx_post))
+        runs.append((flight, res, err))
+    return runs
+
+
+def test_mean_nees_of_the_15_states_in_the_chi_square_band(monte_carlo):
+    means = []
+    for flight, res, err in monte_carlo:
+        r = res.records
+        m = r.t > flight.t0 + SETTLE
+        means.append(np.mean(np.einsum("ki,kij,kj->k", err[m], np.linalg.inv(r.P_post[m]),
+                                       err[m])))
+    # Each run's time average is at least as concentrated as one chi2(15) draw.
+    lo, hi = chi2.ppf([0.025, 0.975], 15 * N_RUNS) / N_RUNS
+    assert lo < np.mean(means) < hi, means
+
+
+def test_normalized_innovations_and_error_over_sigma_about_one(monte_carlo):
+    nis, ratio = [], []
+    for flight, res, err in monte_carlo:
+        r = res.records
+        used = r.has_fix & ~r.rejected & (r.t > flight.t0 + SETTLE)
+        nis.append(np.einsum("ki,kij,kj->k", r.innovation[used], np.linalg.inv(r.S[used]),
+                             r.innovation[used]) / 3.0)
+        m = r.t > flight.t0 + SETTLE
+        ratio.append(err[m, :3] / np.sqrt(np.einsum("kii->ki", r.P_post[m])[:, :3]))
+        assert r.n_rejected <= 0.01 * np.count_nonzero(r.has_fix)
+    assert np.sqrt(np.mean(np.concatenate(nis))) == pytest.approx(1.0, abs=0.1)
+    assert np.sqrt(np.mean(np.concatenate(ratio) ** 2)) == pytest.approx(1.0, abs=0.25)
+
+
+def test_bias_estimates_within_three_sigma_at_the_end(monte_carlo):
+    z = np.concatenate([np.abs(err[-1, 9:]) / np.sqrt(np.diag(res.records.P_post[-1])[9:])
+                        for _, res, err in monte_carlo])
+    assert np.mean(z < 3.0) >= 0.95, z
+
+
+def test_outage_error_grows_and_is_pulled_back(monte_carlo):
+    before, end, after, sig_end, sig_before = [], [], [], [], []
+    for flight, res, err in monte_carlo:
+        t = res.records.t - flight.t0
+        horiz = np.hypot(err[:, 0], err[:, 1])
+        sig_h = np.sqrt(res.records.P_post[:, 0, 0] + res.records.P_post[:, 1, 1])
+        i_before = np.searchsorted(t, OUTAGE[0]) - 1
+        i_end = np.searchsorted(t, OUTAGE[1]) - 1
+        i_after = np.searchsorted(t, OUTAGE[1] + 3.0)
+        before.append(horiz[i_before - 10:i_before + 1])
+        end.append(horiz[i_end])
+        after.append(horiz[i_after])
+        sig_before.append(sig_h[i_before])
+        sig_end.append(sig_h[i_end])
+        inside = (t >= OUTAGE[0]) & (t < OUTAGE[1])
+        assert not np.any(res.records.has_fix[inside])
+        assert np.all(np.diff(sig_h[inside]) > 0)  # uncertainty grows without fixes
+    rms = lambda a: float(np.sqrt(np.mean(np.square(a))))  # noqa: E731
+    assert rms(end) > 1.5 * rms(before)
+    assert np.mean(sig_end) > 1.5 * np.mean(sig_before)
+    assert rms(after) < 0.5 * rms(end)  # pulled back within 3 s of the first fix
+
+
+def test_epochs_cover_gaps_at_the_record_interval():
+    fix_t = np.r_[np.arange(0.2, 10.0, 0.2), np.arange(20.0, 30.0, 0.2)]
+    epochs = record_epochs(fix_t, 0.0, 30.0, 0.2)
+    gap = epochs[(epochs > 10.0) & (epochs < 20.0)]
+    np.testing.assert_allclose(np.diff(gap), 0.2, atol=1e-9)
+    assert np.all(np.isin(fix_t, epochs))
+
+
+def test_latency_and_outages_in_fix_preparation():
+    flight = consistent_flight(40.0, CONFIG, 3, motion="hover")
+    cfg = FilterConfig(gnss_latency_s=0.1)
+    fixes = prepare_fixes(flight.gnss, cfg, ((flight.t0 + 10.0, flight.t0 + 15.0),))
+    shifted = flight.gnss.t - 0.1
+    assert fixes.n_withheld == np.count_nonzero((shifted >= flight.t0 + 10.0)
+                                                & (shifted < flight.t0 + 15.0))
+    assert np.all(np.isin(fixes.t, shifted))
+
+
+@pytest.mark.parametrize("yaw_deg", [-170.0, -90.0, 0.0, 45.0, 135.0])
+def test_heading_alignment_from_motion_at_any_true_heading(yaw_deg):
+    flight = consistent_flight(90.0, CONFIG, 7, motion="figure8", initial_yaw_deg=yaw_deg)
+    fixes = prepare_fixes(flight.gnss, CONFIG)
+    from blends.data.flight import PositionFixes
+
+    a = align(flight.imu, PositionFixes(fixes.t, fixes.lat, fixes.lon, fixes.alt,
+                                        fixes.var_ned), CONFIG)
+    assert a.heading_source == "motion"
+    q_true = flight.truth.q_nb[0]
+    x_true = a.x0.copy()
+    x_true[6:10] = q_true
+    psi = boxminus(x_true, a.x0)[6:9]
+    assert abs(np.degrees(psi[2])) < 2.0 * np.degrees(a.sigma0[8])
+    assert np.degrees(np.hypot(psi[0], psi[1])) < 2.0
