@@ -290,6 +290,7 @@ def simulate_flight(plan: FlightPlan, config: SimulatorConfig | None, rng, *,
     tau_truth = first + period * np.arange(int(math.floor((plan.duration_s - first) / period))
                                            + 1)
     truth = _truth(traj, tau_truth, plan.t_start, ref)
+    rtk = rtk.select(rtk.t <= truth.t[-1])  # truth spans every RTK epoch
 
     meta = {
         "split": plan.split,
@@ -467,13 +468,15 @@ def campaign_plans(config=None, *, seed: int | None = None, quick: bool = False,
 
 def _file_truth(flight: Flight) -> Flight:
     """The flight as the files hold it: truth attitude relative to the ENU (here NED)
-    frame at the reference point, as INSANE defines it, instead of the local level."""
+    frame at the reference point, as INSANE defines it, instead of the local level. The
+    velocity (not a file column; the writer derives the RTK velocity columns from it)
+    stays in the local level, as a receiver reports it."""
     tr = flight.truth
     lat, lon, _ = earth.ned_to_geodetic(tr.p_ned, flight.ref)
     r_n0e = earth.dcm_ecef_to_ned(flight.ref[0], flight.ref[1])
     r_ne = earth.dcm_ecef_to_ned(lat, lon)
     dcm = r_n0e[None] @ np.swapaxes(r_ne, -1, -2) @ quat_to_dcm(tr.q_nb)
-    truth = GroundTruth(tr.t, tr.p_ned, dcm_to_quat(dcm), None)
+    truth = GroundTruth(tr.t, tr.p_ned, dcm_to_quat(dcm), tr.v_ned)
     return dataclasses.replace(flight, truth=truth)
 
 
