@@ -84,7 +84,8 @@ class FilterConfig:
     max_imu_gap_s: float = 0.05  # IMU intervals above this are reported
     static_duration_s: float = 2.0  # leading rest used for roll/pitch alignment
     initial_heading_deg: float | None = None  # known heading; None aligns in motion
-    heading_alignment_window_s: float = 30.0
+    heading_alignment_window_s: float = 30.0  # after the vehicle first leaves the pad
+    heading_bank: int = 12  # candidate headings of the filter bank (0: motion fit only)
     initial_sigma_position_m: float = 3.0
     initial_sigma_velocity_m_s: float = 0.5
     initial_sigma_tilt_deg: float = 2.0
@@ -135,6 +136,7 @@ class Config:
     # A lambda: BlendsConfig is defined after this class (appended section).
     blends: BlendsConfig = dataclasses.field(default_factory=lambda: BlendsConfig())
     simulator: SimulatorConfig = dataclasses.field(default_factory=lambda: SimulatorConfig())
+    experiment: ExperimentConfig = dataclasses.field(default_factory=lambda: ExperimentConfig())
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
@@ -524,4 +526,33 @@ class SimulatorConfig:
     gnss: SimGnssConfig = dataclasses.field(default_factory=SimGnssConfig)
     rtk: SimRtkConfig = dataclasses.field(default_factory=SimRtkConfig)
     campaign: SimCampaignConfig = dataclasses.field(default_factory=SimCampaignConfig)
+
+
+# --------------------------------------------------------------------------- experiment
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """Training data, labels and the evaluation protocol (DESIGN sections 8 and 10)."""
+
+    # "rtk_tfs": the seed paper's labels (TFS with the RTK fixes as measurements);
+    # "truth": the ground-truth poses (simulation; velocity differentiated if absent).
+    label_source: str = "rtk_tfs"
+    rtk_lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # RTK antenna, body FRD
+    train_realizations: int = 4  # outage realizations per training flight (cached)
+    train_outage_lengths_s: tuple[float, ...] = (10.0, 30.0, 60.0)
+    outage_margin_s: float = 20.0  # outages stay this far from the ends of a flight
+    test_outage_s: float = 10.0  # the seed paper's protocol: one outage per test flight
+    monte_carlo: int = 20  # random outage placements per flight and length
+    outage_lengths_s: tuple[float, ...] = (10.0, 30.0, 60.0)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.label_source not in ("rtk_tfs", "truth"):
+            raise ConfigError(f"experiment.label_source: {self.label_source!r}; expected "
+                              "'rtk_tfs' or 'truth'")
+        if self.train_realizations < 1 or self.monte_carlo < 0:
+            raise ConfigError("experiment: train_realizations >= 1 and monte_carlo >= 0")
+        if min(self.train_outage_lengths_s + self.outage_lengths_s + (self.test_outage_s,)) <= 0:
+            raise ConfigError("experiment: outage lengths must be > 0 s")
 

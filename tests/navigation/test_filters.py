@@ -134,3 +134,15 @@ def test_heading_alignment_from_motion_at_any_true_heading(yaw_deg):
     psi = boxminus(x_true, a.x0)[6:9]
     assert abs(np.degrees(psi[2])) < 2.0 * np.degrees(a.sigma0[8])
     assert np.degrees(np.hypot(psi[0], psi[1])) < 2.0
+
+
+@pytest.mark.parametrize("yaw_deg", [-120.0, 30.0, 160.0])
+def test_filter_bank_picks_a_heading_near_the_truth(yaw_deg):
+    # Straight legs with a rotating yaw give the closed-form fit nothing; the bank must.
+    flight = consistent_flight(100.0, CONFIG, 21, motion="lawnmower", initial_yaw_deg=yaw_deg)
+    res = forward_filter(flight.imu, flight.gnss, CONFIG)
+    x_true = res.alignment.x0.copy()
+    x_true[6:10] = flight.truth.q_nb[0]
+    psi = boxminus(x_true, res.alignment.x0)[6:9]
+    assert abs(np.degrees(psi[2])) < 20.0
+    assert res.alignment.heading_source in ("motion", "bank")

@@ -28,10 +28,43 @@ class AlignmentError(RuntimeError):
 class Alignment:
     x0: np.ndarray  # nominal state at imu.t[0]
     sigma0: np.ndarray  # (15,) initial error sigmas
-    heading_source: str  # "given", "motion" or "none"
+    heading_source: str  # "given", "motion", "bank" or "none"
     heading_quality: float  # 0..1, agreement of the motion fit
     static_accel_std: float  # m/s^2 over the leading rest window
     warnings: list[str]
+    roll: float
+    pitch: float
+    gyro_rest: np.ndarray  # mean gyro over the rest window
+    pad: tuple[float, float, float]  # antenna position at rest (lat, lon, h)
+    lever_arm_m: tuple[float, float, float]
+    t_leave: float | None  # when the GNSS first shows the vehicle off the pad
+
+    def with_heading(self, yaw: float, sigma: float, source: str) -> Alignment:
+        """The same alignment with another initial heading (rad) and its sigma."""
+        x0, sigma0 = _initial_state(self.roll, self.pitch, yaw, self.gyro_rest, self.pad,
+                                    self.lever_arm_m, self.sigma0)
+        sigma0[8] = sigma
+        return dataclasses.replace(self, x0=x0, sigma0=sigma0, heading_source=source)
+
+
+def _initial_state(roll, pitch, yaw, gyro_rest, pad, lever_arm_m, sigma0):
+    dcm = rotation.euler_to_dcm(roll, pitch, yaw)
+    # The gyro turn-on bias is the rest-window mean less the Earth rate it also senses.
+    bg = gyro_rest - dcm.T @ earth.earth_rate_n(pad[0])
+    lat, lon, h = earth.ned_to_geodetic(-(dcm @ np.asarray(lever_arm_m)), pad)
+    x0 = make_state(float(lat), float(lon), float(h), np.zeros(3), rotation.dcm_to_quat(dcm),
+                    bg=bg)
+    return x0, np.array(sigma0, dtype=float)
+
+
+def leave_time(fixes: PositionFixes, t_rest_end: float, distance_m: float = 3.0):
+    """First fix time after the rest window at least ``distance_m`` off the pad, or None."""
+    p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt,
+                                  (fixes.lat[0], fixes.lon[0], fixes.alt[0]))[:, :2]
+    at_rest = fixes.t <= t_rest_end
+    p_pad = p_fix[at_rest].mean(axis=0) if np.any(at_rest) else p_fix[0]
+    away = (fixes.t > t_rest_end) & (np.linalg.norm(p_fix - p_pad, axis=1) > distance_m)
+    return float(fixes.t[np.argmax(away)]) if np.any(away) else None
 
 
 def _level(accel_mean: np.ndarray) -> tuple[float, float]:
@@ -51,13 +84,11 @@ def _motion_heading(imu: ImuData, fixes: PositionFixes, roll: float, pitch: floa
     residual tilt (accelerometer bias). Rz(yaw) is the heading offset of the whole
     gyro-propagated attitude, hence the heading at the start.
     """
-    p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt, ref)[:, :2]
-    at_rest = fixes.t <= t_rest_end
-    p_pad = p_fix[at_rest].mean(axis=0) if np.any(at_rest) else p_fix[0]
-    away = (fixes.t > t_rest_end) & (np.linalg.norm(p_fix - p_pad, axis=1) > 3.0)
-    if not np.any(away):
+    t_leave = leave_time(fixes, t_rest_end)
+    if t_leave is None:
         return float("nan"), 0.0
-    t_s = max(t_rest_end, float(fixes.t[np.argmax(away)]) - 3.0)
+    p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt, ref)[:, :2]
+    t_s = max(t_rest_end, t_leave - 3.0)
     x0 = make_state(ref[0], ref[1], ref[2], np.zeros(3),
                     rotation.dcm_to_quat(rotation.euler_to_dcm(roll, pitch, 0.0)), bg=bg)
     before = imu.t <= t_s
@@ -102,7 +133,6 @@ def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig) -> Alignment
         warnings.append(f"the first {config.static_duration_s} s do not look static "
                         f"(accel std {static_std:.2f} m/s^2): roll/pitch alignment degraded")
     roll, pitch = _level(accel_rest.mean(axis=0))
-    # Gyro turn-on bias from the rest window, less the Earth rate it also senses.
     first = fixes.t <= max(fixes.t[0], imu.t[0] + config.static_duration_s)
     ref = (float(np.mean(fixes.lat[first])), float(np.mean(fixes.lon[first])),
            float(np.mean(fixes.alt[first])))
@@ -121,12 +151,6 @@ def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig) -> Alignment
             warnings.append("no horizontal motion in the alignment window: heading unknown")
         elif quality < 0.5:
             warnings.append(f"heading alignment fit is poor (quality {quality:.2f})")
-    dcm = rotation.euler_to_dcm(roll, pitch, yaw)
-    bg = gyro_mean - dcm.T @ earth.earth_rate_n(ref[0])
-    lever_n = dcm @ np.asarray(config.lever_arm_m)
-    lat, lon, h = earth.ned_to_geodetic(-lever_n, ref)
-    x0 = make_state(float(lat), float(lon), float(h), np.zeros(3), rotation.dcm_to_quat(dcm),
-                    bg=bg)
     n_rest = np.count_nonzero(rest)
     dt = float(np.median(np.diff(imu.t)))
     sigma_bg_rest = np.hypot(imu_model.gyro_arw_si / np.sqrt(n_rest * dt),
@@ -140,4 +164,7 @@ def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig) -> Alignment
         [sigma_ba] * 3,
         [sigma_bg_rest] * 3,
     ]
-    return Alignment(x0, sigma0, source, quality, static_std, warnings)
+    x0, sigma0 = _initial_state(roll, pitch, yaw, gyro_mean, ref, config.lever_arm_m, sigma0)
+    return Alignment(x0, sigma0, source, quality, static_std, warnings, roll, pitch, gyro_mean,
+                     ref, tuple(config.lever_arm_m),
+                     leave_time(fixes, imu.t[0] + config.static_duration_s))

@@ -17,6 +17,7 @@ import numpy as np
 
 from blends.config import DEG, FilterConfig
 from blends.data.flight import ImuData, PositionFixes
+from blends.navigation import rotation
 from blends.navigation.alignment import Alignment, align
 from blends.navigation.engine import run_kernel
 from blends.navigation.records import FilterRecords
@@ -112,8 +113,11 @@ def feedback_sigmas(config: FilterConfig) -> np.ndarray:
 
 def run_filter(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.ndarray,
                P0: np.ndarray, config: FilterConfig, t_from: float, t_to: float,
-               dx0: np.ndarray | None = None) -> FilterRecords:
-    """One pass from ``t_from`` (state x0, covariance P0) to ``t_to`` over the epochs."""
+               dx0: np.ndarray | None = None, gate: float | None = None) -> FilterRecords:
+    """One pass from ``t_from`` (state x0, covariance P0) to ``t_to`` over the epochs.
+
+    ``gate`` overrides the configured chi-square threshold (np.inf: accept every fix).
+    """
     t, gyro, accel, node_epoch = build_timeline(imu, epochs, t_from, t_to)
     k = epochs.size
     fix_idx = np.searchsorted(epochs, fixes.t)
@@ -131,7 +135,7 @@ def run_filter(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.nd
                      cols["alt"], var, np.asarray(x0, dtype=float),
                      np.zeros(15) if dx0 is None else np.asarray(dx0, dtype=float),
                      np.asarray(P0, dtype=float), np.asarray(config.lever_arm_m, dtype=float),
-                     _noise_vector(config), config.gating_threshold,
+                     _noise_vector(config), config.gating_threshold if gate is None else gate,
                      1.0 / config.covariance_rate_hz, feedback_sigmas(config))
     names = ("x_prior", "dx_prior", "P_prior", "x_post", "dx_post", "P_post", "Phi", "Qd",
              "correction", "innovation", "S", "rejected")
@@ -157,6 +161,51 @@ def imu_gaps(imu: ImuData, limit_s: float) -> list[tuple[float, float]]:
     return [(float(imu.t[i]), float(dt[i])) for i in idx]
 
 
+def _negative_log_likelihood(records: FilterRecords) -> float:
+    used = records.has_fix
+    nu, S = records.innovation[used], records.S[used]
+    return float(np.sum(np.einsum("ki,kij,kj->k", nu, np.linalg.inv(S), nu))
+                 + np.sum(np.linalg.slogdet(S)[1]))
+
+
+def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
+                   alignment: Alignment, config: FilterConfig) -> Alignment:
+    """Initial heading from a bank of filters: the candidate whose fixes fit best.
+
+    Candidates are the motion fit (if any) and ``heading_bank`` evenly spaced headings,
+    each run with gating off from the start to ``heading_alignment_window_s`` after the
+    vehicle leaves the pad; the one with the smallest innovation negative log-likelihood
+    wins. Every motion a quadrotor flies makes the wrong headings disagree with the fixes
+    sooner or later, including straight legs while the yaw rotates, where the
+    closed-form fit has no information.
+    """
+    n = config.heading_bank
+    if n <= 0 or alignment.heading_source == "given" or alignment.t_leave is None:
+        return alignment
+    t_end = min(float(epochs[-1]), alignment.t_leave + config.heading_alignment_window_s)
+    window = epochs[epochs <= t_end]
+    if window.size < 10:
+        return alignment
+    half_spacing = np.pi / n
+    motion_yaw = rotation.dcm_to_euler(rotation.quat_to_dcm(alignment.x0[6:10]))[2]
+    candidates = ([(float(motion_yaw), config.initial_sigma_heading_deg * DEG, "motion")]
+                  if alignment.heading_source == "motion" else [])
+    candidates += [(2.0 * np.pi * i / n, half_spacing, "bank") for i in range(n)]
+    scores = []
+    for yaw, sigma, _ in candidates:
+        trial = alignment.with_heading(yaw, max(sigma, half_spacing), "bank")
+        rec = run_filter(imu, fixes, window, trial.x0, np.diag(trial.sigma0**2), config,
+                         float(imu.t[0]), float(window[-1]), gate=np.inf)
+        scores.append(_negative_log_likelihood(rec))
+    best = int(np.argmin(scores))
+    yaw, sigma, source = candidates[best]
+    out = alignment.with_heading(yaw, sigma, source)
+    # The bank supersedes the closed-form fit, so its quality warning no longer applies.
+    out.warnings = [w for w in out.warnings if not w.startswith("heading alignment fit")]
+    out.heading_quality = float(np.sort(scores)[1] - scores[best]) if len(scores) > 1 else 0.0
+    return out
+
+
 def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
                    outages: tuple[tuple[float, float], ...] = ()) -> ForwardResult:
     """Align and run the closed-loop forward EKF over the whole IMU span."""
@@ -165,6 +214,7 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     alignment = align(imu, PositionFixes(fixes.t, fixes.lat, fixes.lon, fixes.alt,
                                          fixes.var_ned), config)
     epochs = record_epochs(fixes.t, imu.t[0], imu.t[-1], config.record_interval_s)
+    alignment = select_heading(imu, fixes, epochs, alignment, config)
     P0 = np.diag(alignment.sigma0**2)
     records = run_filter(imu, fixes, epochs, alignment.x0, P0, config, imu.t[0], imu.t[-1])
     return ForwardResult(records, alignment, fixes, epochs, imu_gaps(imu, config.max_imu_gap_s),
