@@ -11,7 +11,8 @@ from blends.navigation.state import NE, boxminus, boxplus, make_state
 def _random_state(rng):
     q = rng.normal(size=4)
     return make_state(rng.uniform(-1.2, 1.2), rng.uniform(-3, 3), rng.uniform(-100, 3000),
-                      rng.normal(size=3) * 5, q, rng.normal(size=3) * 0.1, rng.normal(size=3) * 1e-3)
+                      rng.normal(size=3) * 5, q, rng.normal(size=3) * 0.1,
+                      rng.normal(size=3) * 1e-3)
 
 
 def test_round_trips():
