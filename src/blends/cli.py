@@ -182,6 +182,186 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
                   + f"  ({elapsed:.1f} s)")
 
 
+def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
+    from rich.console import Console
+
+    from blends.evaluation.report import paper_table_rich
+
+    Console(width=max(120, Console().width)).print(paper_table_rich(metrics, title=title))
+
+
+def _epoch_printer(console):
+    def show(epoch, train_loss, val_loss):
+        console.print(f"  epoch {epoch:3d}  train loss {train_loss:.4f}  val loss {val_loss:.4f}")
+    return show
+
+
+@cli.command("train")
+@click.argument("data_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", "model_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for the checkpoint (safetensors weights + JSON).")
+@click.option("--train", "train_runs", default=None, metavar="RUNS",
+              help="Comma-separated training run names (default: campaign.json 'train').")
+@click.option("--val", "val_runs", default=None, metavar="RUNS",
+              help="Comma-separated validation run names (default: campaign.json 'val').")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units).")
+def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
+    """Train BLENDS on INSANE run folders (outages inserted, filters cached)."""
+    import json
+    from pathlib import Path
+
+    from rich.console import Console
+
+    from blends.evaluation.trajectory_io import atomic_open
+    from blends.experiment import train_campaign
+
+    console = Console(stderr=True)
+    config = _load_config(config_file)
+    split = lambda v: [r.strip() for r in v.split(",") if r.strip()] if v else None  # noqa: E731
+    try:
+        with console.status("preparing") as status:
+            result, info = train_campaign(
+                data_dir, model_dir, config, split(train_runs), split(val_runs),
+                progress=lambda msg: status.update(msg),
+                epoch_progress=_epoch_printer(console))
+    except (ValueError, FileNotFoundError) as exc:
+        raise UserError(str(exc)) from exc
+    with atomic_open(Path(model_dir) / "training.json", "w") as fh:
+        json.dump(info, fh, indent=2, default=float)
+    console.print(f"best epoch {info['best_epoch']} (val loss {info['best_val_loss']:.4f}); "
+                  f"samples {info['timings_s']['samples_s']:.1f} s, training "
+                  f"{info['timings_s']['training_s']:.1f} s; model in {model_dir}")
+
+
+@cli.command("smooth")
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--model", "model_dir", required=True, type=click.Path(exists=True,
+                                                                     file_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--outage", "outages", multiple=True, metavar="START:DURATION",
+              help="Withhold GNSS from START for DURATION seconds after the first IMU "
+                   "sample; repeatable.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+def smooth_command(run_dir, model_dir, out_dir, outages, config_file):
+    """Smooth one run with BLENDS; writes blends.csv beside ekf/tfs/rtss.csv."""
+    from pathlib import Path
+
+    from rich.console import Console
+
+    from blends.evaluation.metrics import evaluate_methods
+    from blends.evaluation.trajectory_io import write_trajectory_csvs
+    from blends.experiment import load_model, smooth_flight
+    from blends.learning.checkpoint import CheckpointError
+    from blends.pipeline import absolute_outages
+
+    console = Console(stderr=True)
+    config = _load_config(config_file)
+    try:
+        model = load_model(model_dir)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from exc
+    flight = _load_run(run_dir)
+    try:
+        intervals = absolute_outages(flight, _parse_outages(outages))
+    except ValueError as exc:
+        raise UserError(str(exc)) from exc
+    with console.status(f"{flight.name}: smoothing"):
+        smoothed = smooth_flight(flight, model, config, intervals)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = write_trajectory_csvs(out, smoothed.trajectories, flight.ref)
+    if flight.truth is not None:
+        metrics = evaluate_methods(flight, smoothed.trajectories, intervals,
+                                   timings=smoothed.timings)
+        _print_table({"flights": {flight.name: metrics}})
+    for name, path in paths.items():
+        console.print(f"{name:>6}: {path}  ({smoothed.timings.get(name, 0.0):.2f} s)")
+
+
+def _csv_floats(text, what):
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise UserError(f"{what}: expected comma-separated numbers, got {text!r}") from exc
+
+
+@cli.command("evaluate")
+@click.argument("data_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--model", "model_dir", default=None, type=click.Path(exists=True,
+                                                                    file_okay=False),
+              help="BLENDS checkpoint; without it only EKF, TFS and RTSS are evaluated.")
+@click.option("--out", "report_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--runs", default=None, metavar="RUNS",
+              help="Comma-separated run names (default: the campaign's test split, or all).")
+@click.option("--monte-carlo", "monte_carlo", type=int, default=None,
+              help="Random outage placements per flight and length (default from config).")
+@click.option("--outage-lengths", default=None, metavar="S,S,...",
+              help="Outage lengths in seconds for the Monte Carlo (default 10,30,60).")
+@click.option("--oracle-data", default=None, type=click.Path(exists=True, file_okay=False),
+              help="The oracle variant of the same campaign, shown as the accuracy bound.")
+@click.option("--seed", type=int, default=None, help="Seed of the outage placements.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_lengths,
+                     oracle_data, seed, config_file):
+    """Evaluate on flights with ground truth: paper protocol, Monte Carlo, report."""
+    from rich.console import Console
+
+    from blends.experiment import campaign_runs, evaluate_flights, load_flights, load_model
+    from blends.learning.checkpoint import CheckpointError
+
+    console = Console(stderr=True)
+    config = _load_config(config_file)
+    try:
+        model = load_model(model_dir) if model_dir else None
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from exc
+    campaign = campaign_runs(data_dir)
+    names = ([r.strip() for r in runs.split(",") if r.strip()] if runs
+             else campaign.splits["test"])
+    if not names:
+        raise UserError(f"{data_dir}: no test runs; name them with --runs")
+    lengths = _csv_floats(outage_lengths, "--outage-lengths") if outage_lengths else None
+    flights = [_load_run(campaign.root / n) for n in names]
+    for f in flights:
+        if f.truth is None:
+            raise UserError(f"{f.name}: no ground truth to evaluate against")
+    oracle = {}
+    if oracle_data:
+        oracle = {f.name: f for f in load_flights(campaign_runs(oracle_data), names)}
+    with console.status("evaluating") as status:
+        result = evaluate_flights(flights, model, config, report_dir, oracle_flights=oracle,
+                                  monte_carlo=monte_carlo, outage_lengths=lengths, seed=seed,
+                                  progress=lambda msg: status.update(msg))
+    _print_table(result)
+    console.print(f"report: {report_dir}/report.html, {report_dir}/report.md, "
+                  f"{report_dir}/metrics.json")
+
+
+@cli.command("demo")
+@click.option("--out", "out_dir", default="runs/demo", show_default=True,
+              type=click.Path(file_okay=False))
+@click.option("--seed", type=int, default=None, help="Simulator seed (default from config).")
+@click.option("--quick", is_flag=True,
+              help="Small campaign, few epochs and placements: about two minutes.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+def demo_command(out_dir, seed, quick, config_file):
+    """The whole experiment on the built-in simulated campaign, with the report."""
+    from rich.console import Console
+
+    from blends.experiment import run_demo
+
+    console = Console(stderr=True)
+    config = _load_config(config_file)
+    with console.status("demo") as status:
+        result = run_demo(out_dir, config, seed=seed, quick=quick,
+                          progress=lambda msg: status.update(msg),
+                          epoch_progress=_epoch_printer(console))
+    _print_table(result["metrics"])
+    for line in result["summary_lines"]:
+        console.print(line)
+
+
 def main() -> None:
     try:
         cli(standalone_mode=True)

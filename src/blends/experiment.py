@@ -1,0 +1,373 @@
+"""The experiment: training BLENDS on a campaign, smoothing flights, and evaluating them.
+
+Training follows DESIGN section 8: random GNSS outages are inserted into every training
+flight before the filters run, the filter outputs of each outage realization are
+computed once and kept (cached) for all training epochs, and a validation flight picks
+the checkpoint. Evaluation follows section 10: the seed paper's protocol (one 10 s outage
+at a random place in each test flight) and beyond it Monte Carlo placements, several
+outage lengths, NEES, PCI, the oracle bound and the wall time of every stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from blends.config import Config, to_dict
+from blends.data.flight import Flight
+from blends.data.insane import find_runs, load_campaign, load_insane
+from blends.evaluation import plots
+from blends.evaluation.metrics import (
+    compute_series,
+    drift_by_length,
+    evaluate_methods,
+    run_values,
+    summarize_outage_lengths,
+    summarize_runs,
+)
+from blends.evaluation.report import write_report
+from blends.evaluation.trajectory_io import write_trajectory_csvs
+from blends.learning.checkpoint import load_checkpoint
+from blends.learning.dataset import BlendsSample
+from blends.learning.network import BlendsModel
+from blends.learning.samples import (
+    blends_trajectory,
+    build_sample,
+    label_states,
+    random_outages,
+    rtk_label_trajectory,
+)
+from blends.learning.training import TrainResult, predict, train
+from blends.navigation.records import Trajectory
+from blends.pipeline import run_classical
+
+Progress = Callable[[str], None]
+
+
+def _quiet(_msg: str) -> None:
+    pass
+
+
+# ----------------------------------------------------------------------------- campaigns
+
+
+@dataclasses.dataclass
+class CampaignRuns:
+    """Run folders of a data directory by split (from campaign.json where present)."""
+
+    root: Path
+    splits: dict[str, list[str]]
+    zones: dict[str, int | None]
+
+    def paths(self, names: Sequence[str]) -> list[Path]:
+        return [self.root / n for n in names]
+
+
+def campaign_runs(data_dir: str | Path) -> CampaignRuns:
+    root = Path(data_dir)
+    if (root / "campaign.json").exists():
+        entries = load_campaign(root)
+        splits = {s: [e.name for e in entries if e.split == s] for s in ("train", "val", "test")}
+        return CampaignRuns(root, splits, {e.name: e.zone for e in entries})
+    names = [p.name for p in find_runs(root)]
+    if not names:
+        raise FileNotFoundError(f"{root}: no INSANE run folders and no campaign.json")
+    return CampaignRuns(root, {"train": [], "val": [], "test": names},
+                        {n: None for n in names})
+
+
+def load_flights(runs: CampaignRuns, names: Sequence[str]) -> list[Flight]:
+    flights = []
+    for name in names:
+        flight = load_insane(runs.root / name)
+        if flight.zone is None and runs.zones.get(name) is not None:
+            flight = dataclasses.replace(flight, zone=runs.zones[name])
+        flights.append(flight)
+    return flights
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def flight_samples(flight: Flight, config: Config, outage_sets: Sequence[Sequence[tuple]],
+                   labelled: bool = True) -> list[BlendsSample]:
+    """One sample per outage realization; labels computed once per flight."""
+    exp = config.experiment
+    rtk_labels = None
+    if labelled and exp.label_source == "rtk_tfs":
+        rtk_labels = rtk_label_trajectory(flight, config.filter, exp.rtk_lever_arm_m)
+    samples = []
+    for outages in outage_sets:
+        result = run_classical(flight, config.filter, outages, ("ekf", "tfs"))
+        if not labelled:
+            samples.append(build_sample(result))
+            continue
+        x_label, valid = label_states(flight, result.forward.records.t, exp.label_source,
+                                      config.filter, exp.rtk_lever_arm_m, rtk_labels)
+        samples.append(build_sample(result, x_label, valid))
+    return samples
+
+
+def training_outages(flight: Flight, config: Config, rng: np.random.Generator) -> list[list]:
+    """Outage realizations of a training flight: one outage of a random configured length."""
+    exp = config.experiment
+    sets = []
+    for _ in range(exp.train_realizations):
+        lengths = [L for L in exp.train_outage_lengths_s
+                   if flight.duration_s >= L + 2 * exp.outage_margin_s]
+        if not lengths:
+            sets.append([])
+            continue
+        length = float(rng.choice(lengths))
+        sets.append(random_outages(flight, 1, length, rng, exp.outage_margin_s))
+    return sets
+
+
+def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
+                   train_runs: Sequence[str] | None = None, val_runs: Sequence[str] | None = None,
+                   progress: Progress = _quiet,
+                   epoch_progress: Callable[[int, float, float], None] | None = None
+                   ) -> tuple[TrainResult, dict]:
+    """Train BLENDS on a campaign's training flights; the best checkpoint goes to out_dir."""
+    runs = campaign_runs(data_dir)
+    train_names = list(train_runs or runs.splits["train"])
+    val_names = list(val_runs or runs.splits["val"])
+    if not train_names:
+        raise ValueError(f"{data_dir}: no training runs (give --train or a campaign.json)")
+    rng = np.random.default_rng(config.experiment.seed)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    train_samples, val_samples = [], []
+    for name, flight in zip(train_names, load_flights(runs, train_names), strict=True):
+        progress(f"filters on training flight {name}")
+        train_samples += flight_samples(flight, config, training_outages(flight, config, rng))
+    for name, flight in zip(val_names, load_flights(runs, val_names), strict=True):
+        progress(f"filters on validation flight {name}")
+        val_samples += flight_samples(flight, config, training_outages(flight, config, rng))
+    timings["samples_s"] = time.perf_counter() - start
+    progress(f"training on {len(train_samples)} samples ({len(val_samples)} validation)")
+    result = train(train_samples, val_samples, config, out_dir=out_dir,
+                   progress=epoch_progress, seed=config.blends.seed)
+    timings["training_s"] = result.train_seconds
+    info = {"train_runs": train_names, "val_runs": val_names,
+            "n_train_samples": len(train_samples), "n_val_samples": len(val_samples),
+            "train_epochs_total": int(sum(len(s) for s in train_samples)),
+            "best_epoch": result.best_epoch, "best_val_loss": result.best_val_loss,
+            "timings_s": timings, "history": result.history}
+    return result, info
+
+
+# ----------------------------------------------------------------------------- smoothing
+
+
+@dataclasses.dataclass
+class SmoothedFlight:
+    flight: Flight
+    outages: list[tuple[float, float]]
+    trajectories: dict[str, Trajectory]
+    timings: dict[str, float]
+    sample: BlendsSample
+
+
+def smooth_flight(flight: Flight, model: BlendsModel | None, config: Config,
+                  outages: Sequence[tuple[float, float]]) -> SmoothedFlight:
+    """EKF, TFS, RTSS and (with a model) BLENDS on one flight with the outages applied."""
+    result = run_classical(flight, config.filter, outages)
+    sample = build_sample(result)
+    trajectories = dict(result.trajectories)
+    timings = dict(result.timings)
+    if model is not None:
+        start = time.perf_counter()
+        dx_s, P_s = predict(model, sample)
+        trajectories["blends"] = blends_trajectory(sample, dx_s, P_s)
+        timings["blends"] = time.perf_counter() - start
+    return SmoothedFlight(flight, list(outages), trajectories, timings, sample)
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def _oracle_tfs(oracle_flight: Flight | None, config: Config, outages) -> Trajectory | None:
+    if oracle_flight is None:
+        return None
+    result = run_classical(oracle_flight, config.filter, outages, ("ekf", "tfs"))
+    tr = result.trajectories["tfs"]
+    return dataclasses.replace(tr, method="tfs_oracle")
+
+
+def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, config: Config,
+                     report_dir: str | Path, *, oracle_flights: dict[str, Flight] | None = None,
+                     monte_carlo: int | None = None,
+                     outage_lengths: Sequence[float] | None = None, seed: int | None = None,
+                     extra_timings: dict | None = None, notes: Sequence[str] = (),
+                     progress: Progress = _quiet) -> dict:
+    """The paper's protocol, Monte Carlo placements and outage lengths; writes the report."""
+    exp = config.experiment
+    n_mc = exp.monte_carlo if monte_carlo is None else monte_carlo
+    lengths = tuple(exp.outage_lengths_s if outage_lengths is None else outage_lengths)
+    rng = np.random.default_rng(exp.seed if seed is None else seed)
+    report_dir = Path(report_dir)
+    fig_dir = report_dir / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    oracle_flights = oracle_flights or {}
+    metrics_flights, figures, timings = {}, {}, dict(extra_timings or {})
+    mc_runs: dict[str, list] = {}
+    runs_by_length: dict[float, list] = {float(L): [] for L in lengths}
+    for flight in flights:
+        # The seed paper's protocol: one outage at a random place.
+        progress(f"{flight.name}: paper protocol")
+        outages = random_outages(flight, 1, exp.test_outage_s, rng, exp.outage_margin_s)
+        smoothed = smooth_flight(flight, model, config, outages)
+        trajectories = dict(smoothed.trajectories)
+        oracle = _oracle_tfs(oracle_flights.get(flight.name), config, outages)
+        if oracle is not None:
+            trajectories["tfs_oracle"] = oracle
+        flight_dir = report_dir / flight.name
+        flight_dir.mkdir(parents=True, exist_ok=True)
+        write_trajectory_csvs(flight_dir, smoothed.trajectories, flight.ref)
+        series = compute_series(flight, trajectories)
+        metrics_flights[flight.name] = evaluate_methods(flight, trajectories, outages,
+                                                        timings=smoothed.timings, series=series)
+        timings[flight.name] = smoothed.timings
+        t0 = flight.t0
+        base = fig_dir / flight.name
+        figures[f"{flight.name}: trajectories"] = plots.plot_trajectory(
+            flight, trajectories, outages, f"{base}_trajectory.png")
+        figures[f"{flight.name}: PRMSE improvement over the EKF"] = \
+            plots.plot_prmse_improvement(metrics_flights[flight.name],
+                                         f"{base}_prmse_improvement.png")
+        figures[f"{flight.name}: PCI"] = plots.plot_pci(
+            series, f"{base}_pci.png", t0=t0, outages=outages, flight_name=flight.name,
+            reference="ekf")
+        figures[f"{flight.name}: position error with 3-sigma bounds"] = \
+            plots.plot_position_errors(series, f"{base}_errors.png", t0=t0, outages=outages,
+                                       flight_name=flight.name,
+                                       methods=[m for m in trajectories if m != "tfs_oracle"])
+        figures[f"{flight.name}: NEES"] = plots.plot_nees(
+            series, f"{base}_nees.png", t0=t0, outages=outages, flight_name=flight.name)
+
+        # Beyond the paper: Monte Carlo placements for each outage length.
+        for length in lengths:
+            for i in range(n_mc):
+                progress(f"{flight.name}: {length:g} s outages, placement {i + 1}/{n_mc}")
+                try:
+                    outs = random_outages(flight, 1, length, rng, exp.outage_margin_s)
+                except ValueError:
+                    break
+                sm = smooth_flight(flight, model, config, outs)
+                trs = dict(sm.trajectories)
+                orc = _oracle_tfs(oracle_flights.get(flight.name), config, outs)
+                if orc is not None:
+                    trs["tfs_oracle"] = orc
+                run = evaluate_methods(flight, trs, outs, timings=sm.timings)
+                runs_by_length[float(length)].append(run)
+                if float(length) == float(exp.test_outage_s):
+                    mc_runs.setdefault(flight.name, []).append(run)
+    monte_carlo_summary = {name: summarize_runs(r) for name, r in mc_runs.items() if r}
+    length_summary = summarize_outage_lengths({L: r for L, r in runs_by_length.items() if r})
+    if any(runs_by_length.values()):
+        figures["Maximum horizontal drift against outage length"] = \
+            plots.plot_drift_vs_outage_length(
+                drift_by_length({L: r for L, r in runs_by_length.items() if r}),
+                fig_dir / "drift_vs_length.png",
+                ylabel="max horizontal error in outage [m]",
+                title="Drift against outage length (Monte Carlo)")
+    for name, r in mc_runs.items():
+        figures[f"{name}: Monte Carlo 3D PRMSE"] = plots.plot_monte_carlo(
+            run_values(r, "prmse_3d"), fig_dir / f"{name}_monte_carlo.png",
+            ylabel="3D PRMSE [m]", title=f"{len(r)} placements of a "
+                                          f"{exp.test_outage_s:g} s outage", flight_name=name)
+    metrics = {"flights": metrics_flights}
+    feature_set = model.config.feature_set if model is not None else None
+    write_report(report_dir, metrics, figures, to_dict(config), monte_carlo=monte_carlo_summary,
+                 outage_lengths=length_summary, timings=timings, feature_set=feature_set,
+                 notes=tuple(notes))
+    return {"flights": metrics_flights, "monte_carlo": monte_carlo_summary,
+            "outage_lengths": length_summary, "timings_s": timings}
+
+
+def load_model(model_dir: str | Path) -> BlendsModel:
+    return load_checkpoint(model_dir)
+
+
+# ----------------------------------------------------------------------------- the demo
+
+# The seed paper's figures, to compare against in the demo's closing lines.
+PAPER_3D_IMPROVEMENT_PCT = (16.7, 25.6)
+
+
+def quick_config(config: Config) -> Config:
+    """Fewer epochs, realizations and placements: the demo in about two minutes."""
+    return dataclasses.replace(
+        config,
+        blends=dataclasses.replace(config.blends, epochs=min(config.blends.epochs, 8)),
+        experiment=dataclasses.replace(config.experiment, train_realizations=2, monte_carlo=2,
+                                       outage_lengths_s=(10.0,)))
+
+
+def _campaign(out: Path, config: Config, seed, quick: bool, oracle: bool) -> Path:
+    """Simulate the campaign, or reuse the one already there for the same settings."""
+    import json
+
+    from blends.data.simulator import simulate_campaign
+
+    manifest = out / "campaign.json"
+    if manifest.exists():
+        doc = json.loads(manifest.read_text())
+        want_seed = config.simulator.seed if seed is None else seed
+        if (doc.get("seed") == want_seed and bool(doc.get("quick")) == quick
+                and bool(doc.get("oracle")) == oracle
+                and doc.get("config") == json.loads(json.dumps(to_dict(config.simulator)))):
+            return out
+    simulate_campaign(out, config, seed=seed, quick=quick, oracle=oracle, overwrite=True)
+    return out
+
+
+def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
+             quick: bool = False, progress: Progress = _quiet,
+             epoch_progress: Callable[[int, float, float], None] | None = None) -> dict:
+    """Simulate (or reuse) the campaign and its oracle twin, train, evaluate, report."""
+    out = Path(out_dir)
+    if quick:
+        config = quick_config(config)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    progress("simulating the campaign")
+    data = _campaign(out / "campaign", config, seed, quick, oracle=False)
+    progress("simulating its oracle twin (no systematic GNSS errors)")
+    oracle_dir = _campaign(out / "campaign_oracle", config, seed, quick, oracle=True)
+    timings["simulate_s"] = time.perf_counter() - start
+
+    result, info = train_campaign(data, out / "model", config, progress=progress,
+                                  epoch_progress=epoch_progress)
+    timings["training_samples_s"] = info["timings_s"]["samples_s"]
+    timings["training_s"] = info["timings_s"]["training_s"]
+
+    runs = campaign_runs(data)
+    test_names = runs.splits["test"]
+    flights = load_flights(runs, test_names)
+    oracle = {f.name: f for f in load_flights(campaign_runs(oracle_dir), test_names)}
+    start = time.perf_counter()
+    notes = (f"Training: {info['n_train_samples']} samples from {len(info['train_runs'])} "
+             f"flights, best epoch {info['best_epoch']}, labels: "
+             f"{config.experiment.label_source}.",
+             "tfs_oracle: the TFS on the oracle twin of each test flight (same IMU, GNSS "
+             "without campaign/zone offsets, Gauss-Markov error and latency): the accuracy "
+             "a perfect GNSS bias model could reach.")
+    metrics = evaluate_flights(flights, result.model, config, out / "report",
+                               oracle_flights=oracle, extra_timings=timings, notes=notes,
+                               progress=progress)
+    timings["evaluation_s"] = time.perf_counter() - start
+    lines = [f"report: {out / 'report' / 'report.html'} (and report.md, metrics.json)",
+             "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())]
+    for name, fm in metrics["flights"].items():
+        imp = (fm["methods"].get("blends", {}).get("improvement_pct") or {}).get("3d")
+        if imp is not None:
+            lines.append(f"{name}: BLENDS 3D PRMSE improvement over the EKF {imp:+.1f} % "
+                         f"(seed paper: {PAPER_3D_IMPROVEMENT_PCT[0]} % and "
+                         f"{PAPER_3D_IMPROVEMENT_PCT[1]} % on its two flights)")
+    return {"metrics": metrics, "timings": timings, "training": info, "summary_lines": lines}
