@@ -1,11 +1,24 @@
 """Compiled kernels against their dense references: structured Phi/Qd, composite
-transitions, the sparse Joseph update, the in-place strapdown step, the compiled RTSS."""
+transitions, the sparse Joseph update, the in-place strapdown step, and the compiled TFS
+and RTSS against the numpy smoothers and against themselves run as plain Python.
+
+Run as a script (``python test_kernels.py records.npz out.npz``) it applies the smoother
+kernels to saved records; the twin test runs it with NUMBA_DISABLE_JIT=1.
+"""
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from motion import synthesize
 
-from blends.navigation import rotation
+from blends.config import FilterConfig
+from blends.data.flight import ImuData, PositionFixes
+from blends.navigation import earth, rotation, smoothers
 from blends.navigation.engine import joseph_update, joseph_update_into, run_kernel
 from blends.navigation.error_model import (
     compose_into,
@@ -14,9 +27,11 @@ from blends.navigation.error_model import (
     discretize_into,
     error_dynamics,
 )
+from blends.navigation.filters import backward_filter, forward_filter
 from blends.navigation.measurements import gnss_position_residual
 from blends.navigation.mechanization import strapdown_into, strapdown_step
-from blends.navigation.state import make_state
+from blends.navigation.smoother_kernels import boxminus1, rtss_kernel, tfs_kernel
+from blends.navigation.state import boxminus, make_state
 
 
 def _random_spd(rng, n):
@@ -127,3 +142,112 @@ def test_default_and_record_rate_covariance_agree_with_per_sample():
     for rate in (FilterConfig().covariance_rate_hz, 5.0):
         low = _kernel_priors(t, gyro, accel, x0, epochs, rate)
         np.testing.assert_allclose(np.sqrt(np.einsum("kii->ki", low[2])), sig_hi, rtol=0.01)
+
+
+# --- smoothers ------------------------------------------------------------------------------
+
+TFS_ARGS = ("f_x_post", "f_dx_post", "f_P_post", "b_x_prior", "b_dx_prior", "b_P_prior")
+RTSS_ARGS = ("f_x_post", "f_dx_post", "f_x_prior", "f_dx_prior", "f_P_post", "f_P_prior",
+             "f_Phi")
+
+
+@pytest.fixture(scope="module")
+def chain():
+    """Forward and backward records of a 40 s flight with an outage (closed loop)."""
+    rng = np.random.default_rng(21)
+    t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, 40 * 200)])
+    _, gyro, accel, (lat, lon, h, _, _) = synthesize(t)
+    gyro = gyro + rng.normal(0, 2e-3, gyro.shape) + 1e-3
+    accel = accel + rng.normal(0, 4e-2, accel.shape) + 0.02
+    tg = np.arange(0.1, t[-1], 0.2)
+    ref = (lat[0], lon[0], h[0])
+    ned = np.column_stack([np.interp(tg, t, c) for c in earth.geodetic_to_ned(lat, lon, h, ref).T])
+    glat, glon, gh = earth.ned_to_geodetic(ned + rng.normal(0, 0.5, ned.shape), ref)
+    config = FilterConfig(initial_heading_deg=0.0, static_duration_s=0.5)
+    imu = ImuData(t, gyro, accel)
+    fwd = forward_filter(imu, PositionFixes(tg, glat, glon, gh, np.full((tg.size, 3), 0.25)),
+                         config, outages=((15.0, 25.0),))
+    return fwd.records, backward_filter(imu, fwd, config)
+
+
+def _record_arrays(fwd, bwd):
+    return {f"f_{k}": getattr(fwd, k) for k in ("x_prior", "dx_prior", "P_prior", "x_post",
+                                                 "dx_post", "P_post", "Phi")} | {
+        f"b_{k}": getattr(bwd, k) for k in ("x_prior", "dx_prior", "P_prior")}
+
+
+def _run_kernels(arrays):
+    x_t, P_t, status_t, _ = tfs_kernel(*(arrays[k] for k in TFS_ARGS))
+    x_r, P_r, status_r, _ = rtss_kernel(*(arrays[k] for k in RTSS_ARGS))
+    assert status_t == 0 and status_r == 0
+    return {"tfs_x": x_t, "tfs_P": P_t, "rtss_x": x_r, "rtss_P": P_r}
+
+
+def _assert_same_trajectory(x, P, x_ref, P_ref):
+    # In units of the smoothed sigma: the fusion of a nearly diffuse backward filter is
+    # ill-conditioned, and the numpy TFS itself moves by ~3e-7 sigma when P_b is perturbed
+    # by one ulp; 1e-5 sigma is rounding, any real difference is far larger.
+    sigma = np.sqrt(np.einsum("kii->ki", P_ref))
+    assert np.abs(boxminus(x, x_ref) / sigma).max() < 1e-5
+    np.testing.assert_allclose(P, P_ref, rtol=1e-9, atol=1e-9 * np.abs(P_ref).max())
+
+
+def test_compiled_tfs_equals_numpy_tfs(chain):
+    fwd, bwd = chain
+    compiled = smoothers.tfs(fwd, bwd)
+    plain = smoothers._tfs_numpy(fwd, bwd, smoothers.state.boxplus, smoothers.state.boxminus)
+    assert compiled.meta == plain.meta
+    _assert_same_trajectory(compiled.x, compiled.P, plain.x, plain.P)
+    np.testing.assert_array_equal(compiled.P, np.swapaxes(compiled.P, 1, 2))
+
+
+def test_compiled_rtss_equals_numpy_rtss(chain):
+    fwd, _ = chain
+    compiled = smoothers.rtss(fwd)
+    plain = smoothers._rtss_numpy(fwd)
+    _assert_same_trajectory(compiled.x, compiled.P, plain.x, plain.P)
+    np.testing.assert_array_equal(compiled.x[-1], plain.x[-1])
+
+
+def test_smoother_kernels_equal_their_plain_python_twin(chain, tmp_path):
+    arrays = _record_arrays(*chain)
+    np.savez(tmp_path / "records.npz", **arrays)
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    here = Path(__file__).parent
+    subprocess.run([sys.executable, str(here / "test_kernels.py"), str(tmp_path / "records.npz"),
+                    str(tmp_path / "twin.npz")], check=True, env=env, cwd=here, timeout=600)
+    plain = np.load(tmp_path / "twin.npz")
+    for key, value in _run_kernels(arrays).items():
+        np.testing.assert_allclose(value, plain[key], rtol=1e-9, atol=1e-9, err_msg=key)
+
+
+def test_smoothers_report_non_positive_definite_epochs_as_before(chain):
+    fwd, bwd = chain
+    bad = dataclasses.replace(fwd, P_prior=fwd.P_prior.copy(), P_post=fwd.P_post.copy())
+    bad.P_prior[7, 4, 4] = -1.0
+    with pytest.raises(ValueError, match=r"forward prior covariance is not positive definite "
+                                         r"at epoch\(s\) \[6\]"):
+        smoothers.rtss(bad)
+    bad.P_post[3, 2, 2] = np.nan
+    with pytest.raises(ValueError, match=r"forward covariance P_f is not positive definite "
+                                         r"at epoch\(s\) \[3\]"):
+        smoothers.tfs(bad, bwd)
+
+
+def test_boxminus1_equals_vectorized_boxminus():
+    rng = np.random.default_rng(9)
+    for _ in range(200):
+        x1 = make_state(rng.uniform(-1.2, 1.2), rng.uniform(-np.pi, np.pi), rng.uniform(0, 900),
+                        rng.normal(size=3), rng.normal(size=4), rng.normal(size=3) * 0.1,
+                        rng.normal(size=3) * 1e-3)
+        x2 = x1 + rng.normal(size=16) * np.r_[1e-5, 1e-5, 10.0, [1.0] * 13]
+        x2[1] = x1[1] + rng.choice([0.0, 2 * np.pi, -2 * np.pi]) + rng.normal() * 1e-5
+        x2[6:10] = rng.normal(size=4) if rng.uniform() < 0.3 else x2[6:10]
+        x2[6:10] /= np.linalg.norm(x2[6:10])
+        np.testing.assert_allclose(boxminus1(x1, x2), boxminus(x1, x2), rtol=1e-12,
+                                   atol=1e-9)
+
+
+if __name__ == "__main__":
+    records = dict(np.load(sys.argv[1]))
+    np.savez(sys.argv[2], **_run_kernels(records))

@@ -28,6 +28,7 @@ from blends.navigation.rotation import (
     quat_normalize,
     quat_to_rotvec,
 )
+from blends.navigation.smoother_kernels import rtss_kernel, tfs_kernel
 
 Boxplus = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Boxminus = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -250,6 +251,35 @@ def tfs(
     _check_epochs(forward, backward)
     x_ref = np.asarray(forward.x_post, dtype=float)
     dx_f = np.asarray(forward.dx_post, dtype=float)
+    if (not isinstance(backward, InformationRecords) and _ins_pair(boxplus, boxminus)
+            and _ins_shapes(x_ref, forward.P_post)):
+        # Compiled per-epoch fusion (no stacked temporaries); the numpy path below is its
+        # reference and raises the usual errors if a matrix is not positive definite.
+        x_s, P_s, status, _ = tfs_kernel(*(_f64(a) for a in (
+            x_ref, dx_f, forward.P_post, backward.x_prior, backward.dx_prior,
+            backward.P_prior)))
+        if status == 0:
+            return Trajectory("tfs", np.array(forward.t, dtype=float), x_s, P_s,
+                              meta={"backward_form": "covariance"})
+    return _tfs_numpy(forward, backward, boxplus, boxminus)
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _ins_pair(boxplus: Boxplus, boxminus: Boxminus) -> bool:
+    return boxplus is state.boxplus and boxminus is state.boxminus
+
+
+def _ins_shapes(x: np.ndarray, P: np.ndarray) -> bool:
+    return x.ndim == 2 and x.shape[-1] == state.NX and np.shape(P)[1:] == (state.NE, state.NE)
+
+
+def _tfs_numpy(forward, backward, boxplus, boxminus) -> Trajectory:
+    """Vectorized numpy TFS: the reference of the compiled kernel, and every other case."""
+    x_ref = np.asarray(forward.x_post, dtype=float)
+    dx_f = np.asarray(forward.dx_post, dtype=float)
     if isinstance(backward, InformationRecords):
         I_b = _sym(np.asarray(backward.I_prior, dtype=float))
         offset = boxminus(backward.records.x_prior, x_ref)
@@ -311,6 +341,26 @@ def rtss(
     if n_ep == 0:
         raise ValueError("rtss needs at least one record")
 
+    if _ins_pair(boxplus, boxminus) and _ins_shapes(x_post, P_post):
+        # Compiled recursion with the INS boxplus/boxminus; the numpy loop below is its
+        # reference and raises the usual error if a prior covariance is not PD.
+        x_s, P_s, status, _ = rtss_kernel(*(_f64(a) for a in (
+            x_post, dx_post, x_prior, dx_prior, P_post, P_prior, forward.Phi)))
+        if status == 0:
+            return Trajectory("rtss", np.array(forward.t, dtype=float), x_s, P_s)
+    return _rtss_numpy(forward, boxplus, boxminus)
+
+
+def _rtss_numpy(forward: FilterRecords, boxplus: Boxplus = state.boxplus,
+                boxminus: Boxminus = state.boxminus) -> Trajectory:
+    """RTSS with vectorized gains and a Python loop: the reference of the compiled kernel."""
+    x_post = np.asarray(forward.x_post, dtype=float)
+    dx_post = np.asarray(forward.dx_post, dtype=float)
+    x_prior = np.asarray(forward.x_prior, dtype=float)
+    dx_prior = np.asarray(forward.dx_prior, dtype=float)
+    P_post = np.asarray(forward.P_post, dtype=float)
+    P_prior = np.asarray(forward.P_prior, dtype=float)
+    n_ep = len(forward)
     x_s = np.empty_like(x_post)
     P_s = np.empty_like(P_post)
     x_s[-1] = boxplus(x_post[-1], dx_post[-1])

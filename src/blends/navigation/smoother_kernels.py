@@ -1,0 +1,264 @@
+"""Compiled per-epoch kernels of the TFS and the RTSS on the INS state (16 nominal, 15 error).
+
+:mod:`blends.navigation.smoothers` calls these when the state pair is the INS
+``boxplus``/``boxminus`` of :mod:`blends.navigation.state`; its vectorized numpy code stays
+the reference (any other state space, information-form backward records) and the tests
+compare the two. Each kernel is one loop over the epochs with 15x15 Cholesky factors and
+triangular solves in scalar loops: the same arithmetic as the numpy path (symmetrize,
+Cholesky, forward and backward substitution, ``inv = L^-T L^-1``), without its stacked
+(K, 15, 15) temporaries, so a one-hour flight costs tens of milliseconds and only the
+output arrays in memory.
+
+A matrix that is not finite and positive definite makes a kernel return its epoch and
+stage; the caller then re-runs the numpy path, which raises the usual error naming the
+epochs. With ``NUMBA_DISABLE_JIT=1`` the same source runs as plain Python (the twin).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from blends.navigation.engine import boxplus1
+from blends.navigation.mechanization import radii1
+
+_SMALL_ANGLE = 1e-8
+
+
+@njit(cache=True)
+def boxminus1(x1, x2):
+    """Twin of blends.navigation.state.boxminus for one pair of states."""
+    dx = np.empty(15)
+    lat, h = x2[0], x2[2]
+    r_m, r_n = radii1(lat)
+    d = x1[1] - x2[1]
+    dlon = np.arctan2(np.sin(d), np.cos(d))  # np.angle(np.exp(1j d))
+    dx[0] = (x1[0] - lat) * (r_m + h)
+    dx[1] = dlon * (r_n + h) * np.cos(lat)
+    dx[2] = -(x1[2] - h)
+    for j in range(3):
+        dx[3 + j] = x1[3 + j] - x2[3 + j]
+        dx[9 + j] = x1[10 + j] - x2[10 + j]
+        dx[12 + j] = x1[13 + j] - x2[13 + j]
+    # psi = log(q1 * conj(q2)), shortest rotation, as rotation.quat_to_rotvec.
+    pw, px, py, pz = x1[6], x1[7], x1[8], x1[9]
+    qw, qx, qy, qz = x2[6], -x2[7], -x2[8], -x2[9]
+    w = pw * qw - px * qx - py * qy - pz * qz
+    vx = pw * qx + px * qw + py * qz - pz * qy
+    vy = pw * qy - px * qz + py * qw + pz * qx
+    vz = pw * qz + px * qy - py * qx + pz * qw
+    norm = np.sqrt(w * w + vx * vx + vy * vy + vz * vz)
+    w, vx, vy, vz = w / norm, vx / norm, vy / norm, vz / norm
+    if w < 0.0:
+        w, vx, vy, vz = -w, -vx, -vy, -vz
+    w = min(max(w, -1.0), 1.0)
+    n = np.sqrt(vx * vx + vy * vy + vz * vz)
+    if n < _SMALL_ANGLE:
+        scale = 2.0 / w
+    else:
+        scale = 2.0 * np.arctan2(n, w) / n
+    dx[6] = scale * vx
+    dx[7] = scale * vy
+    dx[8] = scale * vz
+    return dx
+
+
+@njit(cache=True)
+def _cholesky(a, out):
+    """Lower factor of sym(a) into ``out``; False if a is not finite and positive definite."""
+    n = a.shape[0]
+    for i in range(n):
+        for j in range(n):
+            if not np.isfinite(a[i, j]):
+                return False
+    for j in range(n):
+        s = a[j, j]
+        for m in range(j):
+            s -= out[j, m] * out[j, m]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        out[j, j] = d
+        for i in range(j + 1, n):
+            s = 0.5 * (a[i, j] + a[j, i])
+            for m in range(j):
+                s -= out[i, m] * out[j, m]
+            out[i, j] = s / d
+        for i in range(j):
+            out[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _cho_solve_vec(chol, b, out):
+    """(L L^T) x = b, forward then backward substitution."""
+    n = b.size
+    for i in range(n):
+        s = b[i]
+        for m in range(i):
+            s -= chol[i, m] * out[m]
+        out[i] = s / chol[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for m in range(i + 1, n):
+            s -= chol[m, i] * out[m]
+        out[i] = s / chol[i, i]
+
+
+@njit(cache=True)
+def _cho_solve_mat(chol, b, out):
+    """(L L^T) X = B for a matrix B (columns solved together, row by row)."""
+    n, k = b.shape
+    for i in range(n):
+        for c in range(k):
+            out[i, c] = b[i, c]
+        for m in range(i):
+            lim = chol[i, m]
+            if lim != 0.0:
+                for c in range(k):
+                    out[i, c] -= lim * out[m, c]
+        d = chol[i, i]
+        for c in range(k):
+            out[i, c] /= d
+    for i in range(n - 1, -1, -1):
+        for m in range(i + 1, n):
+            lmi = chol[m, i]
+            if lmi != 0.0:
+                for c in range(k):
+                    out[i, c] -= lmi * out[m, c]
+        d = chol[i, i]
+        for c in range(k):
+            out[i, c] /= d
+
+
+@njit(cache=True)
+def _spd_inverse_from_chol(chol, linv, out):
+    """inv(L L^T) = L^-T L^-1 into ``out`` (exactly symmetric); ``linv`` is scratch."""
+    n = chol.shape[0]
+    for j in range(n):
+        for i in range(n):
+            linv[i, j] = 0.0
+        linv[j, j] = 1.0 / chol[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for m in range(j, i):
+                s -= chol[i, m] * linv[m, j]
+            linv[i, j] = s / chol[i, i]
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.0
+            for m in range(j, n):
+                s += linv[m, i] * linv[m, j]
+            out[i, j] = s
+            out[j, i] = s
+
+
+@njit(cache=True)
+def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b):
+    """Two-filter fusion per epoch, covariance-form backward records (see smoothers.tfs).
+
+    dx_b = boxminus(x_b, x_ref) + dx_b_carried; I_f = inv(P_f), I_b = inv(P_b) by their
+    Cholesky factors; P_s = inv(I_f + I_b); dx_s = P_s (I_f dx_f + I_b dx_b);
+    x_s = boxplus(x_ref, dx_s). Returns (x_s, P_s, status, epoch) with status 0 (ok) or
+    1/2/3 when P_f / P_b / I_f + I_b is not positive definite at ``epoch``.
+    """
+    n_ep = x_ref.shape[0]
+    x_s = np.empty((n_ep, 16))
+    P_s = np.empty((n_ep, 15, 15))
+    chol = np.zeros((15, 15))
+    linv = np.zeros((15, 15))
+    info_f = np.zeros((15, 15))
+    info_s = np.zeros((15, 15))
+    vec = np.empty(15)
+    y = np.empty(15)
+    dx_s = np.empty(15)
+    for k in range(n_ep):
+        if not _cholesky(P_f[k], chol):
+            return x_s, P_s, 1, k
+        _spd_inverse_from_chol(chol, linv, info_f)
+        _cho_solve_vec(chol, dx_f[k], vec)
+        if not _cholesky(P_b[k], chol):
+            return x_s, P_s, 2, k
+        _spd_inverse_from_chol(chol, linv, info_s)
+        d_b = boxminus1(x_b[k], x_ref[k])
+        for j in range(15):
+            d_b[j] += dx_b_carried[k, j]
+        _cho_solve_vec(chol, d_b, y)
+        for j in range(15):
+            vec[j] += y[j]
+        for i in range(15):
+            for j in range(15):
+                info_s[i, j] += info_f[i, j]
+        if not _cholesky(info_s, chol):
+            return x_s, P_s, 3, k
+        _spd_inverse_from_chol(chol, linv, P_s[k])
+        _cho_solve_vec(chol, vec, dx_s)
+        x_s[k] = boxplus1(x_ref[k], dx_s)
+    return x_s, P_s, 0, -1
+
+
+@njit(cache=True)
+def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi):
+    """Closed-loop RTS recursion, k = K-2 .. 0 (see smoothers.rtss for the equations).
+
+    G_k^T = inv(P-_{k+1}) Phi_{k+1} P+_k by the Cholesky factor of P-_{k+1};
+    r = boxminus(x_s,{k+1}, x-_{k+1}) - dx-_{k+1}; x_s,k = boxplus(x+_k, dx+_k + G_k r);
+    P_s,k = sym(P+_k + G_k (P_s,{k+1} - P-_{k+1}) G_k^T). Returns (x_s, P_s, status,
+    epoch): status 1 when P-_{k+1} is not positive definite, epoch = k (index into
+    P_prior[1:], as the numpy path names it).
+    """
+    n_ep = x_post.shape[0]
+    x_s = np.empty((n_ep, 16))
+    P_s = np.empty((n_ep, 15, 15))
+    x_s[n_ep - 1] = boxplus1(x_post[n_ep - 1], dx_post[n_ep - 1])
+    P_s[n_ep - 1] = P_post[n_ep - 1]
+    chol = np.zeros((15, 15))
+    b = np.zeros((15, 15))
+    gt = np.zeros((15, 15))
+    gd = np.zeros((15, 15))
+    dx = np.empty(15)
+    for k in range(n_ep - 2, -1, -1):
+        if not _cholesky(P_prior[k + 1], chol):
+            return x_s, P_s, 1, k
+        phi = Phi[k + 1]
+        pp = P_post[k]
+        for i in range(15):  # Phi_{k+1} P+_k, skipping Phi's structural zeros
+            for j in range(15):
+                b[i, j] = 0.0
+            for m in range(15):
+                c = phi[i, m]
+                if c != 0.0:
+                    for j in range(15):
+                        b[i, j] += c * pp[m, j]
+        _cho_solve_mat(chol, b, gt)  # G^T
+        r = boxminus1(x_s[k + 1], x_prior[k + 1])
+        for j in range(15):
+            r[j] -= dx_prior[k + 1, j]
+        for i in range(15):
+            s = 0.0
+            for m in range(15):
+                s += gt[m, i] * r[m]
+            dx[i] = dx_post[k, i] + s
+        x_s[k] = boxplus1(x_post[k], dx)
+        # G (P_s,{k+1} - P-_{k+1}) G^T, symmetric by construction (upper, mirrored).
+        ps1 = P_s[k + 1]
+        pm1 = P_prior[k + 1]
+        for i in range(15):
+            for j in range(15):
+                gd[i, j] = 0.0
+            for m in range(15):
+                g = gt[m, i]
+                if g != 0.0:
+                    for j in range(15):
+                        gd[i, j] += g * (ps1[m, j] - pm1[m, j])
+        out = P_s[k]
+        for i in range(15):
+            for j in range(i, 15):
+                s = 0.0
+                for m in range(15):
+                    s += gd[i, m] * gt[m, j]
+                v = pp[i, j] + s
+                w = pp[j, i] + s
+                out[i, j] = 0.5 * (v + w)
+                out[j, i] = out[i, j]
+    return x_s, P_s, 0, -1
