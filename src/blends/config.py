@@ -206,7 +206,7 @@ class BlendsConfig:
     warmup_fraction: float = 0.05  # of all optimizer steps, linear warm-up
     min_lr_fraction: float = 0.05  # cosine decays to this fraction of the peak rate
     grad_clip_norm: float = 1.0
-    patience_epochs: int = 0  # stop after this many epochs without a better val loss; 0 off
+    patience_epochs: int = 10  # stop after this many epochs without a better val loss; 0 off
     num_threads: int = 1  # torch threads (<= 2); 2 measured up to 4x slower on a busy 2-core box
     seed: int = 0
 
