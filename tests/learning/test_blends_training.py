@@ -119,3 +119,14 @@ def test_context_feature_set_trains(data):
     assert res.model.feature_set == "context" and len(res.model.feature_names) == 282
     dx_s, _ = predict(res.model, data[1][0])
     assert np.all(np.isfinite(dx_s))
+
+
+def test_early_stopping_keeps_initial_tfs_when_nothing_improves(data):
+    # A zero learning rate cannot improve on epoch 0 (the TFS): stop after `patience` epochs.
+    cfg = dataclasses.replace(TINY, epochs=6, learning_rate=0.0, patience_epochs=2)
+    res = train(data[0][:2], data[1][:1], cfg, seed=0)
+    assert res.best_epoch == 0 and len(res.history) - 1 == 2
+    dx_s, P_s = predict(res.model, data[1][0])
+    dx_t, P_t = tfs_fusion(data[1][0])
+    np.testing.assert_array_equal(dx_s, dx_t)
+    np.testing.assert_array_equal(P_s, P_t)
