@@ -208,12 +208,8 @@ def _epoch_printer(console):
               help="YAML or JSON configuration (human units).")
 def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
     """Train BLENDS on INSANE run folders (outages inserted, filters cached)."""
-    import json
-    from pathlib import Path
-
     from rich.console import Console
 
-    from blends.evaluation.trajectory_io import atomic_open
     from blends.experiment import train_campaign
 
     console = Console(stderr=True)
@@ -227,8 +223,6 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
                 epoch_progress=_epoch_printer(console))
     except (ValueError, FileNotFoundError) as exc:
         raise UserError(str(exc)) from exc
-    with atomic_open(Path(model_dir) / "training.json", "w") as fh:
-        json.dump(info, fh, indent=2, default=float)
     console.print(f"best epoch {info['best_epoch']} (val loss {info['best_val_loss']:.4f}); "
                   f"samples {info['timings_s']['samples_s']:.1f} s, training "
                   f"{info['timings_s']['training_s']:.1f} s; model in {model_dir}")

@@ -11,6 +11,7 @@ outage lengths, NEES, PCI, the oracle bound and the wall time of every stage.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -28,9 +29,10 @@ from blends.evaluation.metrics import (
     run_values,
     summarize_outage_lengths,
     summarize_runs,
+    to_jsonable,
 )
 from blends.evaluation.report import write_report
-from blends.evaluation.trajectory_io import write_trajectory_csvs
+from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
 from blends.learning.checkpoint import load_checkpoint
 from blends.learning.dataset import BlendsSample
 from blends.learning.network import BlendsModel
@@ -157,7 +159,11 @@ def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
             "n_train_samples": len(train_samples), "n_val_samples": len(val_samples),
             "train_epochs_total": int(sum(len(s) for s in train_samples)),
             "best_epoch": result.best_epoch, "best_val_loss": result.best_val_loss,
+            "label_source": config.experiment.label_source,
+            "experiment": to_dict(config.experiment), "filter": to_dict(config.filter),
             "timings_s": timings, "history": result.history}
+    with atomic_open(Path(out_dir) / "training.json", "w") as fh:
+        json.dump(to_jsonable(info), fh, indent=2)
     return result, info
 
 
@@ -311,8 +317,6 @@ def quick_config(config: Config) -> Config:
 
 def _campaign(out: Path, config: Config, seed, quick: bool, oracle: bool) -> Path:
     """Simulate the campaign, or reuse the one already there for the same settings."""
-    import json
-
     from blends.data.simulator import simulate_campaign
 
     manifest = out / "campaign.json"

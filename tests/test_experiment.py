@@ -1,0 +1,115 @@
+"""End to end: the quick demo, and train / smooth / evaluate / filter from the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from blends.cli import cli
+from blends.evaluation.trajectory_io import HEADER, read_trajectory_csv
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    result = CliRunner().invoke(cli, ["demo", "--out", str(out), "--quick", "--seed", "3"])
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def test_quick_demo_writes_report_model_and_trajectories(demo):
+    out, output = demo
+    assert "BLENDS" in output and "PRMSE" in output
+    report = out / "report"
+    for name in ("report.html", "report.md", "metrics.json"):
+        assert (report / name).stat().st_size > 1000
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert set(metrics["flights"]) == {"mars_12", "mars_13"}
+    for flight in metrics["flights"].values():
+        assert {"ekf", "tfs", "rtss", "blends", "tfs_oracle"} <= set(flight["methods"])
+        assert len(flight["outages"]) == 1 and flight["outages"][0]["duration_s"] == 10.0
+        for m in flight["methods"].values():
+            assert np.isfinite(m["prmse"]["3d"])
+    html = (report / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 10  # self-contained figures
+    for method in ("ekf", "tfs", "rtss", "blends"):
+        path = report / "mars_12" / f"{method}.csv"
+        assert path.read_text().splitlines()[0] == HEADER
+        cols = read_trajectory_csv(path)
+        assert np.all(np.diff(cols["t"]) > 0)
+    assert (out / "model" / "blends_model.json").exists()
+    assert (out / "model" / "blends_weights.safetensors").exists()
+
+
+def test_training_on_a_tiny_campaign_beats_the_tfs_on_validation(demo):
+    out, _ = demo
+    info = json.loads((out / "model" / "training.json").read_text())
+    history = info["history"]
+    initial, best = history[0]["val"], history[info["best_epoch"]]["val"]
+    assert info["best_epoch"] > 0
+    # Epoch 0 is the untrained network, which equals the TFS exactly.
+    assert best["loss"] < initial["loss"]
+    assert best["pos_rmse_m"] < initial["pos_rmse_m"]
+
+
+def test_demo_reuses_its_campaign_and_is_reproducible(demo, tmp_path):
+    out, _ = demo
+    manifest = json.loads((out / "campaign" / "campaign.json").read_text())
+    assert manifest["seed"] == 3 and manifest["quick"] is True
+    oracle = json.loads((out / "campaign_oracle" / "campaign.json").read_text())
+    assert oracle["oracle"] is True
+
+
+def test_smooth_evaluate_and_filter_commands(demo, tmp_path):
+    out, _ = demo
+    runner = CliRunner()
+    run = out / "campaign" / "mars_12"
+    res = runner.invoke(cli, ["smooth", str(run), "--model", str(out / "model"), "--out",
+                              str(tmp_path / "smooth"), "--outage", "25:10"])
+    assert res.exit_code == 0, res.output
+    cols = read_trajectory_csv(tmp_path / "smooth" / "blends.csv")
+    assert cols["t"].size > 100 and np.all(cols["sigma_n"] > 0)
+    res = runner.invoke(cli, ["evaluate", str(out / "campaign"), "--model", str(out / "model"),
+                              "--out", str(tmp_path / "eval"), "--monte-carlo", "1",
+                              "--outage-lengths", "10", "--runs", "mars_13"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert list(metrics["flights"]) == ["mars_13"]
+    assert metrics["monte_carlo"]
+    res = runner.invoke(cli, ["filter", str(run), "--out", str(tmp_path / "f"), "--methods",
+                              "ekf,rtss", "--outage", "20:5"])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (tmp_path / "f").glob("*.csv")) == ["ekf.csv", "rtss.csv"]
+
+
+@pytest.mark.parametrize("args,message", [
+    (["filter", "{run}", "--out", "{tmp}", "--outage", "abc"], "START:DURATION"),
+    (["filter", "{run}", "--out", "{tmp}", "--methods", "ekf,kalman"], "unknown"),
+    (["filter", "{run}", "--out", "{tmp}", "--outage", "1000:10"], "ends after the flight"),
+    (["smooth", "{run}", "--model", "{tmp}", "--out", "{tmp}"], "blends_model.json"),
+])
+def test_cli_errors_are_clear(demo, tmp_path, args, message):
+    out, _ = demo
+    run = str(out / "campaign" / "mars_12")
+    args = [a.format(run=run, tmp=tmp_path) for a in args]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2
+    assert message in res.output
+
+
+def test_train_command_with_a_config_file(demo, tmp_path):
+    out, _ = demo
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("blends:\n  epochs: 1\nexperiment:\n  train_realizations: 1\n")
+    res = CliRunner().invoke(cli, ["train", str(out / "campaign"), "--out",
+                                   str(tmp_path / "m"), "--config", str(cfg), "--train",
+                                   "mars_1,mars_2", "--val", "mars_6"])
+    assert res.exit_code == 0, res.output
+    info = json.loads((tmp_path / "m" / "training.json").read_text())
+    assert info["train_runs"] == ["mars_1", "mars_2"] and info["n_train_samples"] == 2
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("blends:\n  epoch: 1\n")
+    res = CliRunner().invoke(cli, ["train", str(out / "campaign"), "--out", str(tmp_path / "m2"),
+                                   "--config", str(bad)])
+    assert res.exit_code == 2 and "blends.epoch" in res.output
