@@ -95,7 +95,7 @@ class FilterConfig:
     feedback_bias_sigma_factor: float = 3.0  # times the prior bias sigma
     # The backward filter starts with no information: its covariance is this factor
     # times the forward initial covariance (the TFS is tested not to depend on it).
-    backward_diffuse_scale: float = 1e6
+    backward_diffuse_scale: float = 1e8
 
     @property
     def gating_threshold(self) -> float:

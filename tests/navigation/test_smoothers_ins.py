@@ -1,0 +1,115 @@
+"""TFS and RTSS on INS flights that follow the filter's own noise model."""
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from blends.config import FilterConfig
+from blends.data.simulator import consistent_flight
+from blends.navigation import earth
+from blends.navigation.filters import backward_filter, forward_filter
+from blends.navigation.smoothers import rtss, tfs
+from blends.navigation.state import boxminus, boxplus
+from blends.pipeline import ekf_trajectory
+
+CONFIG = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.5, gnss_sigma_vertical_m=1.0)
+N_RUNS = 5
+OUTAGE = (70.0, 80.0)
+ENDS = 25.0  # seconds at each end excluded where a smoother lacks one of its two sides
+
+
+def _truth_nav(flight, t):
+    tr = flight.truth
+    p = np.column_stack([np.interp(t, tr.t, tr.p_ned[:, j]) for j in range(3)])
+    x = np.zeros((t.size, 16))
+    x[:, 0], x[:, 1], x[:, 2] = earth.ned_to_geodetic(p, flight.ref)
+    x[:, 3:6] = np.column_stack([np.interp(t, tr.t, tr.v_ned[:, j]) for j in range(3)])
+    x[:, 6:10] = tr.q_nb[np.clip(np.searchsorted(tr.t, t), 0, tr.t.size - 1)]
+    return x
+
+
+@pytest.fixture(scope="module")
+def runs():
+    out = []
+    for seed in range(N_RUNS):
+        flight = consistent_flight(140.0, CONFIG, 200 + seed, motion="mixed")
+        t0 = flight.t0
+        fwd = forward_filter(flight.imu, flight.gnss, CONFIG,
+                             outages=((t0 + OUTAGE[0], t0 + OUTAGE[1]),))
+        bwd = backward_filter(flight.imu, fwd, CONFIG)
+        traj = {"ekf": ekf_trajectory(fwd.records), "tfs": tfs(fwd.records, bwd),
+                "rtss": rtss(fwd.records)}
+        truth = _truth_nav(flight, fwd.records.t)
+        errors = {m: boxminus(truth, tr.x)[:, :9] for m, tr in traj.items()}
+        out.append((flight, fwd, bwd, traj, errors))
+    return out
+
+
+def test_smoothed_covariances_are_no_larger_than_the_forward_ones(runs):
+    for _, fwd, _, traj, _ in runs:
+        for m in ("tfs", "rtss"):
+            diff = fwd.records.P_post - traj[m].P
+            assert np.linalg.eigvalsh(diff).min() > -1e-9 * np.abs(fwd.records.P_post).max()
+
+
+def test_tfs_and_rtss_agree_away_from_the_ends(runs):
+    for flight, fwd, _, traj, _ in runs:
+        t = fwd.records.t - flight.t0
+        inner = (t > ENDS) & (t < t[-1] - ENDS)
+        d = boxminus(traj["tfs"].x[inner], traj["rtss"].x[inner])[:, :3]
+        sigma = np.sqrt(np.einsum("kii->ki", traj["rtss"].P[inner])[:, :3])
+        # They differ only by linearization: RTSS keeps the forward filter's early
+        # nominal (heading still converging), the TFS has a second, independent one.
+        ratio = np.abs(d) / sigma
+        assert np.sqrt(np.mean(ratio**2)) < 0.2
+        assert ratio.max() < 1.0
+
+
+def test_rtss_end_epoch_equals_the_forward_filter(runs):
+    for _, fwd, _, traj, _ in runs:
+        r = fwd.records
+        np.testing.assert_allclose(traj["rtss"].x[-1], boxplus(r.x_post[-1], r.dx_post[-1]))
+        np.testing.assert_array_equal(traj["rtss"].P[-1], r.P_post[-1])
+
+
+def test_inside_the_outage_the_smoothers_beat_the_ekf(runs):
+    for flight, fwd, _, _, errors in runs:
+        t = fwd.records.t - flight.t0
+        inside = (t >= OUTAGE[0]) & (t < OUTAGE[1])
+        rms = {m: np.sqrt(np.mean(np.sum(e[inside, :3] ** 2, axis=1))) for m, e in errors.items()}
+        assert rms["tfs"] < 0.5 * rms["ekf"]
+        assert rms["rtss"] < 0.5 * rms["ekf"]
+
+
+def test_mean_nees_of_both_smoothers_in_the_chi_square_band(runs):
+    lo, hi = chi2.ppf([0.025, 0.975], 9 * N_RUNS) / N_RUNS
+    for m in ("tfs", "rtss"):
+        means = []
+        for flight, fwd, _, traj, errors in runs:
+            t = fwd.records.t - flight.t0
+            inner = (t > ENDS) & (t < t[-1] - ENDS)
+            e = errors[m][inner]
+            P = traj[m].P[inner][:, :9, :9]
+            means.append(np.mean(np.einsum("ki,kij,kj->k", e, np.linalg.inv(P), e)))
+        assert lo < np.mean(means) < hi, (m, means)
+
+
+def test_tfs_does_not_depend_on_the_diffuse_scale(runs):
+    flight, fwd, bwd, traj, _ = runs[0]
+    wide = backward_filter(flight.imu, fwd, CONFIG,
+                           diffuse_scale=100.0 * CONFIG.backward_diffuse_scale)
+    other = tfs(fwd.records, wide)
+    d = boxminus(other.x, traj["tfs"].x)[:, :3]
+    # Measured floor about 2e-6 m (float64 conditioning of the diffuse covariance).
+    assert np.abs(d).max() < 1e-5
+
+
+def test_rts_residual_must_use_the_prior_nominal(runs):
+    # Forming the residual against the posterior nominal at k+1 double-counts the update
+    # there; it must show up as a clearly worse smoother on a closed-loop INS.
+    _, fwd, _, traj, errors = runs[0]
+    r = fwd.records
+    naive = type(r)(**{**r.__dict__, "x_prior": r.x_post, "dx_prior": r.dx_post})
+    bad = rtss(naive)
+    d = boxminus(bad.x, traj["rtss"].x)[:, :3]
+    assert np.sqrt(np.mean(d**2)) > 0.05
