@@ -16,6 +16,7 @@ CONFIG = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.5, gnss_sigm
 N_RUNS = 5
 OUTAGE = (70.0, 80.0)
 ENDS = 25.0  # seconds at each end excluded where a smoother lacks one of its two sides
+SETTLED = 50.0  # take-off and heading convergence of the forward filter are over
 
 
 def _truth_nav(flight, t):
@@ -55,7 +56,7 @@ def test_smoothed_covariances_are_no_larger_than_the_forward_ones(runs):
 def test_tfs_and_rtss_agree_away_from_the_ends(runs):
     for flight, fwd, _, traj, _ in runs:
         t = fwd.records.t - flight.t0
-        inner = (t > ENDS) & (t < t[-1] - ENDS)
+        inner = (t > SETTLED) & (t < t[-1] - ENDS)
         d = boxminus(traj["tfs"].x[inner], traj["rtss"].x[inner])[:, :3]
         sigma = np.sqrt(np.einsum("kii->ki", traj["rtss"].P[inner])[:, :3])
         # They differ only by linearization: RTSS keeps the forward filter's early
