@@ -10,10 +10,23 @@ from blends.cli import cli
 from blends.evaluation.trajectory_io import HEADER, read_trajectory_csv
 
 
+# A campaign whose GNSS error has one systematic part shared by every flight (no zone
+# offsets): what BLENDS must learn, so its validation loss must beat the TFS's.
+SHARED_OFFSET = """
+simulator:
+  gnss:
+    campaign_offset_m: [1.5, -1.2, 2.0]
+    zone_offset_sigma_m: [0.0, 0.0, 0.0]
+"""
+
+
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    result = CliRunner().invoke(cli, ["demo", "--out", str(out), "--quick", "--seed", "3"])
+    cfg = out / "shared_offset.yaml"
+    cfg.write_text(SHARED_OFFSET)
+    result = CliRunner().invoke(cli, ["demo", "--out", str(out), "--quick", "--seed", "3",
+                                      "--config", str(cfg)])
     assert result.exit_code == 0, result.output
     return out, result.output
 

@@ -76,8 +76,10 @@ class FilterConfig:
     gnss_sigma_horizontal_m: float = 1.5
     gnss_sigma_vertical_m: float = 3.0
     gnss_sigma_floor_m: float = 0.3
-    gnss_latency_s: float = 0.0
-    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # antenna in body FRD
+    # Defaults of the INSANE PX4 platform: EKF2_GPS_DELAY 110 ms, and the antenna 0.21 m
+    # above the IMU as the dataset authors assume (insane-format.md 4.1, 2.8).
+    gnss_latency_s: float = 0.11
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, -0.21)  # antenna in body FRD
     gating_probability: float = 0.9999  # chi-square gate on the 3-D innovation
     covariance_rate_hz: float = 50.0  # error-covariance propagation rate (<= IMU rate)
     record_interval_s: float = 0.2  # records while GNSS is absent, at this interval
@@ -90,9 +92,10 @@ class FilterConfig:
     initial_sigma_velocity_m_s: float = 0.5
     initial_sigma_tilt_deg: float = 2.0
     initial_sigma_heading_deg: float = 10.0
-    # Blocks are fed back into the nominal state once their sigma is below these.
-    feedback_max_sigma_attitude_deg: float = 5.0
-    feedback_bias_sigma_factor: float = 3.0  # times the prior bias sigma
+    # The backward filter feeds attitude and biases back into its nominal state once
+    # their sigma is below these (the forward filter always feeds everything back).
+    backward_feedback_max_sigma_attitude_deg: float = 1.0
+    backward_feedback_bias_sigma_factor: float = 1.0  # times the prior bias sigma
     # The backward filter starts with no information: its covariance is this factor
     # times the forward initial covariance (the TFS is tested not to depend on it).
     backward_diffuse_scale: float = 1e8

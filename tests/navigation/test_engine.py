@@ -65,8 +65,10 @@ def test_compiled_kernel_equals_numpy_twin(tmp_path):
     subprocess.run([sys.executable, str(here / "twin_scenario.py"), str(out)], check=True,
                    env=env, cwd=here, timeout=600)
     plain = np.load(out)
+    # Rounding differs (fused multiply-adds, summation order); the backward filter's
+    # diffuse start amplifies it to about 1e-8 in its early epochs.
     for key, value in compiled.items():
-        np.testing.assert_allclose(value, plain[key], rtol=1e-9, atol=1e-9, equal_nan=True,
+        np.testing.assert_allclose(value, plain[key], rtol=1e-7, atol=1e-7, equal_nan=True,
                                    err_msg=key)
 
 

@@ -102,12 +102,21 @@ def _noise_vector(config: FilterConfig) -> np.ndarray:
                      m.accel_bias_gm_tau_s, m.gyro_bias_gm_sigma_si, m.gyro_bias_gm_tau_s])
 
 
-def feedback_sigmas(config: FilterConfig) -> np.ndarray:
+def feedback_sigmas(config: FilterConfig, direction: int) -> np.ndarray:
+    """Per-state sigma below which a block is fed back into the nominal state.
+
+    The forward filter starts from an alignment whose nominal may be degrees off, so it
+    feeds back everything at once (the usual closed loop). The backward filter starts
+    on the forward estimate, a better nominal than its own early estimates, so it keeps
+    attitude and biases in its error state until they are known to the configured level.
+    """
+    if direction > 0:
+        return np.full(15, np.inf)
     m = config.imu
     sig_ba = np.hypot(m.accel_bias_constant_si, m.accel_bias_gm_sigma_si)
     sig_bg = np.hypot(m.gyro_bias_constant_si, m.gyro_bias_gm_sigma_si)
-    f = config.feedback_bias_sigma_factor
-    return np.r_[[np.inf] * 6, [config.feedback_max_sigma_attitude_deg * DEG] * 3,
+    f = config.backward_feedback_bias_sigma_factor
+    return np.r_[[np.inf] * 6, [config.backward_feedback_max_sigma_attitude_deg * DEG] * 3,
                  [f * sig_ba] * 3, [f * sig_bg] * 3]
 
 
@@ -136,7 +145,8 @@ def run_filter(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.nd
                      np.zeros(15) if dx0 is None else np.asarray(dx0, dtype=float),
                      np.asarray(P0, dtype=float), np.asarray(config.lever_arm_m, dtype=float),
                      _noise_vector(config), config.gating_threshold if gate is None else gate,
-                     1.0 / config.covariance_rate_hz, feedback_sigmas(config))
+                     1.0 / config.covariance_rate_hz,
+                     feedback_sigmas(config, 1 if t_to > t_from else -1))
     names = ("x_prior", "dx_prior", "P_prior", "x_post", "dx_post", "P_post", "Phi", "Qd",
              "correction", "innovation", "S", "rejected")
     arrays = dict(zip(names, out, strict=True))
