@@ -9,7 +9,6 @@ from click.testing import CliRunner
 from blends.cli import cli
 from blends.evaluation.trajectory_io import HEADER, read_trajectory_csv
 
-
 # A campaign whose GNSS error has one systematic part shared by every flight (no zone
 # offsets): what BLENDS must learn, so its validation loss must beat the TFS's.
 SHARED_OFFSET = """

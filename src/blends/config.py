@@ -98,7 +98,7 @@ class FilterConfig:
     backward_feedback_bias_sigma_factor: float = 1.0  # times the prior bias sigma
     # The backward filter starts with no information: its covariance is this factor
     # times the forward initial covariance (the TFS is tested not to depend on it).
-    backward_diffuse_scale: float = 1e8
+    backward_diffuse_scale: float = 1e6
 
     @property
     def gating_threshold(self) -> float:

@@ -87,7 +87,7 @@ def test_covariance_symmetric_positive_definite_after_an_hour_with_outage():
     ned = rng.normal(0, 0.5, (tg.size, 3))
     glat, glon, gh = earth.ned_to_geodetic(ned, (lat, lon, h))
     fixes = PositionFixes(tg, glat, glon, gh, np.full((tg.size, 3), 0.25))
-    config = FilterConfig(initial_heading_deg=45.0)
+    config = FilterConfig(initial_heading_deg=45.0, gnss_latency_s=0.0, lever_arm_m=(0.0, 0.0, 0.0))
     res = forward_filter(ImuData(t, gyro, accel), fixes, config, outages=((1800.0, 1920.0),))
     for P in (res.records.P_prior, res.records.P_post):
         np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))

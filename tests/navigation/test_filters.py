@@ -11,7 +11,9 @@ from blends.navigation.alignment import align
 from blends.navigation.filters import forward_filter, prepare_fixes, record_epochs
 from blends.navigation.state import boxminus, boxplus
 
-CONFIG = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.5, gnss_sigma_vertical_m=1.0)
+# The consistent flights have no latency; their lever arm is the filter's own.
+CONFIG = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.5, gnss_sigma_vertical_m=1.0,
+                      gnss_latency_s=0.0)
 N_RUNS = 6
 DURATION = 150.0
 OUTAGE = (80.0, 90.0)  # seconds after the first IMU sample

@@ -12,7 +12,9 @@ from blends.navigation.smoothers import rtss, tfs
 from blends.navigation.state import boxminus, boxplus
 from blends.pipeline import ekf_trajectory
 
-CONFIG = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.5, gnss_sigma_vertical_m=1.0)
+# The consistent flights have no latency; their lever arm is the filter's own.
+CONFIG = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.5, gnss_sigma_vertical_m=1.0,
+                      gnss_latency_s=0.0)
 N_RUNS = 5
 OUTAGE = (70.0, 80.0)
 ENDS = 25.0  # seconds at each end excluded where a smoother lacks one of its two sides
@@ -101,7 +103,7 @@ def test_tfs_does_not_depend_on_the_diffuse_scale(runs):
                            diffuse_scale=100.0 * CONFIG.backward_diffuse_scale)
     other = tfs(fwd.records, wide)
     d = boxminus(other.x, traj["tfs"].x)[:, :3]
-    # Measured floor about 2e-6 m (float64 conditioning of the diffuse covariance).
+    # Measured 2e-6..5e-6 m: the 1/scale prior leak below, float64 conditioning above.
     assert np.abs(d).max() < 1e-5
 
 

@@ -26,7 +26,8 @@ def scenario_records():
     ned += rng.normal(0, 0.5, ned.shape)
     glat, glon, gh = earth.ned_to_geodetic(ned, ref)
     fixes = PositionFixes(tg, glat, glon, gh, np.full((tg.size, 3), 0.25))
-    config = FilterConfig(initial_heading_deg=0.0, static_duration_s=0.5)
+    config = FilterConfig(initial_heading_deg=0.0, static_duration_s=0.5, gnss_latency_s=0.0,
+                          lever_arm_m=(0.0, 0.0, 0.0))
     fwd = forward_filter(ImuData(t, gyro, accel), fixes, config, outages=((5.0, 7.0),))
     bwd = backward_filter(ImuData(t, gyro, accel), fwd, config)
     return {f"f_{k}": getattr(fwd.records, k) for k in ("x_prior", "x_post", "P_post", "Phi",
