@@ -1,0 +1,50 @@
+"""The command line on the small INSANE fixture: help, version, filter, clear errors."""
+
+import json
+
+import numpy as np
+from click.testing import CliRunner
+from conftest import INSANE_FIXTURE
+
+from blends import __version__
+from blends.cli import cli
+from blends.evaluation.trajectory_io import HEADER, read_trajectory_csv
+
+
+def test_help_and_version():
+    runner = CliRunner()
+    res = runner.invoke(cli, ["--help"])
+    assert res.exit_code == 0
+    for command in ("simulate", "filter", "train", "smooth", "evaluate", "demo"):
+        assert command in res.output
+    res = runner.invoke(cli, ["--version"])
+    assert res.exit_code == 0 and __version__ in res.output
+
+
+def test_filter_on_the_fixture_writes_parsable_csvs(tmp_path):
+    run = INSANE_FIXTURE / "mars_fx"
+    res = CliRunner().invoke(cli, ["filter", str(run), "--out", str(tmp_path), "--outage", "2:1"])
+    assert res.exit_code == 0, res.output
+    for method in ("ekf", "tfs", "rtss"):
+        path = tmp_path / f"{method}.csv"
+        assert path.read_text().splitlines()[0] == HEADER
+        cols = read_trajectory_csv(path)
+        assert cols["t"].size > 20
+        assert np.all(np.isfinite(np.column_stack(list(cols.values()))))
+        # The fixture rests on the ground: positions stay within metres of the pad.
+        assert np.ptp(cols["p_n"]) < 10 and np.ptp(cols["p_e"]) < 10
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outages"] == [[2.0, 1.0]]
+    assert set(summary["metrics"]["methods"]) == {"ekf", "tfs", "rtss"}
+
+
+def test_filter_reports_a_damaged_file_clearly(insane_run, tmp_path):
+    imu = next(insane_run.rglob("px4_imu.csv"))
+    lines = imu.read_text().splitlines()
+    lines[5] = lines[5].replace(",", ",abc,", 1)
+    imu.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(cli, ["filter", str(insane_run), "--out", str(out)])
+    assert res.exit_code == 2
+    assert "px4_imu.csv" in res.output and "line 6" in res.output
+    assert not out.exists()  # nothing half-written
