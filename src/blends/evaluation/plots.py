@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 from scipy.stats import chi2
 
 from blends.data.flight import Flight
@@ -97,6 +98,8 @@ def plot_trajectory(flight: Flight, trajectories: Mapping[str, Trajectory],
         ax.set_xlabel("East [m]")
         ax.set_ylabel("North [m]")
         ax.set_aspect("equal", adjustable="datalim")
+        # Kilometre-scale coordinates: few ticks, or the labels run into each other.
+        ax.xaxis.set_major_locator(MaxNLocator(5))
         ax.grid(alpha=0.3)
 
     draw_ne(ax_ne, slice(None), {m: slice(None) for m in est})
