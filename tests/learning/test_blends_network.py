@@ -2,7 +2,6 @@
 window covers it, padding masks, continuity across seams, absolute-time invariance and
 inference speed."""
 
-import time
 
 import numpy as np
 import pytest
@@ -138,18 +137,13 @@ def test_absolute_time_offset_invariance(samples):
     assert np.abs(a / sd).max() > 1.0
 
 
-def test_inference_one_hour_flight_under_5_s(capsys):
+def test_inference_on_a_one_hour_flight():
+    # Timing lives in benchmarks/bench_blends.py; here: the windows cover 18000 epochs.
     cfg = BlendsConfig()  # default size and windows
     big = synthetic_sample(np.random.default_rng(7), k=18000, outage=(1000.0, 60.0))
     model = make_model([big], cfg, random_heads=True)
-    predict(model, synthetic_sample(np.random.default_rng(8), k=600))  # warm-up
-    t0 = time.perf_counter()
     dx_s, P_s = predict(model, big)
-    elapsed = time.perf_counter() - t0
-    with capsys.disabled():
-        print(f"\n[blends] inference on 18000 epochs: {elapsed:.2f} s")
     assert dx_s.shape == (18000, 15) and np.all(np.isfinite(P_s))
-    assert elapsed < 5.0
 
 
 def test_chunked_inference_equals_one_batch():
