@@ -21,7 +21,7 @@ from scipy.stats import chi2
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "navigation"))
 
-from motion import synthesize  # noqa: E402  (test helper: exact IMU of a smooth trajectory)
+from motion import synthesize, truth_states  # noqa: E402  (test helpers: exact IMU, truth)
 
 from blends.config import FilterConfig  # noqa: E402
 from blends.data.simulator import consistent_flight  # noqa: E402
@@ -34,19 +34,6 @@ CONFIG = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.5, gnss_sigm
                       gnss_latency_s=0.0)
 
 
-def _truth(flight, t):
-    tr = flight.truth
-    x = np.zeros((t.size, 16))
-    p = np.column_stack([np.interp(t, tr.t, tr.p_ned[:, j]) for j in range(3)])
-    x[:, 0], x[:, 1], x[:, 2] = earth.ned_to_geodetic(p, flight.ref)
-    x[:, 3:6] = np.column_stack([np.interp(t, tr.t, tr.v_ned[:, j]) for j in range(3)])
-    x[:, 6:10] = tr.q_nb[np.clip(np.searchsorted(tr.t, t), 0, tr.t.size - 1)]
-    b = flight.meta["truth_imu_bias"]
-    i = np.clip(np.searchsorted(b["t"], t), 0, b["t"].size - 1)
-    x[:, 10:13], x[:, 13:16] = b["accel"][i], b["gyro"][i]
-    return x
-
-
 def monte_carlo(runs: int) -> None:
     nees, nis, z = [], [], []
     for seed in range(runs):
@@ -54,7 +41,7 @@ def monte_carlo(runs: int) -> None:
         t0 = flight.t0
         r = forward_filter(flight.imu, flight.gnss, CONFIG,
                            outages=((t0 + 80.0, t0 + 90.0),)).records
-        e = boxminus(_truth(flight, r.t), boxplus(r.x_post, r.dx_post))
+        e = boxminus(truth_states(flight, r.t), boxplus(r.x_post, r.dx_post))
         m = r.t > t0 + 30.0
         nees.append(np.mean(np.einsum("ki,kij,kj->k", e[m], np.linalg.inv(r.P_post[m]), e[m])))
         used = r.has_fix & ~r.rejected & m

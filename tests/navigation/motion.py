@@ -62,3 +62,19 @@ def synthesize(t):
     gyro, accel = imu_from_trajectory(lat, lon, h, v_n, a_n, dcm, w_nb_b)
     x0 = make_state(lat[0], lon[0], h[0], v_n[0], rotation.dcm_to_quat(dcm[0]))
     return x0, gyro, accel, (lat, lon, h, v_n, dcm)
+
+
+def truth_states(flight, t, with_biases=True):
+    """Nominal 16-vectors of a simulated flight's truth at times t (biases from meta)."""
+    tr = flight.truth
+    p = np.column_stack([np.interp(t, tr.t, tr.p_ned[:, j]) for j in range(3)])
+    x = np.zeros((t.size, 16))
+    x[:, 0], x[:, 1], x[:, 2] = earth.ned_to_geodetic(p, flight.ref)
+    x[:, 3:6] = np.column_stack([np.interp(t, tr.t, tr.v_ned[:, j]) for j in range(3)])
+    x[:, 6:10] = tr.q_nb[np.clip(np.searchsorted(tr.t, t), 0, tr.t.size - 1)]
+    if with_biases:
+        bias = flight.meta["truth_imu_bias"]
+        idx = np.clip(np.searchsorted(bias["t"], t), 0, bias["t"].size - 1)
+        x[:, 10:13] = bias["accel"][idx]
+        x[:, 13:16] = bias["gyro"][idx]
+    return x

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from motion import truth_states
 from scipy.stats import chi2
 
 from blends.config import FilterConfig
 from blends.data.simulator import consistent_flight
-from blends.navigation import earth
 from blends.navigation.alignment import align
 from blends.navigation.filters import forward_filter, prepare_fixes, record_epochs
 from blends.navigation.state import boxminus, boxplus
@@ -20,20 +20,6 @@ OUTAGE = (80.0, 90.0)  # seconds after the first IMU sample
 SETTLE = 30.0  # alignment transient excluded from the consistency figures
 
 
-def true_states(flight, t):
-    tr = flight.truth
-    p = np.column_stack([np.interp(t, tr.t, tr.p_ned[:, j]) for j in range(3)])
-    x = np.zeros((t.size, 16))
-    x[:, 0], x[:, 1], x[:, 2] = earth.ned_to_geodetic(p, flight.ref)
-    x[:, 3:6] = np.column_stack([np.interp(t, tr.t, tr.v_ned[:, j]) for j in range(3)])
-    x[:, 6:10] = tr.q_nb[np.clip(np.searchsorted(tr.t, t), 0, tr.t.size - 1)]
-    bias = flight.meta["truth_imu_bias"]
-    idx = np.clip(np.searchsorted(bias["t"], t), 0, bias["t"].size - 1)
-    x[:, 10:13] = bias["accel"][idx]
-    x[:, 13:16] = bias["gyro"][idx]
-    return x
-
-
 @pytest.fixture(scope="module")
 def monte_carlo():
     runs = []
@@ -43,7 +29,7 @@ def monte_carlo():
         res = forward_filter(flight.imu, flight.gnss, CONFIG,
                              outages=((t0 + OUTAGE[0], t0 + OUTAGE[1]),))
         r = res.records
-        err = boxminus(true_states(flight, r.t), boxplus(r.x_post, r.dx_post))
+        err = boxminus(truth_states(flight, r.t), boxplus(r.x_post, r.dx_post))
         runs.append((flight, res, err))
     return runs
 

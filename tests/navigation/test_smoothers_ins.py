@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from motion import truth_states
 from scipy.stats import chi2
 
 from blends.config import FilterConfig
 from blends.data.simulator import consistent_flight
-from blends.navigation import earth
 from blends.navigation.filters import backward_filter, forward_filter
 from blends.navigation.smoothers import rtss, tfs
 from blends.navigation.state import boxminus, boxplus
@@ -21,16 +21,6 @@ ENDS = 25.0  # seconds at each end excluded where a smoother lacks one of its tw
 SETTLED = 50.0  # take-off and heading convergence of the forward filter are over
 
 
-def _truth_nav(flight, t):
-    tr = flight.truth
-    p = np.column_stack([np.interp(t, tr.t, tr.p_ned[:, j]) for j in range(3)])
-    x = np.zeros((t.size, 16))
-    x[:, 0], x[:, 1], x[:, 2] = earth.ned_to_geodetic(p, flight.ref)
-    x[:, 3:6] = np.column_stack([np.interp(t, tr.t, tr.v_ned[:, j]) for j in range(3)])
-    x[:, 6:10] = tr.q_nb[np.clip(np.searchsorted(tr.t, t), 0, tr.t.size - 1)]
-    return x
-
-
 @pytest.fixture(scope="module")
 def runs():
     out = []
@@ -42,7 +32,7 @@ def runs():
         bwd = backward_filter(flight.imu, fwd, CONFIG)
         traj = {"ekf": ekf_trajectory(fwd.records), "tfs": tfs(fwd.records, bwd),
                 "rtss": rtss(fwd.records)}
-        truth = _truth_nav(flight, fwd.records.t)
+        truth = truth_states(flight, fwd.records.t, with_biases=False)
         errors = {m: boxminus(truth, tr.x)[:, :9] for m, tr in traj.items()}
         out.append((flight, fwd, bwd, traj, errors))
     return out
