@@ -48,3 +48,13 @@ def test_filter_reports_a_damaged_file_clearly(insane_run, tmp_path):
     assert res.exit_code == 2
     assert "px4_imu.csv" in res.output and "line 6" in res.output
     assert not out.exists()  # nothing half-written
+
+
+def test_filter_writes_at_imu_rate_on_request(tmp_path):
+    run = INSANE_FIXTURE / "mars_fx"
+    res = CliRunner().invoke(cli, ["filter", str(run), "--out", str(tmp_path), "--imu-rate",
+                                   "--methods", "ekf"])
+    assert res.exit_code == 0, res.output
+    cols = read_trajectory_csv(tmp_path / "ekf.csv")
+    dt = np.diff(cols["t"])
+    assert 0.004 < np.median(dt) < 0.006  # ~196 Hz IMU, not the 5 Hz record epochs

@@ -56,6 +56,17 @@ def _print_prmse(console, metrics):
     console.print(paper_table_rich({"flights": {metrics["flight"]: metrics}}))
 
 
+def _at_imu_rate(trajectories, flight):
+    """Every trajectory resampled to the IMU sample times inside its span."""
+    from blends.navigation.smoothers import resample
+
+    out = {}
+    for name, tr in trajectories.items():
+        t = flight.imu.t[(flight.imu.t >= tr.t[0]) & (flight.imu.t <= tr.t[-1])]
+        out[name] = resample(tr, t)
+    return out
+
+
 @cli.command("filter")
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -69,7 +80,9 @@ def _print_prmse(console, metrics):
               help="YAML or JSON configuration (human units).")
 @click.option("--timestamps", type=click.Choice(["error", "drop"]), default="error",
               show_default=True, help="What to do with duplicate or backward timestamps.")
-def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps):
+@click.option("--imu-rate", is_flag=True,
+              help="Write the trajectories at the IMU sample times (default: record epochs).")
+def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, imu_rate):
     """Run the EKF and the classical smoothers on one INSANE run folder."""
     import json
     from pathlib import Path
@@ -98,7 +111,9 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps):
                                progress=lambda msg: status.update(f"{flight.name}: {msg}"))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = write_trajectory_csvs(out, result.trajectories, flight.ref)
+    paths = write_trajectory_csvs(
+        out, _at_imu_rate(result.trajectories, flight) if imu_rate else result.trajectories,
+        flight.ref)
     summary = {"flight": flight.name, "outages": [[a - flight.t0, b - a] for a, b in intervals],
                "timings_s": result.timings,
                "rejected_fixes": result.forward.records.n_rejected,
@@ -237,7 +252,9 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
               help="Withhold GNSS from START for DURATION seconds after the first IMU "
                    "sample; repeatable.")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
-def smooth_command(run_dir, model_dir, out_dir, outages, config_file):
+@click.option("--imu-rate", is_flag=True,
+              help="Write the trajectories at the IMU sample times (default: record epochs).")
+def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
     """Smooth one run with BLENDS; writes blends.csv beside ekf/tfs/rtss.csv."""
     from pathlib import Path
 
@@ -264,7 +281,9 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file):
         smoothed = smooth_flight(flight, model, config, intervals)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = write_trajectory_csvs(out, smoothed.trajectories, flight.ref)
+    paths = write_trajectory_csvs(
+        out, _at_imu_rate(smoothed.trajectories, flight) if imu_rate else smoothed.trajectories,
+        flight.ref)
     if flight.truth is not None:
         metrics = evaluate_methods(flight, smoothed.trajectories, intervals,
                                    timings=smoothed.timings)
