@@ -70,6 +70,9 @@ class FilterConfig:
     """The forward and backward error-state filters."""
 
     imu: ImuErrorModel = dataclasses.field(default_factory=ImuErrorModel)
+    # Bias error in the 15 states: "random_walk" (random constant kept, driven by the
+    # Gauss-Markov density 2 sigma^2/tau) or "gauss_markov" (decays with tau).
+    bias_error_model: str = "random_walk"
     # "reported": receiver variances times gnss_reported_scale**2; "fixed": the sigmas below.
     gnss_noise: str = "reported"
     gnss_reported_scale: float = 1.5

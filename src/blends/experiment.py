@@ -129,6 +129,14 @@ def training_outages(flight: Flight, config: Config, rng: np.random.Generator) -
     return sets
 
 
+def validation_outages(flight: Flight, config: Config, rng: np.random.Generator) -> list[list]:
+    """One realization per configured outage length, so the checkpoint is picked on all."""
+    exp = config.experiment
+    return [random_outages(flight, 1, float(L), rng, exp.outage_margin_s)
+            for L in exp.train_outage_lengths_s
+            if flight.duration_s >= L + 2 * exp.outage_margin_s] or [[]]
+
+
 def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
                    train_runs: Sequence[str] | None = None, val_runs: Sequence[str] | None = None,
                    progress: Progress = _quiet,
@@ -149,7 +157,7 @@ def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
         train_samples += flight_samples(flight, config, training_outages(flight, config, rng))
     for name, flight in zip(val_names, load_flights(runs, val_names), strict=True):
         progress(f"filters on validation flight {name}")
-        val_samples += flight_samples(flight, config, training_outages(flight, config, rng))
+        val_samples += flight_samples(flight, config, validation_outages(flight, config, rng))
     timings["samples_s"] = time.perf_counter() - start
     progress(f"training on {len(train_samples)} samples ({len(val_samples)} validation)")
     result = train(train_samples, val_samples, config, out_dir=out_dir,

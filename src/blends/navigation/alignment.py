@@ -57,14 +57,24 @@ def _initial_state(roll, pitch, yaw, gyro_rest, pad, lever_arm_m, sigma0):
     return x0, np.array(sigma0, dtype=float)
 
 
-def leave_time(fixes: PositionFixes, t_rest_end: float, distance_m: float = 3.0):
-    """First fix time after the rest window at least ``distance_m`` off the pad, or None."""
+def leave_time(fixes: PositionFixes, t_rest_end: float, distance_m: float = 3.0,
+               n_consecutive: int = 5):
+    """When the GNSS first shows the vehicle off the pad for good, or None.
+
+    Off the pad means ``n_consecutive`` fixes in a row farther than ``distance_m`` or
+    four times the fixes' own horizontal sigma from the mean position at rest, so a
+    noisy receiver does not fake a departure.
+    """
     p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt,
                                   (fixes.lat[0], fixes.lon[0], fixes.alt[0]))[:, :2]
     at_rest = fixes.t <= t_rest_end
     p_pad = p_fix[at_rest].mean(axis=0) if np.any(at_rest) else p_fix[0]
-    away = (fixes.t > t_rest_end) & (np.linalg.norm(p_fix - p_pad, axis=1) > distance_m)
-    return float(fixes.t[np.argmax(away)]) if np.any(away) else None
+    sigma_h = np.sqrt(np.median(fixes.var_ned[:, 0] + fixes.var_ned[:, 1]))
+    limit = max(distance_m, 4.0 * sigma_h)
+    away = (fixes.t > t_rest_end) & (np.linalg.norm(p_fix - p_pad, axis=1) > limit)
+    run = np.convolve(away.astype(int), np.ones(n_consecutive, dtype=int), mode="valid")
+    first = np.flatnonzero(run == n_consecutive)
+    return float(fixes.t[first[0]]) if first.size else None
 
 
 def _level(accel_mean: np.ndarray) -> tuple[float, float]:

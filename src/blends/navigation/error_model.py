@@ -162,8 +162,8 @@ def discretize(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg):
     qd = qc * at + (aq + aq.T) * (at / 2.0) + aq @ a.T * (at / 3.0)
     e_a = np.exp(-tau / tau_ba)
     e_g = np.exp(-tau / tau_bg)
-    q_a = sig_ba * sig_ba * abs(1.0 - np.exp(-2.0 * tau / tau_ba))
-    q_g = sig_bg * sig_bg * abs(1.0 - np.exp(-2.0 * tau / tau_bg))
+    q_a = sig_ba * sig_ba * abs(np.expm1(-2.0 * tau / tau_ba))
+    q_g = sig_bg * sig_bg * abs(np.expm1(-2.0 * tau / tau_bg))
     for i in range(9, 12):
         phi[i, i] = e_a
         qd[i, i] = q_a
@@ -272,8 +272,8 @@ def discretize_into(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg, phi, qd, w
             v = aq[i, j] * (at / 2.0) + aq[i, j] * d * (at / 3.0)
             qd[i, j] = v
             qd[j, i] = v
-    q_a = sig_ba * sig_ba * abs(1.0 - np.exp(-2.0 * tau / tau_ba))
-    q_g = sig_bg * sig_bg * abs(1.0 - np.exp(-2.0 * tau / tau_bg))
+    q_a = sig_ba * sig_ba * abs(np.expm1(-2.0 * tau / tau_ba))
+    q_g = sig_bg * sig_bg * abs(np.expm1(-2.0 * tau / tau_bg))
     for i in range(NAV, 12):
         qd[i, i] = q_a
     for i in range(12, 15):

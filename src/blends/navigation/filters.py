@@ -96,10 +96,27 @@ def build_timeline(imu: ImuData, epochs: np.ndarray, t_from: float, t_to: float)
     return t_nodes, gyro, accel, node_epoch
 
 
+# A Gauss-Markov process with this time constant is a random walk over any flight.
+_RANDOM_WALK_TAU_S = 1e12
+
+
 def _noise_vector(config: FilterConfig) -> np.ndarray:
+    """(ARW, VRW, sigma_ba, tau_ba, sigma_bg, tau_bg) of the bias-error model in SI.
+
+    "gauss_markov": the bias error decays with tau; "random_walk": it keeps the random
+    constant (no decay) and is driven by the Gauss-Markov part's short-term density
+    2 sigma^2 / tau, so unresolved turn-on bias uncertainty is never forgotten.
+    """
     m = config.imu
-    return np.array([m.gyro_arw_si, m.accel_vrw_si, m.accel_bias_gm_sigma_si,
-                     m.accel_bias_gm_tau_s, m.gyro_bias_gm_sigma_si, m.gyro_bias_gm_tau_s])
+    biases = [(m.accel_bias_gm_sigma_si, m.accel_bias_gm_tau_s),
+              (m.gyro_bias_gm_sigma_si, m.gyro_bias_gm_tau_s)]
+    if config.bias_error_model == "random_walk":
+        biases = [(s * np.sqrt(_RANDOM_WALK_TAU_S / tau), _RANDOM_WALK_TAU_S) for s, tau in biases]
+    elif config.bias_error_model != "gauss_markov":
+        raise ValueError(f"filter.bias_error_model: {config.bias_error_model!r}; expected "
+                         "'random_walk' or 'gauss_markov'")
+    (sig_a, tau_a), (sig_g, tau_g) = biases
+    return np.array([m.gyro_arw_si, m.accel_vrw_si, sig_a, tau_a, sig_g, tau_g])
 
 
 def feedback_sigmas(config: FilterConfig, direction: int) -> np.ndarray:
@@ -171,6 +188,11 @@ def imu_gaps(imu: ImuData, limit_s: float) -> list[tuple[float, float]]:
     return [(float(imu.t[i]), float(dt[i])) for i in idx]
 
 
+# Negative log-likelihood lead of the best heading over the runner-up that counts as clear
+# (a likelihood ratio of e^10).
+BANK_MIN_MARGIN = 10.0
+
+
 def _negative_log_likelihood(records: FilterRecords) -> float:
     used = records.has_fix
     nu, S = records.innovation[used], records.S[used]
@@ -192,27 +214,38 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
     n = config.heading_bank
     if n <= 0 or alignment.heading_source == "given" or alignment.t_leave is None:
         return alignment
-    t_end = min(float(epochs[-1]), alignment.t_leave + config.heading_alignment_window_s)
-    window = epochs[epochs <= t_end]
-    if window.size < 10:
-        return alignment
     half_spacing = np.pi / n
     motion_yaw = rotation.dcm_to_euler(rotation.quat_to_dcm(alignment.x0[6:10]))[2]
     candidates = ([(float(motion_yaw), config.initial_sigma_heading_deg * DEG, "motion")]
                   if alignment.heading_source == "motion" else [])
     candidates += [(2.0 * np.pi * i / n, half_spacing, "bank") for i in range(n)]
-    scores = []
-    for yaw, sigma, _ in candidates:
-        trial = alignment.with_heading(yaw, max(sigma, half_spacing), "bank")
-        rec = run_filter(imu, fixes, window, trial.x0, np.diag(trial.sigma0**2), config,
-                         float(imu.t[0]), float(window[-1]), gate=np.inf)
-        scores.append(_negative_log_likelihood(rec))
-    best = int(np.argmin(scores))
+    # A window that shows no clear winner (hover, straight flight) is doubled, twice.
+    window_s = config.heading_alignment_window_s
+    for _ in range(3):
+        t_end = min(float(epochs[-1]), alignment.t_leave + window_s)
+        window = epochs[epochs <= t_end]
+        if window.size < 10:
+            return alignment
+        scores = []
+        for yaw, sigma, _ in candidates:
+            trial = alignment.with_heading(yaw, max(sigma, half_spacing), "bank")
+            rec = run_filter(imu, fixes, window, trial.x0, np.diag(trial.sigma0**2), config,
+                             float(imu.t[0]), float(window[-1]), gate=np.inf)
+            scores.append(_negative_log_likelihood(rec))
+        # The lead over the best candidate well away from the winner (its neighbours
+        # bracket the same heading and score alike).
+        yaws = np.array([c[0] for c in candidates])
+        best = int(np.argmin(scores))
+        far = np.abs(np.angle(np.exp(1j * (yaws - yaws[best])))) > np.pi / 4
+        margin = float(np.min(np.asarray(scores)[far]) - scores[best])
+        if margin > BANK_MIN_MARGIN or t_end >= float(epochs[-1]):
+            break
+        window_s *= 2.0
     yaw, sigma, source = candidates[best]
     out = alignment.with_heading(yaw, sigma, source)
     # The bank supersedes the closed-form fit, so its quality warning no longer applies.
     out.warnings = [w for w in out.warnings if not w.startswith("heading alignment fit")]
-    out.heading_quality = float(np.sort(scores)[1] - scores[best]) if len(scores) > 1 else 0.0
+    out.heading_quality = margin
     return out
 
 
