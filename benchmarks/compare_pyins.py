@@ -9,10 +9,10 @@ Flight: the project's simulator's ``consistent_flight`` ("mixed" motion, 200 Hz 
 GNSS with isotropic 1.5 m white noise, several outages), whose errors follow the BLENDS
 IMU error model exactly. Matched settings, on one core:
 
-* IMU noise: the same ARW and VRW densities. Biases: pyins models a random constant plus
-  a random walk, BLENDS a first-order Gauss-Markov process; pyins gets the initial bias
-  sigmas of the BLENDS filter and the walk that matches the Gauss-Markov driving noise,
-  sqrt(2 sigma^2 / tau).
+* IMU noise: the same ARW and VRW densities. Biases: both model a random constant plus
+  a random walk (BLENDS's default ``bias_error_model``); pyins gets the initial bias
+  sigmas of the BLENDS filter and the walk of the Gauss-Markov driving noise,
+  sqrt(2 sigma^2 / tau), that BLENDS uses.
 * GNSS: R = (1.5 m)^2 I in both (pyins supports only an isotropic position sigma); both
   see the same fixes, outages withheld.
 * Initial state: both start from the BLENDS alignment (roll and pitch from the leading
