@@ -56,17 +56,6 @@ def _print_prmse(console, metrics):
     console.print(paper_table_rich({"flights": {metrics["flight"]: metrics}}))
 
 
-def _at_imu_rate(trajectories, flight):
-    """Every trajectory resampled to the IMU sample times inside its span."""
-    from blends.navigation.smoothers import resample
-
-    out = {}
-    for name, tr in trajectories.items():
-        t = flight.imu.t[(flight.imu.t >= tr.t[0]) & (flight.imu.t <= tr.t[-1])]
-        out[name] = resample(tr, t)
-    return out
-
-
 @cli.command("filter")
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -111,9 +100,8 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
                                progress=lambda msg: status.update(f"{flight.name}: {msg}"))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = write_trajectory_csvs(
-        out, _at_imu_rate(result.trajectories, flight) if imu_rate else result.trajectories,
-        flight.ref)
+    paths = write_trajectory_csvs(out, result.trajectories, flight.ref,
+                                  flight.imu.t if imu_rate else None)
     summary = {"flight": flight.name, "outages": [[a - flight.t0, b - a] for a, b in intervals],
                "timings_s": result.timings,
                "rejected_fixes": result.forward.records.n_rejected,
@@ -281,9 +269,8 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
         smoothed = smooth_flight(flight, model, config, intervals)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = write_trajectory_csvs(
-        out, _at_imu_rate(smoothed.trajectories, flight) if imu_rate else smoothed.trajectories,
-        flight.ref)
+    paths = write_trajectory_csvs(out, smoothed.trajectories, flight.ref,
+                                  flight.imu.t if imu_rate else None)
     if flight.truth is not None:
         metrics = evaluate_methods(flight, smoothed.trajectories, intervals,
                                    timings=smoothed.timings)

@@ -96,24 +96,43 @@ def _format_row(t: float, values: np.ndarray) -> str:
     return repr(float(t)) + ", " + _ROW_FORMAT % tuple(values)
 
 
+# Epochs resampled per block when writing at given times: an hour at IMU rate would
+# otherwise hold a (720000, 15, 15) covariance array (1.3 GB) at once.
+RESAMPLE_BLOCK = 20_000
+
+
 def write_trajectory_csv(path: str | os.PathLike, trajectory: Trajectory,
-                         ref: Sequence[float]) -> Path:
-    """Write one trajectory as CSV (see the module docstring); atomic. Returns the path."""
-    cols = trajectory_columns(trajectory, ref)
-    body = np.column_stack([cols[c] for c in COLUMNS[1:]])
+                         ref: Sequence[float], times: np.ndarray | None = None) -> Path:
+    """Write one trajectory as CSV (see the module docstring); atomic. Returns the path.
+
+    With ``times`` the trajectory is written resampled at those times (inside its span).
+    """
+    from blends.navigation.smoothers import resample
+
+    if times is None:
+        parts = iter([trajectory])
+    else:
+        times = np.asarray(times, dtype=np.float64)
+        times = times[(times >= trajectory.t[0]) & (times <= trajectory.t[-1])]
+        parts = (resample(trajectory, times[i:i + RESAMPLE_BLOCK])
+                 for i in range(0, times.size, RESAMPLE_BLOCK))
     path = Path(path)
     with atomic_open(path, "w", newline="\n") as fh:
         fh.write(HEADER + "\n")
-        for t, row in zip(cols["t"], body, strict=True):
-            fh.write(_format_row(t, row) + "\n")
+        for part in parts:
+            cols = trajectory_columns(part, ref)
+            body = np.column_stack([cols[c] for c in COLUMNS[1:]])
+            for t, row in zip(cols["t"], body, strict=True):
+                fh.write(_format_row(t, row) + "\n")
     return path
 
 
 def write_trajectory_csvs(out_dir: str | os.PathLike, trajectories: Mapping[str, Trajectory],
-                          ref: Sequence[float]) -> dict[str, Path]:
+                          ref: Sequence[float], times: np.ndarray | None = None
+                          ) -> dict[str, Path]:
     """``<method>.csv`` (lower case) for each trajectory in ``out_dir``."""
     out_dir = Path(out_dir)
-    return {name: write_trajectory_csv(out_dir / f"{name.lower()}.csv", tr, ref)
+    return {name: write_trajectory_csv(out_dir / f"{name.lower()}.csv", tr, ref, times)
             for name, tr in trajectories.items()}
 
 
