@@ -34,6 +34,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
     os.environ.setdefault(_var, "1")  # one core, before numpy is imported
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
@@ -52,6 +53,14 @@ HOUR_OUTAGES = ((600.0, 10.0), (1500.0, 30.0), (2400.0, 60.0), (3000.0, 120.0))
 # ----------------------------------------------------------------------------- the flight
 
 
+
+def bench_config(cov_rate):
+    """The default filter, less the PX4 latency: consistent_flight's fixes have none."""
+    from blends.config import FilterConfig
+
+    config = FilterConfig(gnss_latency_s=0.0)
+    return dataclasses.replace(config, covariance_rate_hz=cov_rate) if cov_rate else config
+
 def outages_for(duration: float) -> list[tuple[float, float]]:
     """The hour's outages (START, DURATION after the first sample), scaled to the flight."""
     scale = min(1.0, duration / 3600.0)
@@ -59,11 +68,10 @@ def outages_for(duration: float) -> list[tuple[float, float]]:
 
 
 def make_flight(duration: float, seed: int, path: Path) -> dict:
-    from blends.config import FilterConfig
     from blends.data.simulator import consistent_flight
 
     start = time.perf_counter()
-    fl = consistent_flight(duration, FilterConfig(), seed=seed, motion="mixed")
+    fl = consistent_flight(duration, bench_config(None), seed=seed, motion="mixed")
     np.savez(path, t=fl.imu.t, gyro=fl.imu.gyro, accel=fl.imu.accel, gt=fl.gnss.t,
              lat=fl.gnss.lat, lon=fl.gnss.lon, alt=fl.gnss.alt, var=fl.gnss.var_ned,
              truth_t=fl.truth.t, truth_p=fl.truth.p_ned, ref=np.asarray(fl.ref))
@@ -177,11 +185,10 @@ def _accuracy(outputs, truth, outages) -> dict:
 
 
 def worker_compiled(args) -> dict:
-    from blends.config import FilterConfig
     from blends.navigation.smoothers import _rtss_numpy, _tfs_numpy
     from blends.navigation.state import boxminus, boxplus
 
-    config = FilterConfig(covariance_rate_hz=args.cov_rate) if args.cov_rate else FilterConfig()
+    config = bench_config(args.cov_rate)
     imu, gnss, truth = load_flight(Path(args.flight))
     outages = absolute(imu, args.outages)
     # Warm up on a short slice: cache loading and first-call dispatch are not the chain.
@@ -208,11 +215,10 @@ def worker_compiled(args) -> dict:
 
 
 def worker_memory(args) -> dict:
-    from blends.config import FilterConfig
     from blends.navigation.filters import backward_filter, forward_filter
     from blends.navigation.smoothers import rtss, tfs
 
-    config = FilterConfig(covariance_rate_hz=args.cov_rate) if args.cov_rate else FilterConfig()
+    config = bench_config(args.cov_rate)
     w_imu, w_gnss, _ = load_flight(Path(args.flight), 60.0)
     _chain(w_imu, w_gnss, config, ())  # compiled code and caches resident first
     del w_imu, w_gnss
@@ -243,10 +249,9 @@ def worker_numpy(args) -> dict:
     """The NUMBA_DISABLE_JIT=1 twin on the first --numpy-seconds of the flight."""
     import numba
 
-    from blends.config import FilterConfig
 
     assert numba.config.DISABLE_JIT, "run with NUMBA_DISABLE_JIT=1"
-    config = FilterConfig(covariance_rate_hz=args.cov_rate) if args.cov_rate else FilterConfig()
+    config = bench_config(args.cov_rate)
     imu, gnss, _ = load_flight(Path(args.flight), args.numpy_seconds)
     runs = []
     for _ in range(args.numpy_repeats):
@@ -258,9 +263,8 @@ def worker_numpy(args) -> dict:
 
 def worker_compile(args) -> dict:
     """First and second call of every stage in this (fresh) process."""
-    from blends.config import FilterConfig
 
-    config = FilterConfig(covariance_rate_hz=args.cov_rate) if args.cov_rate else FilterConfig()
+    config = bench_config(args.cov_rate)
     imu, gnss, _ = load_flight(Path(args.flight), 60.0)
     _, first = _chain(imu, gnss, config, ())
     _, second = _chain(imu, gnss, config, ())

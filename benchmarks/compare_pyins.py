@@ -169,8 +169,9 @@ def main() -> None:
                          "extra)") from None
 
     base = FilterConfig()
+    # consistent_flight's fixes have no latency (the default filter assumes PX4's 0.11 s).
     config = dataclasses.replace(base, gnss_noise="fixed", gnss_sigma_horizontal_m=GNSS_SIGMA_M,
-                                 gnss_sigma_vertical_m=GNSS_SIGMA_M)
+                                 gnss_sigma_vertical_m=GNSS_SIGMA_M, gnss_latency_s=0.0)
     t0 = time.perf_counter()
     flight = consistent_flight(args.duration, config, seed=args.seed, motion="mixed",
                                gnss_sigma_m=GNSS_SIGMA_M)
