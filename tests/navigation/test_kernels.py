@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from motion import synthesize
+from twin_scenario import noisy_chain
 
 from blends.config import FilterConfig
-from blends.data.flight import ImuData, PositionFixes
-from blends.navigation import earth, rotation, smoothers
+from blends.navigation import rotation, smoothers
 from blends.navigation.engine import joseph_update, joseph_update_into, run_kernel
 from blends.navigation.error_model import (
     compose_into,
@@ -27,7 +27,6 @@ from blends.navigation.error_model import (
     discretize_into,
     error_dynamics,
 )
-from blends.navigation.filters import backward_filter, forward_filter
 from blends.navigation.measurements import gnss_position_residual
 from blends.navigation.mechanization import strapdown_into, strapdown_step
 from blends.navigation.smoother_kernels import boxminus1, rtss_kernel, tfs_kernel
@@ -131,7 +130,6 @@ def _kernel_priors(t, gyro, accel, x0, epochs, rate):
 def test_default_and_record_rate_covariance_agree_with_per_sample():
     """The lower-rate test of test_error_model, at the default rate and at one covariance
     interval per record (5 Hz), with records at the 5 Hz GNSS rate."""
-    from blends.config import FilterConfig
 
     rng = np.random.default_rng(2)
     t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, 30 * 200)])
@@ -154,20 +152,8 @@ RTSS_ARGS = ("f_x_post", "f_dx_post", "f_x_prior", "f_dx_prior", "f_P_post", "f_
 @pytest.fixture(scope="module")
 def chain():
     """Forward and backward records of a 40 s flight with an outage (closed loop)."""
-    rng = np.random.default_rng(21)
-    t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, 40 * 200)])
-    _, gyro, accel, (lat, lon, h, _, _) = synthesize(t)
-    gyro = gyro + rng.normal(0, 2e-3, gyro.shape) + 1e-3
-    accel = accel + rng.normal(0, 4e-2, accel.shape) + 0.02
-    tg = np.arange(0.1, t[-1], 0.2)
-    ref = (lat[0], lon[0], h[0])
-    ned = np.column_stack([np.interp(tg, t, c) for c in earth.geodetic_to_ned(lat, lon, h, ref).T])
-    glat, glon, gh = earth.ned_to_geodetic(ned + rng.normal(0, 0.5, ned.shape), ref)
-    config = FilterConfig(initial_heading_deg=0.0, static_duration_s=0.5)
-    imu = ImuData(t, gyro, accel)
-    fwd = forward_filter(imu, PositionFixes(tg, glat, glon, gh, np.full((tg.size, 3), 0.25)),
-                         config, outages=((15.0, 25.0),))
-    return fwd.records, backward_filter(imu, fwd, config)
+    fwd, bwd = noisy_chain(40.0, 21, ((15.0, 25.0),))
+    return fwd.records, bwd
 
 
 def _record_arrays(fwd, bwd):

@@ -14,10 +14,11 @@ from blends.navigation import earth
 from blends.navigation.filters import backward_filter, forward_filter
 
 
-def scenario_records():
-    rng = np.random.default_rng(11)
-    t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, 12 * 200)])
-    x0, gyro, accel, (lat, lon, h, _, _) = synthesize(t)
+def noisy_chain(seconds, seed, outages):
+    """Forward result and backward records on a synthesized flight with MEMS-like noise."""
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, int(seconds * 200))])
+    _, gyro, accel, (lat, lon, h, _, _) = synthesize(t)
     gyro = gyro + rng.normal(0, 2e-3, gyro.shape) + 1e-3
     accel = accel + rng.normal(0, 4e-2, accel.shape) + 0.02
     tg = np.arange(0.1, t[-1], 0.2)
@@ -28,8 +29,13 @@ def scenario_records():
     fixes = PositionFixes(tg, glat, glon, gh, np.full((tg.size, 3), 0.25))
     config = FilterConfig(initial_heading_deg=0.0, static_duration_s=0.5, gnss_latency_s=0.0,
                           lever_arm_m=(0.0, 0.0, 0.0))
-    fwd = forward_filter(ImuData(t, gyro, accel), fixes, config, outages=((5.0, 7.0),))
-    bwd = backward_filter(ImuData(t, gyro, accel), fwd, config)
+    imu = ImuData(t, gyro, accel)
+    fwd = forward_filter(imu, fixes, config, outages=outages)
+    return fwd, backward_filter(imu, fwd, config)
+
+
+def scenario_records():
+    fwd, bwd = noisy_chain(12.0, 11, ((5.0, 7.0),))
     return {f"f_{k}": getattr(fwd.records, k) for k in ("x_prior", "x_post", "P_post", "Phi",
                                                          "Qd", "innovation")} | {
         f"b_{k}": getattr(bwd, k) for k in ("x_prior", "dx_prior", "P_prior")}
