@@ -50,10 +50,12 @@ def _load_run(run_dir, policy="error"):
         raise UserError(str(exc)) from exc
 
 
-def _print_prmse(console, metrics):
+def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
+    from rich.console import Console
+
     from blends.evaluation.report import paper_table_rich
 
-    console.print(paper_table_rich({"flights": {metrics["flight"]: metrics}}))
+    Console(width=max(120, Console().width)).print(paper_table_rich(metrics, title=title))
 
 
 @cli.command("filter")
@@ -112,7 +114,7 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
         metrics = evaluate_methods(flight, result.trajectories, intervals,
                                    timings=result.timings)
         summary["metrics"] = metrics
-        _print_prmse(console, metrics)
+        _print_table({"flights": {flight.name: metrics}})
     with atomic_open(out / "summary.json", "w") as fh:
         json.dump(summary, fh, indent=2, default=float)
     for name, path in paths.items():
@@ -183,14 +185,6 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
     out.print(table)
     out.print("  ".join(f"{k}: {v / 60:.1f} min" for k, v in totals.items())
                   + f"  ({elapsed:.1f} s)")
-
-
-def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
-    from rich.console import Console
-
-    from blends.evaluation.report import paper_table_rich
-
-    Console(width=max(120, Console().width)).print(paper_table_rich(metrics, title=title))
 
 
 def _epoch_printer(console):
