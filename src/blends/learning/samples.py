@@ -59,11 +59,11 @@ def rtk_label_config(config: FilterConfig, rtk_lever_arm_m=(0.0, 0.0, 0.0)) -> F
 def rtk_label_trajectory(flight: Flight, config: FilterConfig,
                          rtk_lever_arm_m=(0.0, 0.0, 0.0)) -> Trajectory:
     """The seed paper's labels: the TFS with the RTK fixes as measurements, no outage."""
-    if flight.rtk is None or len(flight.rtk) < 10:
-        raise LabelError(f"{flight.name}: no RTK fixes for rtk_tfs labels")
-    usable = flight.rtk.status is None or np.any(flight.rtk.status >= 0)
-    rtk = flight.rtk if not usable or flight.rtk.status is None else flight.rtk.select(
-        flight.rtk.status >= 0)
+    rtk = flight.rtk
+    if rtk is not None and rtk.status is not None:
+        rtk = rtk.select(rtk.status >= 0)  # fixed or float; status -1 rows are diagnostics
+    if rtk is None or len(rtk) < 10:
+        raise LabelError(f"{flight.name}: fewer than 10 usable RTK fixes for rtk_tfs labels")
     result = run_classical(flight, rtk_label_config(config, rtk_lever_arm_m), (),
                            ("ekf", "tfs"), measurements=rtk)
     return result.trajectories["tfs"]
