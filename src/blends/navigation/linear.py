@@ -166,6 +166,18 @@ def _empty_records(n_ep: int, n: int, m: int, direction: int) -> dict:
     )
 
 
+def _record_and_update(rec: dict, k: int, x, P, z, mask, model: LinearModel):
+    """Store the prior at k, apply z_k if present (Joseph), store the posterior."""
+    rec["x_prior"][k], rec["P_prior"][k] = x, P
+    if mask[k]:
+        x_new, P, innov, S = _joseph_update(x, P, z[k], model.H[k], model.R[k])
+        rec["correction"][k] = x_new - x
+        rec["innovation"][k], rec["S"][k] = innov, S
+        x = x_new
+    rec["x_post"][k], rec["P_post"][k] = x, P
+    return x, P
+
+
 def kalman_forward(model: LinearModel, z: np.ndarray, mask: np.ndarray, x0: np.ndarray,
                    P0: np.ndarray) -> FilterRecords:
     """Forward Kalman filter (Joseph update), prior (x0, P0) at epoch 0, records at every epoch.
@@ -186,13 +198,7 @@ def kalman_forward(model: LinearModel, z: np.ndarray, mask: np.ndarray, x0: np.n
             x = model.F[k - 1] @ x
             P = model.F[k - 1] @ P @ model.F[k - 1].T + model.Q[k - 1]
             P = 0.5 * (P + P.T)
-        rec["x_prior"][k], rec["P_prior"][k] = x, P
-        if mask[k]:
-            x_new, P, innov, S = _joseph_update(x, P, z[k], model.H[k], model.R[k])
-            rec["correction"][k] = x_new - x
-            rec["innovation"][k], rec["S"][k] = innov, S
-            x = x_new
-        rec["x_post"][k], rec["P_post"][k] = x, P
+        x, P = _record_and_update(rec, k, x, P, z, mask, model)
     return FilterRecords(**rec)
 
 
@@ -219,13 +225,7 @@ def covariance_backward(model: LinearModel, z: np.ndarray, mask: np.ndarray, P_N
             x = f_inv[k] @ x
             P = rec["Phi"][k] @ (P + model.Q[k]) @ rec["Phi"][k].T
             P = 0.5 * (P + P.T)
-        rec["x_prior"][k], rec["P_prior"][k] = x, P
-        if mask[k]:
-            x_new, P, innov, S = _joseph_update(x, P, z[k], model.H[k], model.R[k])
-            rec["correction"][k] = x_new - x
-            rec["innovation"][k], rec["S"][k] = innov, S
-            x = x_new
-        rec["x_post"][k], rec["P_post"][k] = x, P
+        x, P = _record_and_update(rec, k, x, P, z, mask, model)
     return FilterRecords(**rec)
 
 
