@@ -329,23 +329,16 @@ def rtss(
     ``P_s,k = P+_k + G_k (P_s,{k+1} - P-_{k+1}) G_k^T``. The last epoch is the forward
     posterior.
     """
-    n_ep = len(forward)
-    x_post = np.asarray(forward.x_post, dtype=float)
-    dx_post = np.asarray(forward.dx_post, dtype=float)
-    x_prior = np.asarray(forward.x_prior, dtype=float)
-    dx_prior = np.asarray(forward.dx_prior, dtype=float)
-    P_post = np.asarray(forward.P_post, dtype=float)
-    P_prior = np.asarray(forward.P_prior, dtype=float)
     if forward.direction != 1:
         raise ValueError(f"rtss needs forward records (direction +1), got {forward.direction}")
-    if n_ep == 0:
+    if len(forward) == 0:
         raise ValueError("rtss needs at least one record")
 
-    if _ins_pair(boxplus, boxminus) and _ins_shapes(x_post, P_post):
+    if _ins_pair(boxplus, boxminus) and _ins_shapes(np.asarray(forward.x_post), forward.P_post):
         # Compiled recursion with the INS boxplus/boxminus; the numpy loop below is its
         # reference and raises the usual error if a prior covariance is not PD.
-        x_s, P_s, status, _ = rtss_kernel(*(_f64(a) for a in (
-            x_post, dx_post, x_prior, dx_prior, P_post, P_prior, forward.Phi)))
+        x_s, P_s, status, _ = rtss_kernel(*(_f64(getattr(forward, name)) for name in (
+            "x_post", "dx_post", "x_prior", "dx_prior", "P_post", "P_prior", "Phi")))
         if status == 0:
             return Trajectory("rtss", np.array(forward.t, dtype=float), x_s, P_s)
     return _rtss_numpy(forward, boxplus, boxminus)
