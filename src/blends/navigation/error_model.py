@@ -182,6 +182,23 @@ NAV = 9
 
 
 @njit(cache=True)
+def _times_a(left, a, d_a, d_g, out):
+    """out = left @ A for the nav rows, where A's bias rows are diagonal (d_a, d_g)."""
+    for i in range(NAV):
+        for j in range(15):
+            out[i, j] = 0.0
+        for m in range(NAV):
+            c = left[i, m]
+            if c != 0.0:
+                for j in range(15):
+                    out[i, j] += c * a[m, j]
+        for j in range(NAV, 12):
+            out[i, j] += left[i, j] * d_a
+        for j in range(12, 15):
+            out[i, j] += left[i, j] * d_g
+
+
+@njit(cache=True)
 def discretize_into(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg, phi, qd, work):
     """(Phi, Qd) of :func:`discretize` written into ``phi`` and ``qd``, exploiting F's form.
 
@@ -199,30 +216,8 @@ def discretize_into(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg, phi, qd, w
     d_a = (-1.0 / tau_ba) * tau
     d_g = (-1.0 / tau_bg) * tau
     # A^2 and A^3 (rows 0-8): the bias rows of A hold only their diagonal d.
-    for i in range(NAV):
-        for j in range(15):
-            a2[i, j] = 0.0
-        for m in range(NAV):
-            c = a[i, m]
-            if c != 0.0:
-                for j in range(15):
-                    a2[i, j] += c * a[m, j]
-        for j in range(NAV, 12):
-            a2[i, j] += a[i, j] * d_a
-        for j in range(12, 15):
-            a2[i, j] += a[i, j] * d_g
-    for i in range(NAV):
-        for j in range(15):
-            a3[i, j] = 0.0
-        for m in range(NAV):
-            c = a2[i, m]
-            if c != 0.0:
-                for j in range(15):
-                    a3[i, j] += c * a[m, j]
-        for j in range(NAV, 12):
-            a3[i, j] += a2[i, j] * d_a
-        for j in range(12, 15):
-            a3[i, j] += a2[i, j] * d_g
+    _times_a(a, a, d_a, d_g, a2)
+    _times_a(a2, a, d_a, d_g, a3)
     for i in range(NAV):
         for j in range(15):
             phi[i, j] = a[i, j]
