@@ -82,6 +82,9 @@ def test_smooth_evaluate_and_filter_commands(demo, tmp_path):
     assert res.exit_code == 0, res.output
     cols = read_trajectory_csv(tmp_path / "smooth" / "blends.csv")
     assert cols["t"].size > 100 and np.all(cols["sigma_n"] > 0)
+    summary = json.loads((tmp_path / "smooth" / "summary.json").read_text())
+    assert summary["outages"] == [[25.0, 10.0]]
+    assert summary["metrics"]["methods"]["blends"]["prmse"]["3d"] > 0
     res = runner.invoke(cli, ["evaluate", str(out / "campaign"), "--model", str(out / "model"),
                               "--out", str(tmp_path / "eval"), "--monte-carlo", "1",
                               "--outage-lengths", "10", "--runs", "mars_13"])

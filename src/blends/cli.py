@@ -75,15 +75,10 @@ def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
               help="Write the trajectories at the IMU sample times (default: record epochs).")
 def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, imu_rate):
     """Run the EKF and the classical smoothers on one INSANE run folder."""
-    import json
-    from pathlib import Path
-
     from rich.console import Console
 
-    from blends.config import to_dict
-    from blends.evaluation.metrics import evaluate_methods
-    from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
-    from blends.pipeline import CLASSICAL_METHODS, absolute_outages, run_classical
+    from blends.jobs import process_flight
+    from blends.pipeline import CLASSICAL_METHODS, absolute_outages
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -98,28 +93,17 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
     except ValueError as exc:
         raise UserError(str(exc)) from exc
     with console.status("loading") as status:
-        result = run_classical(flight, config.filter, intervals, wanted,
-                               progress=lambda msg: status.update(f"{flight.name}: {msg}"))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = write_trajectory_csvs(out, result.trajectories, flight.ref,
-                                  flight.imu.t if imu_rate else None)
-    summary = {"flight": flight.name, "outages": [[a - flight.t0, b - a] for a, b in intervals],
-               "timings_s": result.timings,
-               "rejected_fixes": result.forward.records.n_rejected,
-               "alignment": {"heading_source": result.forward.alignment.heading_source,
-                             "warnings": result.forward.alignment.warnings},
-               "imu_gaps": result.forward.imu_gaps, "config": to_dict(config.filter)}
-    if flight.truth is not None:
-        metrics = evaluate_methods(flight, result.trajectories, intervals,
-                                   timings=result.timings)
-        summary["metrics"] = metrics
-        _print_table({"flights": {flight.name: metrics}})
-    with atomic_open(out / "summary.json", "w") as fh:
-        json.dump(summary, fh, indent=2, default=float)
-    for name, path in paths.items():
-        console.print(f"{name:>5}: {path}  ({result.timings.get(name, 0.0):.2f} s)")
-    for warning in result.forward.alignment.warnings:
+        job = process_flight(flight, config, out_dir, intervals, wanted, imu_rate=imu_rate,
+                             progress=lambda msg: status.update(f"{flight.name}: {msg}"))
+    _report_job(console, job)
+
+
+def _report_job(console, job):
+    if job.metrics is not None:
+        _print_table({"flights": {job.flight.name: job.metrics}})
+    for name, path in job.paths.items():
+        console.print(f"{name:>6}: {path}  ({job.timings.get(name, 0.0):.2f} s)")
+    for warning in job.classical.forward.alignment.warnings:
         console.print(f"[yellow]warning:[/] {warning}")
 
 
@@ -238,13 +222,10 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
               help="Write the trajectories at the IMU sample times (default: record epochs).")
 def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
     """Smooth one run with BLENDS; writes blends.csv beside ekf/tfs/rtss.csv."""
-    from pathlib import Path
-
     from rich.console import Console
 
-    from blends.evaluation.metrics import evaluate_methods
-    from blends.evaluation.trajectory_io import write_trajectory_csvs
-    from blends.experiment import load_model, smooth_flight
+    from blends.experiment import load_model
+    from blends.jobs import process_flight
     from blends.learning.checkpoint import CheckpointError
     from blends.pipeline import absolute_outages
 
@@ -260,17 +241,9 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
     except ValueError as exc:
         raise UserError(str(exc)) from exc
     with console.status(f"{flight.name}: smoothing"):
-        smoothed = smooth_flight(flight, model, config, intervals)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = write_trajectory_csvs(out, smoothed.trajectories, flight.ref,
-                                  flight.imu.t if imu_rate else None)
-    if flight.truth is not None:
-        metrics = evaluate_methods(flight, smoothed.trajectories, intervals,
-                                   timings=smoothed.timings)
-        _print_table({"flights": {flight.name: metrics}})
-    for name, path in paths.items():
-        console.print(f"{name:>6}: {path}  ({smoothed.timings.get(name, 0.0):.2f} s)")
+        job = process_flight(flight, config, out_dir, intervals, model=model,
+                             imu_rate=imu_rate)
+    _report_job(console, job)
 
 
 def _csv_floats(text, what):

@@ -45,7 +45,7 @@ from blends.learning.samples import (
 )
 from blends.learning.training import TrainResult, predict, train
 from blends.navigation.records import Trajectory
-from blends.pipeline import run_classical
+from blends.pipeline import ClassicalResult, run_classical
 
 Progress = Callable[[str], None]
 
@@ -185,6 +185,7 @@ class SmoothedFlight:
     trajectories: dict[str, Trajectory]
     timings: dict[str, float]
     sample: BlendsSample
+    classical: ClassicalResult
 
 
 def smooth_flight(flight: Flight, model: BlendsModel | None, config: Config,
@@ -199,7 +200,7 @@ def smooth_flight(flight: Flight, model: BlendsModel | None, config: Config,
         dx_s, P_s = predict(model, sample)
         trajectories["blends"] = blends_trajectory(sample, dx_s, P_s)
         timings["blends"] = time.perf_counter() - start
-    return SmoothedFlight(flight, list(outages), trajectories, timings, sample)
+    return SmoothedFlight(flight, list(outages), trajectories, timings, sample, result)
 
 
 # ----------------------------------------------------------------------------- evaluation
