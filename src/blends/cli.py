@@ -50,6 +50,49 @@ def _load_run(run_dir, policy="error"):
         raise UserError(str(exc)) from exc
 
 
+def _user_errors():
+    """The library's errors a user can fix (input, configuration, output folder)."""
+    from blends.data.flight import FlightDataError
+    from blends.data.plausibility import PlausibilityError
+    from blends.navigation.alignment import AlignmentError
+    from blends.outputs import OutputError
+    from blends.pipeline import SegmentError
+
+    return (PlausibilityError, AlignmentError, SegmentError, OutputError, FlightDataError)
+
+
+def _check_out(out_dir, *inputs, overwrite=True):
+    from blends.outputs import OutputError, check_out_dir
+
+    try:
+        check_out_dir(out_dir, *inputs, overwrite=overwrite)
+    except OutputError as exc:
+        raise UserError(str(exc)) from exc
+
+
+def _run_job(flight, *args, **kwargs):
+    from blends.jobs import process_flight
+
+    try:
+        return process_flight(flight, *args, **kwargs)
+    except _user_errors() as exc:
+        raise UserError(str(exc)) from exc
+
+
+def _verdict_exit(console, reasons: list[str], force: bool, shown: bool = False) -> None:
+    """Exit 3 when a verdict failed (outputs are written), unless --force."""
+    if not reasons:
+        return
+    for reason in [] if shown else reasons:
+        console.print(f"not trustworthy: {reason}", markup=False)
+    if force:
+        console.print("[yellow]warning:[/] --force: exit status 0 although the verdict failed")
+        return
+    console.print("exit status 3: the outputs are written; summary.json says why "
+                  "(--force exits 0)")
+    sys.exit(3)
+
+
 def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
     from rich.console import Console
 
@@ -73,11 +116,12 @@ def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
               show_default=True, help="What to do with duplicate or backward timestamps.")
 @click.option("--imu-rate", is_flag=True,
               help="Write the trajectories at the IMU sample times (default: record epochs).")
-def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, imu_rate):
+@click.option("--force", is_flag=True, help="Exit 0 even when the quality verdict fails.")
+def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, imu_rate,
+                   force):
     """Run the EKF and the classical smoothers on one INSANE run folder."""
     from rich.console import Console
 
-    from blends.jobs import process_flight
     from blends.pipeline import CLASSICAL_METHODS, absolute_outages
 
     console = Console(stderr=True)
@@ -87,24 +131,31 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
     if bad or not wanted:
         raise UserError(f"--methods: unknown {bad or 'empty list'}; choose from "
                         f"{', '.join(CLASSICAL_METHODS)}")
+    _check_out(out_dir, run_dir)
     flight = _load_run(run_dir, timestamps)
     try:
         intervals = absolute_outages(flight, _parse_outages(outages))
     except ValueError as exc:
         raise UserError(str(exc)) from exc
     with console.status("loading") as status:
-        job = process_flight(flight, config, out_dir, intervals, wanted, imu_rate=imu_rate,
-                             progress=lambda msg: status.update(f"{flight.name}: {msg}"))
-    _report_job(console, job)
+        job = _run_job(flight, config, out_dir, intervals, wanted, imu_rate=imu_rate,
+                       progress=lambda msg: status.update(f"{flight.name}: {msg}"))
+    _report_job(console, job, force)
 
 
-def _report_job(console, job):
+def _report_job(console, job, force):
+    from blends.quality import format_quality, verdict_ok
+
     if job.metrics is not None:
         _print_table({"flights": {job.flight.name: job.metrics}})
     for name, path in job.paths.items():
         console.print(f"{name:>6}: {path}  ({job.timings.get(name, 0.0):.2f} s)")
-    for warning in job.classical.forward.alignment.warnings:
+    quality = job.summary["quality"]
+    for warning in quality["warnings"]:
         console.print(f"[yellow]warning:[/] {warning}")
+    for line in format_quality(quality, job.flight.t0):
+        console.print(line, markup=False)
+    _verdict_exit(console, [] if verdict_ok(quality) else quality["verdict"], force, shown=True)
 
 
 @cli.command("simulate")
@@ -187,7 +238,8 @@ def _epoch_printer(console):
               help="Comma-separated validation run names (default: campaign.json 'val').")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
               help="YAML or JSON configuration (human units).")
-def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
+@click.option("--overwrite", is_flag=True, help="Replace a checkpoint already in --out.")
+def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwrite):
     """Train BLENDS on INSANE run folders (outages inserted, filters cached)."""
     from rich.console import Console
 
@@ -195,6 +247,7 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
 
     console = Console(stderr=True)
     config = _load_config(config_file)
+    _check_out(model_dir, data_dir, overwrite=overwrite)
     split = lambda v: [r.strip() for r in v.split(",") if r.strip()] if v else None  # noqa: E731
     try:
         with console.status("preparing") as status:
@@ -202,7 +255,7 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
                 data_dir, model_dir, config, split(train_runs), split(val_runs),
                 progress=lambda msg: status.update(msg),
                 epoch_progress=_epoch_printer(console))
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, *_user_errors()) as exc:
         raise UserError(str(exc)) from exc
     console.print(f"best epoch {info['best_epoch']} (val loss {info['best_val_loss']:.4f}); "
                   f"samples {info['timings_s']['samples_s']:.1f} s, training "
@@ -220,30 +273,40 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
 @click.option("--imu-rate", is_flag=True,
               help="Write the trajectories at the IMU sample times (default: record epochs).")
-def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
+@click.option("--force", is_flag=True, help="Exit 0 even when the quality verdict fails.")
+@click.option("--any-filter-config", is_flag=True,
+              help="Use the model although it was trained with another filter configuration.")
+def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate, force,
+                   any_filter_config):
     """Smooth one run with BLENDS; writes blends.csv beside ekf/tfs/rtss.csv."""
     from rich.console import Console
 
-    from blends.experiment import load_model
-    from blends.jobs import process_flight
+    from blends.experiment import filter_config_mismatch, load_model
     from blends.learning.checkpoint import CheckpointError
     from blends.pipeline import absolute_outages
 
     console = Console(stderr=True)
     config = _load_config(config_file)
+    _check_out(out_dir, run_dir)
     try:
         model = load_model(model_dir)
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
+    differing = filter_config_mismatch(model_dir, config.filter)
+    if differing and not any_filter_config:
+        raise UserError(f"{model_dir}: trained with another filter configuration "
+                        f"({'; '.join(differing)}); smooth with the training configuration "
+                        "or pass --any-filter-config")
+    for item in differing:
+        console.print(f"[yellow]warning:[/] model trained with another filter setting: {item}")
     flight = _load_run(run_dir)
     try:
         intervals = absolute_outages(flight, _parse_outages(outages))
     except ValueError as exc:
         raise UserError(str(exc)) from exc
     with console.status(f"{flight.name}: smoothing"):
-        job = process_flight(flight, config, out_dir, intervals, model=model,
-                             imu_rate=imu_rate)
-    _report_job(console, job)
+        job = _run_job(flight, config, out_dir, intervals, model=model, imu_rate=imu_rate)
+    _report_job(console, job, force)
 
 
 def _csv_floats(text, what):
@@ -269,16 +332,20 @@ def _csv_floats(text, what):
               help="The oracle variant of the same campaign, shown as the accuracy bound.")
 @click.option("--seed", type=int, default=None, help="Seed of the outage placements.")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--force", is_flag=True, help="Exit 0 even when a flight's verdict fails.")
 def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_lengths,
-                     oracle_data, seed, config_file):
+                     oracle_data, seed, config_file, force):
     """Evaluate on flights with ground truth: paper protocol, Monte Carlo, report."""
     from rich.console import Console
 
+    from blends.data.plausibility import PlausibilityError, require_plausible
     from blends.experiment import campaign_runs, evaluate_flights, load_flights, load_model
     from blends.learning.checkpoint import CheckpointError
+    from blends.outputs import output_set
 
     console = Console(stderr=True)
     config = _load_config(config_file)
+    _check_out(report_dir, data_dir)
     try:
         model = load_model(model_dir) if model_dir else None
     except CheckpointError as exc:
@@ -293,16 +360,28 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     for f in flights:
         if f.truth is None:
             raise UserError(f"{f.name}: no ground truth to evaluate against")
+        try:
+            require_plausible(f)
+        except PlausibilityError as exc:
+            raise UserError(str(exc)) from exc
     oracle = {}
     if oracle_data:
         oracle = {f.name: f for f in load_flights(campaign_runs(oracle_data), names)}
-    with console.status("evaluating") as status:
-        result = evaluate_flights(flights, model, config, report_dir, oracle_flights=oracle,
-                                  monte_carlo=monte_carlo, outage_lengths=lengths, seed=seed,
-                                  progress=lambda msg: status.update(msg))
+    with console.status("evaluating") as status, output_set(report_dir) as stage:
+        try:
+            result = evaluate_flights(flights, model, config, stage, oracle_flights=oracle,
+                                      monte_carlo=monte_carlo, outage_lengths=lengths,
+                                      seed=seed, progress=lambda msg: status.update(msg))
+        except _user_errors() as exc:
+            raise UserError(str(exc)) from exc
     _print_table(result)
     console.print(f"report: {report_dir}/report.html, {report_dir}/report.md, "
                   f"{report_dir}/metrics.json")
+    reasons = []
+    for name, quality in result["quality"].items():
+        if quality["verdict"] != "ok":
+            reasons += [f"{name}: {r}" for r in quality["verdict"]]
+    _verdict_exit(console, reasons, force)
 
 
 @cli.command("demo")
@@ -330,6 +409,9 @@ def demo_command(out_dir, seed, quick, config_file):
 
 
 def main() -> None:
+    from blends.outputs import raise_on_sigterm
+
+    raise_on_sigterm()
     try:
         cli(standalone_mode=True)
     except KeyboardInterrupt:

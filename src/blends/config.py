@@ -11,8 +11,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import types
+import typing
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import yaml
 
@@ -25,18 +27,113 @@ class ConfigError(ValueError):
     """A configuration file or value that cannot be used."""
 
 
+# ----------------------------------------------------------------- per-field constraints
+# A field declares its range in its annotation, e.g. ``x_s: Annotated[float, Gt(0)]``;
+# values read from a file are checked against type and range with the key's path.
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """lo < value < hi (open ends) or lo <= value <= hi (closed ends); None: unbounded."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def check(self, value) -> str | None:
+        lo_ok = self.lo is None or (value > self.lo if self.lo_open else value >= self.lo)
+        hi_ok = self.hi is None or (value < self.hi if self.hi_open else value <= self.hi)
+        if lo_ok and hi_ok:
+            return None
+        parts = []
+        if self.lo is not None:
+            parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
+        if self.hi is not None:
+            parts.append(f"{'<' if self.hi_open else '<='} {self.hi:g}")
+        return "a value " + " and ".join(parts)
+
+
+@dataclasses.dataclass(frozen=True)
+class OneOf:
+    choices: tuple
+
+    def check(self, value) -> str | None:
+        return None if value in self.choices else "one of " + ", ".join(map(repr, self.choices))
+
+
+def Gt(lo: float) -> Range:  # noqa: N802 (reads like a type in annotations)
+    return Range(lo=lo, lo_open=True)
+
+
+def Ge(lo: float) -> Range:  # noqa: N802
+    return Range(lo=lo)
+
+
+Positive = Annotated[float, Gt(0.0)]
+NonNegative = Annotated[float, Ge(0.0)]
+Probability = Annotated[float, Range(0.0, 1.0, lo_open=True, hi_open=True)]
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _check_value(value, hint, path: str):
+    """``value`` converted to the annotated type (ints to floats, lists to tuples), or a
+    ConfigError naming ``path``, what was found and what was expected."""
+    constraints = ()
+    if typing.get_origin(hint) is Annotated:
+        hint, *constraints = typing.get_args(hint)
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (hint,) = [a for a in args if a is not type(None)]
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is float:
+        if not _is_number(value) or not math.isfinite(value):
+            raise ConfigError(f"{path}: expected a finite number, got {value!r}")
+        value = float(value)
+    elif hint is int:
+        if not _is_number(value) or not math.isfinite(value) or value != int(value):
+            raise ConfigError(f"{path}: expected a whole number, got {value!r}")
+        value = int(value)
+    elif hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}")
+    elif hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {value!r}")
+    elif origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            args = (args[0],) * len(value)
+        elif len(value) != len(args):
+            raise ConfigError(f"{path}: expected {len(args)} values, got {len(value)} "
+                              f"({list(value)!r})")
+        value = tuple(_check_value(v, a, f"{path}[{i}]")
+                      for i, (v, a) in enumerate(zip(value, args, strict=True)))
+    for constraint in constraints:
+        expected = constraint.check(value)
+        if expected is not None:
+            raise ConfigError(f"{path}: expected {expected}, got {value!r}")
+    return value
+
+
 @dataclasses.dataclass(frozen=True)
 class ImuErrorModel:
     """IMU errors: white noise densities and biases (random constant + Gauss-Markov) per axis."""
 
-    gyro_arw_deg_rt_h: float = 0.5
-    accel_vrw_m_s_rt_h: float = 0.2
-    gyro_bias_constant_deg_h: float = 200.0
-    gyro_bias_gm_sigma_deg_h: float = 20.0
-    gyro_bias_gm_tau_s: float = 300.0
-    accel_bias_constant_mg: float = 10.0
-    accel_bias_gm_sigma_mg: float = 2.0
-    accel_bias_gm_tau_s: float = 300.0
+    gyro_arw_deg_rt_h: Positive = 0.5
+    accel_vrw_m_s_rt_h: Positive = 0.2
+    gyro_bias_constant_deg_h: NonNegative = 200.0
+    gyro_bias_gm_sigma_deg_h: NonNegative = 20.0
+    gyro_bias_gm_tau_s: Positive = 300.0
+    accel_bias_constant_mg: NonNegative = 10.0
+    accel_bias_gm_sigma_mg: NonNegative = 2.0
+    accel_bias_gm_tau_s: Positive = 300.0
 
     @property
     def gyro_arw_si(self) -> float:
@@ -72,36 +169,40 @@ class FilterConfig:
     imu: ImuErrorModel = dataclasses.field(default_factory=ImuErrorModel)
     # Bias error in the 15 states: "random_walk" (random constant kept, driven by the
     # Gauss-Markov density 2 sigma^2/tau) or "gauss_markov" (decays with tau).
-    bias_error_model: str = "random_walk"
+    bias_error_model: Annotated[str, OneOf(("random_walk", "gauss_markov"))] = "random_walk"
     # "reported": receiver variances times gnss_reported_scale**2; "fixed": the sigmas below.
-    gnss_noise: str = "reported"
-    gnss_reported_scale: float = 1.5
-    gnss_sigma_horizontal_m: float = 1.5
-    gnss_sigma_vertical_m: float = 3.0
-    gnss_sigma_floor_m: float = 0.3
+    gnss_noise: Annotated[str, OneOf(("reported", "fixed"))] = "reported"
+    gnss_reported_scale: Positive = 1.5
+    gnss_sigma_horizontal_m: Positive = 1.5
+    gnss_sigma_vertical_m: Positive = 3.0
+    gnss_sigma_floor_m: NonNegative = 0.3
     # Defaults of the INSANE PX4 platform: EKF2_GPS_DELAY 110 ms, and the antenna 0.21 m
     # above the IMU as the dataset authors assume (insane-format.md 4.1, 2.8).
-    gnss_latency_s: float = 0.11
+    gnss_latency_s: NonNegative = 0.11
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, -0.21)  # antenna in body FRD
-    gating_probability: float = 0.9999  # chi-square gate on the 3-D innovation
-    covariance_rate_hz: float = 50.0  # error-covariance propagation rate (<= IMU rate)
-    record_interval_s: float = 0.2  # records while GNSS is absent, at this interval
-    max_imu_gap_s: float = 0.05  # IMU intervals above this are reported
-    static_duration_s: float = 2.0  # leading rest used for roll/pitch alignment
+    gating_probability: Probability = 0.9999  # chi-square gate on the 3-D innovation
+    covariance_rate_hz: Positive = 50.0  # error-covariance propagation rate (<= IMU rate)
+    record_interval_s: Positive = 0.2  # records while GNSS is absent, at this interval
+    max_imu_gap_s: Positive = 0.05  # IMU intervals above this are reported
+    static_duration_s: Positive = 2.0  # leading rest used for roll/pitch alignment
     initial_heading_deg: float | None = None  # known heading; None aligns in motion
-    heading_alignment_window_s: float = 30.0  # after the vehicle first leaves the pad
-    heading_bank: int = 12  # candidate headings of the filter bank (0: motion fit only)
-    initial_sigma_position_m: float = 3.0
-    initial_sigma_velocity_m_s: float = 0.5
-    initial_sigma_tilt_deg: float = 2.0
-    initial_sigma_heading_deg: float = 10.0
+    heading_alignment_window_s: Positive = 30.0  # after the vehicle first leaves the pad
+    # candidate headings of the filter bank (0: motion fit only)
+    heading_bank: Annotated[int, Ge(0)] = 12
+    initial_sigma_position_m: Positive = 3.0
+    initial_sigma_velocity_m_s: Positive = 0.5
+    initial_sigma_tilt_deg: Positive = 2.0
+    initial_sigma_heading_deg: Positive = 10.0
     # The backward filter feeds attitude and biases back into its nominal state once
     # their sigma is below these (the forward filter always feeds everything back).
-    backward_feedback_max_sigma_attitude_deg: float = 1.0
-    backward_feedback_bias_sigma_factor: float = 1.0  # times the prior bias sigma
+    backward_feedback_max_sigma_attitude_deg: Positive = 1.0
+    backward_feedback_bias_sigma_factor: Positive = 1.0  # times the prior bias sigma
     # The backward filter starts with no information: its covariance is this factor
     # times the forward initial covariance (the TFS is tested not to depend on it).
-    backward_diffuse_scale: float = 1e6
+    backward_diffuse_scale: Positive = 1e6
+    # IMU gaps up to this long are bridged inside the filters; a longer gap splits the
+    # flight into segments, each aligned and smoothed on its own.
+    imu_bridge_max_s: Positive = 1.0
 
     @property
     def gating_threshold(self) -> float:
@@ -114,6 +215,7 @@ def _build(cls, data: dict[str, Any], path: str):
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls, include_extras=True)
     kwargs = {}
     for key, value in data.items():
         if key not in fields:
@@ -123,11 +225,8 @@ def _build(cls, data: dict[str, Any], path: str):
         default = getattr(cls(), key)
         if dataclasses.is_dataclass(default):
             kwargs[key] = _build(type(default), value, f"{path}.{key}")
-        elif isinstance(default, tuple):
-            # Numbers become floats; strings (names, tags) are kept as they are.
-            kwargs[key] = tuple(v if isinstance(v, str) else float(v) for v in value)
         else:
-            kwargs[key] = value
+            kwargs[key] = _check_value(value, hints[key], f"{path}.{key}")
     try:
         return cls(**kwargs)
     except TypeError as exc:

@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from blends.config import Config, to_dict
+from blends.config import Config, FilterConfig, to_dict
 from blends.data.flight import Flight
 from blends.data.insane import find_runs, load_campaign, load_insane
+from blends.data.plausibility import require_plausible
 from blends.evaluation import plots
 from blends.evaluation.metrics import (
     compute_series,
@@ -45,7 +46,9 @@ from blends.learning.samples import (
 )
 from blends.learning.training import TrainResult, predict, train
 from blends.navigation.records import Trajectory
+from blends.outputs import output_set
 from blends.pipeline import ClassicalResult, run_classical
+from blends.quality import assemble_quality
 
 Progress = Callable[[str], None]
 
@@ -142,13 +145,22 @@ def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
                    progress: Progress = _quiet,
                    epoch_progress: Callable[[int, float, float], None] | None = None
                    ) -> tuple[TrainResult, dict]:
-    """Train BLENDS on a campaign's training flights; the best checkpoint goes to out_dir."""
+    """Train BLENDS on a campaign's training flights; the best checkpoint and
+    training.json go to out_dir as one set (replacing what was there: the caller decides
+    whether that is allowed)."""
     runs = campaign_runs(data_dir)
     train_names = list(train_runs or runs.splits["train"])
     val_names = list(val_runs or runs.splits["val"])
     if not train_names:
         raise ValueError(f"{data_dir}: no training runs (give --train or a campaign.json)")
     rng = np.random.default_rng(config.experiment.seed)
+    with output_set(out_dir) as stage:
+        result, info = _train_into(stage, runs, train_names, val_names, config, rng, progress,
+                                   epoch_progress)
+    return dataclasses.replace(result, checkpoint=Path(out_dir)), info
+
+
+def _train_into(out_dir, runs, train_names, val_names, config, rng, progress, epoch_progress):
     timings: dict[str, float] = {}
     start = time.perf_counter()
     train_samples, val_samples = [], []
@@ -231,12 +243,15 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     oracle_flights = oracle_flights or {}
     metrics_flights, figures, timings = {}, {}, dict(extra_timings or {})
     mc_runs: dict[str, list] = {}
+    quality: dict[str, dict] = {}
     runs_by_length: dict[float, list] = {float(L): [] for L in lengths}
     for flight in flights:
         # The seed paper's protocol: one outage at a random place.
         progress(f"{flight.name}: paper protocol")
         outages = random_outages(flight, 1, exp.test_outage_s, rng, exp.outage_margin_s)
         smoothed = smooth_flight(flight, model, config, outages)
+        quality[flight.name] = assemble_quality(smoothed.classical, require_plausible(flight),
+                                                config.filter.gating_probability)
         trajectories = dict(smoothed.trajectories)
         oracle = _oracle_tfs(oracle_flights.get(flight.name), config, outages)
         if oracle is not None:
@@ -302,11 +317,35 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
                  outage_lengths=length_summary, timings=timings, feature_set=feature_set,
                  notes=tuple(notes))
     return {"flights": metrics_flights, "monte_carlo": monte_carlo_summary,
-            "outage_lengths": length_summary, "timings_s": timings}
+            "outage_lengths": length_summary, "timings_s": timings, "quality": quality}
 
 
 def load_model(model_dir: str | Path) -> BlendsModel:
     return load_checkpoint(model_dir)
+
+
+def filter_config_mismatch(model_dir: str | Path, config: FilterConfig) -> list[str]:
+    """``key: trained value -> value now`` for every filter setting that differs from the
+    one the model in ``model_dir`` was trained with (from its training.json); a model
+    without that record is reported as such."""
+    path = Path(model_dir) / "training.json"
+    try:
+        trained = json.loads(path.read_text())["filter"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return [f"{path}: no record of the training's filter configuration"]
+    now = json.loads(json.dumps(to_dict(config)))
+
+    def differences(a, b, prefix):
+        out = []
+        for key in sorted(set(a) | set(b)):
+            va, vb = a.get(key), b.get(key)
+            if isinstance(va, dict) and isinstance(vb, dict):
+                out += differences(va, vb, f"{prefix}{key}.")
+            elif va != vb:
+                out.append(f"filter.{prefix}{key}: trained {va!r}, now {vb!r}")
+        return out
+
+    return differences(trained, now, "")
 
 
 # ----------------------------------------------------------------------------- the demo

@@ -15,9 +15,12 @@ from pathlib import Path
 
 from blends.config import Config, to_dict
 from blends.data.flight import Flight
+from blends.data.plausibility import Finding, require_plausible
 from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
 from blends.navigation.records import Trajectory
+from blends.outputs import output_set
 from blends.pipeline import ClassicalResult, run_classical
+from blends.quality import assemble_quality
 
 
 @dataclasses.dataclass
@@ -32,8 +35,9 @@ class JobResult:
 
 
 def flight_summary(flight: Flight, classical: ClassicalResult, timings: dict[str, float],
-                   config: Config, metrics: dict | None) -> dict:
-    """The JSON-ready summary.json of one processed flight."""
+                   config: Config, metrics: dict | None,
+                   findings: Sequence[Finding] = ()) -> dict:
+    """The JSON-ready summary.json of one processed flight, with its ``quality``."""
     forward = classical.forward
     summary = {"flight": flight.name,
                "outages": [[a - flight.t0, b - a] for a, b in classical.outages],
@@ -41,7 +45,9 @@ def flight_summary(flight: Flight, classical: ClassicalResult, timings: dict[str
                "rejected_fixes": forward.records.n_rejected,
                "alignment": {"heading_source": forward.alignment.heading_source,
                              "warnings": forward.alignment.warnings},
-               "imu_gaps": forward.imu_gaps, "config": to_dict(config.filter)}
+               "imu_gaps": forward.imu_gaps, "config": to_dict(config.filter),
+               "quality": assemble_quality(classical, list(findings),
+                                           config.filter.gating_probability)}
     if metrics is not None:
         summary["metrics"] = metrics
     return summary
@@ -51,10 +57,16 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
                    outages: Sequence[tuple[float, float]] = (),
                    methods: Sequence[str] = ("ekf", "tfs", "rtss"), model=None,
                    imu_rate: bool = False, progress=None) -> JobResult:
-    """Run the classical ``methods`` (and BLENDS with a ``model``), write the CSVs and
-    summary.json into ``out_dir``; ``outages`` are absolute (start, end) times."""
+    """Check the input, run the classical ``methods`` (and BLENDS with a ``model``), write
+    the CSVs and summary.json into ``out_dir`` as one set (nothing is written when the
+    input is refused or the run fails); ``outages`` are absolute (start, end) times.
+
+    Raises PlausibilityError for input that cannot be navigated; the verdict of a result
+    that was computed is ``summary["quality"]["verdict"]``.
+    """
     from blends.evaluation.metrics import evaluate_methods
 
+    findings = require_plausible(flight)
     if model is None:
         classical = run_classical(flight, config.filter, outages, methods, progress=progress)
         trajectories, timings = dict(classical.trajectories), dict(classical.timings)
@@ -67,11 +79,12 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
     metrics = None
     if flight.truth is not None:
         metrics = evaluate_methods(flight, trajectories, list(outages), timings=timings)
+    summary = flight_summary(flight, classical, timings, config, metrics, findings)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = write_trajectory_csvs(out, trajectories, flight.ref,
-                                  flight.imu.t if imu_rate else None)
-    summary = flight_summary(flight, classical, timings, config, metrics)
-    with atomic_open(out / "summary.json", "w") as fh:
-        json.dump(summary, fh, indent=2, default=float)
+    with output_set(out) as stage:
+        staged = write_trajectory_csvs(stage, trajectories, flight.ref,
+                                       flight.imu.t if imu_rate else None)
+        with atomic_open(stage / "summary.json", "w") as fh:
+            json.dump(summary, fh, indent=2, default=float)
+    paths = {name: out / Path(path).name for name, path in staged.items()}
     return JobResult(flight, classical, trajectories, timings, metrics, summary, paths)

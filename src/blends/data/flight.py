@@ -139,6 +139,8 @@ class Flight:
     zone: int | None = None
     source: str = ""
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # The file each stream came from ("imu", "gnss", "rtk", "truth"), for messages.
+    files: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         ref = tuple(float(v) for v in self.ref)

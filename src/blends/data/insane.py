@@ -853,7 +853,8 @@ def load_insane(path: str | os.PathLike, timestamp_policy: str = "error", *,
     }
     return Flight(name=name, imu=imu, gnss=gnss, ref=ref, rtk=rtk, truth=truth,
                   zone=None if entry is None else entry.zone,
-                  source=f"insane:{given.resolve()}", meta=meta)
+                  source=f"insane:{given.resolve()}", meta=meta,
+                  files={"imu": str(sensors / IMU_SPEC.rel), "gnss": str(sensors / GPS_SPEC.rel)})
 
 
 # ----------------------------------------------------------------------------- writer

@@ -180,6 +180,28 @@ class ForwardResult:
     imu_gaps: list[tuple[float, float]]
     seconds: float
 
+    def quality(self) -> dict:
+        """What the filter knows of its own result (the ``quality`` of summary.json
+        assembles it). ``alignment.window`` is [start, end] in IMU-clock seconds: the
+        heading is settled once the vehicle has left the pad (or at the start)."""
+        rec, al = self.records, self.alignment
+        t_aligned = float(rec.t[0]) if al.t_leave is None else float(al.t_leave)
+        late = rec.t > t_aligned
+        used = rec.has_fix & ~rec.rejected
+        return {
+            "alignment": {"method": "static+motion", "window": [float(rec.t[0]), t_aligned],
+                          "confidence": float(al.heading_quality),
+                          "heading_source": al.heading_source},
+            "noise": {"estimated": None, "configured": None, "used": "configured",
+                      "warnings": []},
+            "fixes": {"used": int(np.count_nonzero(used)), "rejected": rec.n_rejected,
+                      "rejected_after_alignment": int(np.count_nonzero(rec.rejected & late))},
+            "resets": [],
+            "nis": {"window_s": None},
+            "divergence_unresolved": False,
+            "warnings": list(al.warnings),
+        }
+
 
 def imu_gaps(imu: ImuData, limit_s: float) -> list[tuple[float, float]]:
     """(time, length) of every IMU interval longer than the limit (reported, not bridged)."""

@@ -1,0 +1,111 @@
+"""Faults of real logs, applied to a Flight: for tests of the input checks and the verdict.
+
+Each function returns a new Flight with one mistake a real log can carry (IMU drops, a
+GNSS clock offset, wrong units, a flipped axis, IMU times in ns or us, a GNSS track of
+another place); the ground truth stays as it was, on the IMU clock, so a test can tell
+a result that navigates from one that does not. Where the fault has a place in the
+flight (an IMU drop), it is drawn from a generator unless given. ``meta["faults"]``
+lists what was applied.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from blends.config import G0
+from blends.data.flight import Flight, ImuData, PositionFixes
+
+ACCEL_UNITS = {"g": 1.0 / G0, "mg": 1000.0 / G0}
+GYRO_UNITS = {"deg/s": 180.0 / math.pi}
+TIME_UNITS = {"ms": 1e3, "us": 1e6, "ns": 1e9}
+
+
+def _with(flight: Flight, description: str, **changes) -> Flight:
+    meta = dict(flight.meta)
+    meta["faults"] = [*flight.meta.get("faults", []), description]
+    return dataclasses.replace(flight, meta=meta, **changes)
+
+
+def _imu(flight: Flight, t=None, gyro=None, accel=None) -> ImuData:
+    imu = flight.imu
+    return ImuData(imu.t if t is None else t, imu.gyro if gyro is None else gyro,
+                   imu.accel if accel is None else accel)
+
+
+def imu_drop(flight: Flight, duration_s: float, rng: np.random.Generator | None = None,
+             start_s: float | None = None, margin_s: float = 15.0) -> Flight:
+    """IMU samples missing from ``start_s`` (seconds after the first sample, or a place
+    drawn by ``rng`` at least ``margin_s`` from either end): the interval between the
+    samples either side of the drop is at most ``duration_s`` and within one sample
+    interval of it."""
+    if duration_s <= 0:
+        raise ValueError(f"duration_s: expected > 0, got {duration_s}")
+    if start_s is None:
+        if rng is None:
+            raise TypeError("imu_drop: give start_s or a random generator")
+        high = flight.duration_s - margin_s - duration_s
+        if high <= margin_s:
+            raise ValueError(f"flight of {flight.duration_s:.1f} s too short for a "
+                             f"{duration_s} s drop {margin_s} s from its ends")
+        start_s = float(rng.uniform(margin_s, high))
+    t = flight.imu.t - flight.t0
+    a = int(np.searchsorted(t, start_s))
+    b = int(np.searchsorted(t, t[a] + duration_s, side="right")) - 1
+    keep = np.ones(t.size, dtype=bool)
+    keep[a + 1:b] = False
+    imu = flight.imu
+    return _with(flight, f"imu_drop {start_s:.3f}:{duration_s:g}",
+                 imu=ImuData(imu.t[keep], imu.gyro[keep], imu.accel[keep]))
+
+
+def gnss_clock_offset(flight: Flight, offset_s: float) -> Flight:
+    """GNSS stamps ``offset_s`` later than the IMU clock says they should be."""
+    g = flight.gnss
+    return _with(flight, f"gnss_clock_offset {offset_s:g}",
+                 gnss=PositionFixes(g.t + offset_s, g.lat, g.lon, g.alt, g.var_ned, g.status))
+
+
+def accel_units(flight: Flight, unit: str) -> Flight:
+    """Specific force written in g or mg instead of m/s^2."""
+    if unit not in ACCEL_UNITS:
+        raise ValueError(f"unit: expected one of {', '.join(ACCEL_UNITS)}, got {unit!r}")
+    return _with(flight, f"accel_units {unit}",
+                 imu=_imu(flight, accel=flight.imu.accel * ACCEL_UNITS[unit]))
+
+
+def gyro_units(flight: Flight, unit: str = "deg/s") -> Flight:
+    """Angular rate written in deg/s instead of rad/s."""
+    if unit not in GYRO_UNITS:
+        raise ValueError(f"unit: expected one of {', '.join(GYRO_UNITS)}, got {unit!r}")
+    return _with(flight, f"gyro_units {unit}",
+                 imu=_imu(flight, gyro=flight.imu.gyro * GYRO_UNITS[unit]))
+
+
+def flip_z(flight: Flight) -> Flight:
+    """The IMU's z axis negated for both sensors (a left-handed frame)."""
+    sign = np.array([1.0, 1.0, -1.0])
+    return _with(flight, "flip_z", imu=_imu(flight, gyro=flight.imu.gyro * sign,
+                                            accel=flight.imu.accel * sign))
+
+
+def imu_time_units(flight: Flight, unit: str) -> Flight:
+    """IMU stamps in ms, us or ns instead of seconds (the GNSS stays in seconds)."""
+    if unit not in TIME_UNITS:
+        raise ValueError(f"unit: expected one of {', '.join(TIME_UNITS)}, got {unit!r}")
+    return _with(flight, f"imu_time_units {unit}",
+                 imu=_imu(flight, t=flight.imu.t * TIME_UNITS[unit]))
+
+
+def gnss_elsewhere(flight: Flight, dlat_deg: float = 15.0, dlon_deg: float = 0.0) -> Flight:
+    """The GNSS track of the same motion at another place, shifted in latitude and
+    longitude (a fixes file from another flight, or a wrong datum)."""
+    g = flight.gnss
+    lat = g.lat + math.radians(dlat_deg)
+    if np.any(np.abs(lat) > math.pi / 2):
+        raise ValueError(f"dlat_deg {dlat_deg}: moves the track beyond a pole")
+    return _with(flight, f"gnss_elsewhere {dlat_deg:g},{dlon_deg:g}",
+                 gnss=PositionFixes(g.t, lat, g.lon + math.radians(dlon_deg), g.alt, g.var_ned,
+                                    g.status))

@@ -1,0 +1,372 @@
+"""Plausibility checks of a Flight's sensor data, before anything is navigated.
+
+Every check works on the Flight alone (any source format) and none assumes that the log
+starts at rest: they use robust statistics over the whole flight. Each finding names the
+file the data came from, says what looks wrong and what was expected.
+
+* IMU (and GNSS) time units: the median sample interval of a log in seconds.
+* The IMU and GNSS time spans overlap.
+* Specific force: averaged over one-second windows, its median magnitude is local gravity
+  for any vehicle that does not accelerate for most of its flight (catches g and mg);
+  its median direction is along -z of an FRD body flown the right way up (catches a
+  flipped z axis).
+* Angular rate: one-second averages above two revolutions per second for more than 1 %
+  of the flight are no vehicle's motion (catches deg/s).
+* The GNSS track against the IMU: the angle through which the specific force turns
+  between two times a few seconds apart is seen by the GNSS (acceleration minus gravity
+  in NED) and by the IMU (body specific force carried by the gyro-integrated rotation);
+  the two agree on one clock and one vehicle. This needs no attitude, so it holds from
+  any start. It catches gyro scale errors, a GNSS clock offset (and estimates it) and a
+  fixes file of another flight.
+* The GNSS track near the run's reference point (and near the RTK track where there is
+  one); the loader's own ENU mismatch figure is shown beside it.
+
+Findings are ``fatal`` where the data cannot be navigated (wrong units, no overlap,
+another place): the caller refuses the flight. The statistical track comparison is not
+fatal; it becomes a reason of the result's verdict.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from blends.config import G0
+from blends.data.flight import Flight
+from blends.navigation import earth
+from blends.navigation.rotation import quat_from_rotvec, quat_multiply, quat_to_dcm
+
+# Sample intervals a log in seconds can have: IMU 10 Hz to 10 kHz, GNSS 100 Hz to 1/min.
+IMU_INTERVAL_S = (1e-4, 0.1)
+GNSS_INTERVAL_S = (1e-2, 60.0)
+TIME_UNITS = (("ms", 1e-3), ("us", 1e-6), ("ns", 1e-9))
+# A vehicle's one-second mean specific force stays within 25 % of gravity for most of a
+# flight: more would be a sustained quarter-g acceleration.
+GRAVITY_TOLERANCE = 0.25
+ACCEL_UNITS = (("g", G0), ("mg", G0 / 1000.0))
+MAX_MEAN_RATE_RAD_S = 4.0 * math.pi  # two revolutions per second, held for a second
+MAX_RATE_FRACTION = 0.01
+MAX_REFERENCE_DISTANCE_M = 50e3
+MAX_GNSS_RTK_DISTANCE_M = 100.0
+# Track comparison: angles between specific-force directions PAIR_S apart, each a mean
+# over SMOOTH_S, on a grid of GRID_S; the IMU attitude integrated in blocks of BLOCK_S.
+SMOOTH_S = 3.0
+PAIR_S = 4.0
+BLOCK_S = 0.1
+MAX_LAG_S = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Finding:
+    check: str
+    file: str
+    message: str
+    fatal: bool
+    value: float | None = None
+
+    def __str__(self) -> str:
+        return f"{self.file}: {self.message}"
+
+
+class PlausibilityError(ValueError):
+    """Input data that cannot be navigated; ``findings`` says why, file by file."""
+
+    def __init__(self, findings: list[Finding]):
+        self.findings = findings
+        super().__init__("\n".join(str(f) for f in findings))
+
+
+def source_file(flight: Flight, stream: str) -> str:
+    """The file a stream ("imu", "gnss", "rtk") came from, else what is known of the run."""
+    return flight.files.get(stream) or f"{flight.name} {stream} ({flight.source or 'memory'})"
+
+
+def _interval_finding(flight: Flight, stream: str, t: np.ndarray, bounds) -> Finding | None:
+    dt = float(np.median(np.diff(t)))
+    lo, hi = bounds
+    if lo <= dt <= hi:
+        return None
+    guess = next((u for u, s in TIME_UNITS if lo <= dt * s <= hi), None)
+    hint = (f"; the times look like {guess} (that would be {dt * dict(TIME_UNITS)[guess]:g} s)"
+            if guess else "")
+    return Finding(f"{stream}_time_units", source_file(flight, stream),
+                   f"median {stream.upper()} sample interval is {dt:g} where a time in seconds "
+                   f"gives {lo:g} to {hi:g} s{hint}", True, dt)
+
+
+def _windows(t: np.ndarray, width_s: float) -> np.ndarray:
+    return np.floor((t - t[0]) / width_s).astype(np.int64)
+
+
+def _window_means(t: np.ndarray, values: np.ndarray, width_s: float) -> np.ndarray:
+    """Means of ``values`` over consecutive windows of ``width_s`` (full windows only)."""
+    idx = _windows(t, width_s)
+    n = np.bincount(idx)
+    sums = np.stack([np.bincount(idx, values[:, j], minlength=n.size) for j in range(3)], 1)
+    full = n >= max(2, 0.5 * np.median(n))
+    return sums[full] / n[full, None]
+
+
+def _specific_force_findings(flight: Flight) -> list[Finding]:
+    imu, file = flight.imu, source_file(flight, "imu")
+    means = _window_means(imu.t, imu.accel, 1.0)
+    norm = np.linalg.norm(means, axis=1)
+    median = float(np.median(norm))
+    lat, h = float(np.median(flight.gnss.lat)), float(np.median(flight.gnss.alt))
+    g = float(earth.normal_gravity(lat, h))
+    findings = []
+    if abs(median / g - 1.0) > GRAVITY_TOLERANCE:
+        guess = next((u for u, s in ACCEL_UNITS
+                      if abs(median * s / g - 1.0) <= GRAVITY_TOLERANCE), None)
+        hint = f"; the accelerometer looks like it is in {guess}" if guess else ""
+        findings.append(Finding(
+            "accel_units", file,
+            f"the specific force has a median magnitude of {median:.4g} over one-second "
+            f"windows where local gravity, {g:.2f} m/s^2, is expected for a vehicle that does "
+            f"not accelerate for most of its flight{hint}", True, median))
+        return findings
+    z = float(np.median(means[:, 2] / np.maximum(norm, 1e-12)))
+    if z > 0.5:
+        findings.append(Finding(
+            "z_axis", file,
+            f"the specific force points along +z of the body (median z share {z:+.2f}) "
+            "where an FRD body the right way up senses it along -z: the z axis looks "
+            "flipped (a left-handed frame), or the axes are FLU where FRD is expected", True, z))
+    return findings
+
+
+def _rate_finding(flight: Flight) -> Finding | None:
+    imu = flight.imu
+    rate = np.linalg.norm(_window_means(imu.t, imu.gyro, 1.0), axis=1)
+    fraction = float(np.mean(rate > MAX_MEAN_RATE_RAD_S))
+    if fraction <= MAX_RATE_FRACTION:
+        return None
+    return Finding(
+        "gyro_units", source_file(flight, "imu"),
+        f"the angular rate averages more than {MAX_MEAN_RATE_RAD_S:.1f} rad/s (two "
+        f"revolutions per second) over {100 * fraction:.0f} % of the one-second windows "
+        f"(median {np.median(rate):.3g}, largest {rate.max():.3g}); expected rad/s: the "
+        "gyro looks like it is in deg/s", True, fraction)
+
+
+def _overlap_finding(flight: Flight) -> Finding | None:
+    imu_t, gnss_t = flight.imu.t, flight.gnss.t
+    lo, hi = max(imu_t[0], gnss_t[0]), min(imu_t[-1], gnss_t[-1])
+    covered = max(hi - lo, 0.0) / max(imu_t[-1] - imu_t[0], 1e-9)
+    span = (f"the fixes span {gnss_t[0]:.3f} to {gnss_t[-1]:.3f} s, the IMU "
+            f"({source_file(flight, 'imu')}) {imu_t[0]:.3f} to {imu_t[-1]:.3f} s")
+    if hi <= lo:
+        return Finding("time_overlap", source_file(flight, "gnss"),
+                       f"{span}: no overlap (the GNSS starts {gnss_t[0] - imu_t[0]:+.1f} s from "
+                       "the IMU); expected both on one clock", True, 0.0)
+    if covered < 0.5:
+        return Finding("time_overlap", source_file(flight, "gnss"),
+                       f"{span}: only {100 * covered:.0f} % of the IMU span has fixes; expected "
+                       "both on one clock", False, covered)
+    return None
+
+
+def _place_findings(flight: Flight) -> list[Finding]:
+    g, file = flight.gnss, source_file(flight, "gnss")
+    ned = earth.geodetic_to_ned(g.lat, g.lon, g.alt, flight.ref)
+    distance = float(np.median(np.linalg.norm(ned[:, :2], axis=1)))
+    mismatch = flight.meta.get("load_report", {}).get("gnss_enu_mismatch_max_m")
+    loader = (f"; the file's own ENU columns disagree with its latitude and longitude about "
+              f"that reference by up to {mismatch:.0f} m" if mismatch and mismatch > 1.0 else "")
+    findings = []
+    if distance > MAX_REFERENCE_DISTANCE_M:
+        findings.append(Finding(
+            "gnss_place", file,
+            f"the fixes lie {distance / 1e3:.0f} km from the run's reference point "
+            f"({math.degrees(flight.ref[0]):.5f}, {math.degrees(flight.ref[1]):.5f} deg){loader}; "
+            f"expected a track within {MAX_REFERENCE_DISTANCE_M / 1e3:.0f} km of it (a fixes "
+            "file of another place, or a wrong reference)", True, distance))
+    rtk = flight.rtk
+    if rtk is not None and len(rtk) > 1:
+        sel = (rtk.t >= g.t[0]) & (rtk.t <= g.t[-1])
+        if np.any(sel):
+            p_rtk = earth.geodetic_to_ned(rtk.lat[sel], rtk.lon[sel], rtk.alt[sel], flight.ref)
+            p_gnss = np.column_stack([np.interp(rtk.t[sel], g.t, ned[:, j]) for j in range(2)])
+            d = float(np.median(np.linalg.norm(p_gnss - p_rtk[:, :2], axis=1)))
+            if d > MAX_GNSS_RTK_DISTANCE_M:
+                findings.append(Finding(
+                    "gnss_rtk", file,
+                    f"the fixes lie {d:.0f} m (median) from the RTK fixes "
+                    f"({source_file(flight, 'rtk')}) at the same times{loader}; expected the "
+                    f"two within {MAX_GNSS_RTK_DISTANCE_M:.0f} m", True, d))
+    return findings
+
+
+# ----------------------------------------------------------------------------- track
+
+
+def _imu_specific_force(flight: Flight, grid: np.ndarray):
+    """Body specific force carried into the frame of the body at the first IMU sample by
+    the gyro-integrated rotation, averaged over SMOOTH_S about each grid time, and the
+    sigma of that average from the spread of the samples (vibration, noise)."""
+    imu = flight.imu
+    dt = np.diff(imu.t, append=imu.t[-1])
+    idx = _windows(imu.t, BLOCK_S)
+    nb = idx[-1] + 1
+    n = np.bincount(idx, minlength=nb)
+    count = np.maximum(n, 1)
+    f_block = np.stack([np.bincount(idx, imu.accel[:, j], minlength=nb) for j in range(3)], 1)
+    f_block /= count[:, None]
+    sq = np.bincount(idx, np.sum((imu.accel - f_block[idx]) ** 2, axis=1), minlength=nb)
+    rotvec = np.stack([np.bincount(idx, imu.gyro[:, j] * dt, minlength=nb) for j in range(3)],
+                      1)
+    # Attitude at the middle of each block: half of its own rotation on top of the rest.
+    q = np.empty((nb, 4))
+    q_start = np.array([1.0, 0.0, 0.0, 0.0])
+    dq_half = quat_from_rotvec(0.5 * rotvec)
+    for b in range(nb):
+        q[b] = quat_multiply(q_start, dq_half[b])
+        q_start = quat_multiply(q[b], dq_half[b])
+    f0 = np.einsum("bij,bj->bi", quat_to_dcm(q), f_block)
+    t_block = imu.t[0] + (np.arange(nb) + 0.5) * BLOCK_S
+    lo = np.searchsorted(t_block, grid - SMOOTH_S / 2)
+    hi = np.searchsorted(t_block, grid + SMOOTH_S / 2)
+
+    def window_sum(v):
+        c = np.cumsum(np.concatenate([np.zeros((1,) + v.shape[1:]), v]), axis=0)
+        return c[hi] - c[lo]
+
+    blocks = np.maximum(hi - lo, 1)
+    samples = np.maximum(window_sum(n.astype(float)), 2.0)
+    sigma = np.sqrt(window_sum(sq) / (3.0 * (samples - 1.0)) / samples)
+    return window_sum(f0) / blocks[:, None], sigma
+
+
+def _gnss_specific_force(flight: Flight, grid: np.ndarray):
+    """NED acceleration minus gravity from a local quadratic fit of the fixes over SMOOTH_S
+    about each grid time (NaN where fewer than 6 fixes fall in the window), and the fit's
+    acceleration sigma per axis from its residuals."""
+    g = flight.gnss
+    ned = earth.geodetic_to_ned(g.lat, g.lon, g.alt, flight.ref)
+    f = np.full((grid.size, 3), np.nan)
+    sig = np.full(grid.size, np.nan)
+    lo = np.searchsorted(g.t, grid - SMOOTH_S / 2)
+    hi = np.searchsorted(g.t, grid + SMOOTH_S / 2)
+    grav = float(earth.normal_gravity(np.median(g.lat), np.median(g.alt)))
+    for i in np.flatnonzero(hi - lo >= 6):
+        tau = g.t[lo[i]:hi[i]] - grid[i]
+        a = np.column_stack([np.ones_like(tau), tau, 0.5 * tau**2])
+        coef, res, _, _ = np.linalg.lstsq(a, ned[lo[i]:hi[i]], rcond=None)
+        f[i] = coef[2] - np.array([0.0, 0.0, grav])
+        s2 = float(np.sum(res)) / (3 * (tau.size - 3)) if res.size else np.nan
+        sig[i] = np.sqrt(s2 * np.linalg.inv(a.T @ a)[2, 2])
+    return f, sig
+
+
+def _angles(f: np.ndarray, lag: int) -> np.ndarray:
+    a, b = f[:-lag], f[lag:]
+    cos = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+GRID_S = 0.5
+# Floor of the angle sigma: the two averages weight the window differently.
+MODEL_FLOOR_DEG = 1.0
+
+
+def _pair_residuals(f_imu, sig_imu, f_gnss, sig_gnss) -> dict:
+    k = int(round(PAIR_S / GRID_S))
+    th_imu, th_gnss = _angles(f_imu, k), _angles(f_gnss, k)
+    rel = np.hypot(sig_gnss, sig_imu) / np.linalg.norm(f_gnss, axis=1)
+    sigma = np.sqrt(rel[:-k] ** 2 + rel[k:] ** 2 + math.radians(MODEL_FLOOR_DEG) ** 2)
+    sel = np.isfinite(th_gnss) & np.isfinite(th_imu) & np.isfinite(sigma)
+    if not np.any(sel):
+        return {"residual_deg": np.empty(0), "sigma_deg": np.empty(0), "chi2": math.nan,
+                "n_independent": 0.0}
+    r, s = np.degrees(th_imu[sel] - th_gnss[sel]), np.degrees(sigma[sel])
+    return {"residual_deg": r, "sigma_deg": s, "chi2": float(np.mean((r / s) ** 2)),
+            "n_independent": float(np.count_nonzero(sel)) * GRID_S / SMOOTH_S}
+
+
+def track_consistency(flight: Flight, lags_s=(0.0,)) -> list[dict]:
+    """The IMU's against the GNSS's turn angle of the specific force over PAIR_S, for the
+    GNSS read ``lag`` seconds later, per lag (multiples of GRID_S / 2): ``residual_deg``
+    and ``sigma_deg`` per pair (from the GNSS fit residuals, the IMU sample spread and
+    MODEL_FLOOR_DEG), ``chi2`` their mean normalized square and ``n_independent`` the
+    number of non-overlapping pairs."""
+    lo = max(flight.imu.t[0], flight.gnss.t[0]) + SMOOTH_S
+    hi = min(flight.imu.t[-1], flight.gnss.t[-1]) - SMOOTH_S
+    grid = np.arange(lo, hi, GRID_S)
+    step = GRID_S / 2
+    fine = np.arange(lo - MAX_LAG_S, hi + MAX_LAG_S + step, step)
+    f_imu, sig_imu = _imu_specific_force(flight, grid) if grid.size else (None, None)
+    f_gnss, sig_gnss = _gnss_specific_force(flight, fine)
+    out = []
+    for lag in lags_s:
+        if grid.size * GRID_S < 2 * PAIR_S:
+            out.append(_pair_residuals(np.empty((0, 3)), np.empty(0), np.empty((0, 3)),
+                                       np.empty(0)))
+            continue
+        idx = np.round((grid + lag - fine[0]) / step).astype(np.int64)
+        out.append(_pair_residuals(f_imu, sig_imu, f_gnss[idx], sig_gnss[idx]))
+    return out
+
+
+# The chance that a consistent track is flagged (a chi-square test on the pairs).
+TRACK_FALSE_ALARM = 1e-3
+
+
+def _track_finding(flight: Flight) -> Finding | None:
+    from scipy.stats import chi2
+
+    lags = np.arange(-MAX_LAG_S, MAX_LAG_S + 1e-9, GRID_S / 2)
+    results = track_consistency(flight, lags)
+    tc = results[int(np.argmin(np.abs(lags)))]
+    n = tc["n_independent"]
+    if n < 3:
+        return None
+    limit = float(chi2.ppf(1.0 - TRACK_FALSE_ALARM, n) / n)
+    if tc["chi2"] <= limit:
+        return None
+    scores = np.array([r["chi2"] for r in results])
+    best = int(np.nanargmin(scores))  # finite at lag 0 at least
+    hint = ""
+    if scores[best] <= limit and abs(lags[best]) >= 0.25:
+        hint = (f"; they agree with the GNSS stamps taken as {lags[best]:+.2f} s late (a "
+                "GNSS clock offset)")
+    return Finding(
+        "gnss_track", source_file(flight, "gnss"),
+        f"the GNSS track disagrees with the IMU ({source_file(flight, 'imu')}): the angle "
+        f"through which the specific force turns in {PAIR_S:g} s differs between the two by "
+        f"{np.sqrt(np.mean(tc['residual_deg'] ** 2)):.1f} deg RMS where their noise gives "
+        f"{np.sqrt(np.mean(tc['sigma_deg'] ** 2)):.1f} deg (mean normalized square "
+        f"{tc['chi2']:.1f}, limit {limit:.2f}){hint}; expected the two to agree (wrong clock, "
+        "wrong file, or a gyro scale error)", False, tc["chi2"])
+
+
+def check_flight(flight: Flight) -> list[Finding]:
+    """Every plausibility finding of the flight (empty when it all looks right)."""
+    findings = [f for f in (_interval_finding(flight, "imu", flight.imu.t, IMU_INTERVAL_S),
+                            _interval_finding(flight, "gnss", flight.gnss.t, GNSS_INTERVAL_S)
+                            if len(flight.gnss) > 1 else None) if f]
+    if findings:
+        return findings  # the other checks read the times
+    findings += _place_findings(flight)
+    overlap = _overlap_finding(flight)
+    if overlap:
+        findings.append(overlap)
+    findings += _specific_force_findings(flight)
+    rate = _rate_finding(flight)
+    if rate:
+        findings.append(rate)
+    if not any(f.fatal for f in findings):
+        track = _track_finding(flight)
+        if track:
+            findings.append(track)
+    return findings
+
+
+def require_plausible(flight: Flight) -> list[Finding]:
+    """The non-fatal findings; raises PlausibilityError when any finding is fatal."""
+    findings = check_flight(flight)
+    fatal = [f for f in findings if f.fatal]
+    if fatal:
+        raise PlausibilityError(fatal)
+    return findings

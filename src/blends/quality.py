@@ -1,0 +1,173 @@
+"""The verdict of a result: summary.json's ``quality`` object and its console summary.
+
+Assembled from the input's plausibility findings, the segments of the flight and each
+segment's :meth:`ForwardResult.quality`. Times are seconds on the IMU clock, as in the
+trajectory CSVs. The verdict is "ok" or the list of reasons it is not; the thresholds
+come from the chi-square statistics of a filter whose innovations follow its own
+covariance (DESIGN.md, "Verdict"):
+
+* fixes rejected after alignment: the 3-D gate rejects a fix with probability
+  1 - gating_probability; a larger rejected fraction than the gate would reject if the
+  innovations were twice the size the filter's covariance allows fails the verdict;
+* windowed NIS: the mean NIS of the fixes in each window of NIS_WINDOW_S has a
+  chi-square band; a window whose mean is more than NIS_FAR_FACTOR times the band's upper
+  edge (innovations twice as large as allowed) is far outside it, and more than
+  NIS_MAX_FAR_FRACTION of such windows fails the verdict;
+* a divergence the filter did not resolve, and every non-fatal plausibility finding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+from blends.data.plausibility import Finding
+from blends.navigation.records import FilterRecords
+from blends.pipeline import ClassicalResult
+
+NIS_WINDOW_S = 10.0
+NIS_BAND_PROBABILITY = 0.99
+NIS_FAR_FACTOR = 4.0  # (2 sigma)^2
+NIS_MAX_FAR_FRACTION = 0.1
+NIS_MIN_FIXES_PER_WINDOW = 3
+REJECTION_SIGMA_FACTOR = 2.0
+MIN_FIXES_FOR_VERDICT = 20  # fewer fixes after alignment: no rejection-rate verdict
+
+
+def rejection_limit(gating_probability: float) -> float:
+    """Fraction of fixes the gate rejects when the innovations are REJECTION_SIGMA_FACTOR
+    times the size the filter's covariance allows."""
+    gate = chi2.ppf(gating_probability, 3)
+    return float(chi2.sf(gate / REJECTION_SIGMA_FACTOR**2, 3))
+
+
+def nis_windows(records: FilterRecords, t_from: float,
+                window_s: float = NIS_WINDOW_S) -> list[tuple[float, int, float]]:
+    """(window start, fixes, mean NIS) of the fixes offered after ``t_from`` (rejected
+    ones included: they are the evidence), in windows of ``window_s``."""
+    offered = records.has_fix & (records.t > t_from)
+    if not np.any(offered):
+        return []
+    nu, S, t = records.innovation[offered], records.S[offered], records.t[offered]
+    nis = np.einsum("ki,ki->k", nu, np.linalg.solve(S, nu[..., None])[..., 0])
+    idx = np.floor((t - t[0]) / window_s).astype(np.int64)
+    out = []
+    for w in np.unique(idx):
+        sel = idx == w
+        n = int(np.count_nonzero(sel))
+        if n >= NIS_MIN_FIXES_PER_WINDOW:
+            out.append((float(t[0] + w * window_s), n, float(np.mean(nis[sel]))))
+    return out
+
+
+def nis_summary(windows: list[tuple[float, int, float]]) -> dict:
+    if not windows:
+        return {"window_s": NIS_WINDOW_S, "n_windows": 0}
+    n = np.array([w[1] for w in windows])
+    mean = np.array([w[2] for w in windows])
+    a = (1.0 - NIS_BAND_PROBABILITY) / 2.0
+    lo, hi = chi2.ppf(a, 3 * n) / n, chi2.ppf(1.0 - a, 3 * n) / n
+    return {"window_s": NIS_WINDOW_S, "n_windows": int(n.size),
+            "mean": float(np.sum(mean * n) / np.sum(n)),
+            "window_mean_max": float(mean.max()),
+            "band_probability": NIS_BAND_PROBABILITY,
+            "fraction_windows_outside_band": float(np.mean((mean < lo) | (mean > hi))),
+            "fraction_windows_far_above": float(np.mean(mean > NIS_FAR_FACTOR * hi)),
+            "far_factor": NIS_FAR_FACTOR}
+
+
+def _segment_entry(n: int, segment, gating_probability: float) -> tuple[dict, list, dict]:
+    entry = {"segment": n, "start": segment.start, "end": segment.end}
+    if segment.forward is None:
+        entry["dropped"] = segment.dropped
+        return entry, [], {}
+    q = segment.forward.quality()
+    rec = segment.forward.records
+    t_aligned = float(q["alignment"]["window"][1])
+    late = rec.has_fix & (rec.t > t_aligned)
+    windows = nis_windows(rec, t_aligned)
+    entry.update(q)
+    entry["fixes"] = dict(q["fixes"], offered_after_alignment=int(np.count_nonzero(late)))
+    entry["nis_windows"] = nis_summary(windows)
+    return entry, windows, q
+
+
+def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
+                     gating_probability: float = 0.9999) -> dict:
+    """The ``quality`` object of summary.json (see the module docstring)."""
+    segments, all_windows, reasons = [], [], [str(f) for f in findings]
+    warnings = [str(f) for f in findings] + list(classical.warnings)
+    fixes = {"used": 0, "rejected": 0, "rejected_after_alignment": 0,
+             "offered_after_alignment": 0}
+    resets, first = [], None
+    for n, segment in enumerate(classical.segments, 1):
+        entry, windows, q = _segment_entry(n, segment, gating_probability)
+        segments.append(entry)
+        if not q:
+            continue
+        first = first or entry
+        all_windows += windows
+        for key in fixes:
+            fixes[key] += entry["fixes"][key]
+        resets += q["resets"]
+        warnings += q["warnings"] + q["noise"].get("warnings", [])
+        if q["divergence_unresolved"]:
+            reasons.append(f"segment {n}: the filter diverged and did not recover")
+    limit = rejection_limit(gating_probability)
+    offered = fixes["offered_after_alignment"]
+    if offered >= MIN_FIXES_FOR_VERDICT and fixes["rejected_after_alignment"] > limit * offered:
+        reasons.append(
+            f"{fixes['rejected_after_alignment']} of {offered} fixes after alignment were "
+            f"rejected ({100 * fixes['rejected_after_alignment'] / offered:.0f} %); a filter "
+            f"whose innovations are even twice its own sigma rejects {100 * limit:.0f} %")
+    nis = nis_summary(all_windows)
+    if nis["n_windows"] >= 3 and nis["fraction_windows_far_above"] > NIS_MAX_FAR_FRACTION:
+        reasons.append(
+            f"the innovations are far larger than the filter's covariance allows in "
+            f"{100 * nis['fraction_windows_far_above']:.0f} % of the {NIS_WINDOW_S:g} s "
+            f"windows (mean NIS {nis['mean']:.1f}, expected 3)")
+    return {
+        "alignment": None if first is None else first["alignment"],
+        "noise": None if first is None else first["noise"],
+        "fixes": fixes,
+        "rejection_limit": limit,
+        "resets": resets,
+        "segments": segments,
+        "nis": nis,
+        "warnings": warnings,
+        "verdict": reasons or "ok",
+    }
+
+
+def verdict_ok(quality: dict) -> bool:
+    return quality["verdict"] == "ok"
+
+
+def format_quality(quality: dict, t0: float) -> list[str]:
+    """A short console block; times in seconds after the first IMU sample."""
+    lines = [f"quality: {'ok' if verdict_ok(quality) else 'NOT TRUSTWORTHY'}"]
+    al = quality["alignment"]
+    if al:
+        lines.append(f"  alignment: {al['method']}, heading from {al['heading_source']}, "
+                     f"confidence {al['confidence']:.2f}, settled at "
+                     f"{al['window'][1] - t0:.1f} s")
+    fx = quality["fixes"]
+    lines.append(f"  fixes: {fx['used']} used, {fx['rejected']} rejected "
+                 f"({fx['rejected_after_alignment']} of {fx['offered_after_alignment']} after "
+                 "alignment)")
+    nis = quality["nis"]
+    if nis.get("n_windows"):
+        lines.append(f"  NIS: mean {nis['mean']:.2f} (expected 3) over {nis['n_windows']} "
+                     f"windows of {nis['window_s']:g} s, "
+                     f"{100 * nis['fraction_windows_outside_band']:.0f} % outside the "
+                     f"{100 * nis['band_probability']:.0f} % band")
+    resets = quality["resets"]
+    lines.append("  resets: " + (", ".join(f"{r['t'] - t0:.1f} s ({r['cause']})" for r in resets)
+                                 if resets else "none"))
+    if len(quality["segments"]) > 1:
+        lines.append("  segments: " + ", ".join(
+            f"{s['start'] - t0:.1f}-{s['end'] - t0:.1f} s"
+            + (" dropped" if s.get("dropped") else "") for s in quality["segments"]))
+    if not verdict_ok(quality):
+        lines += [f"  reason: {r}" for r in quality["verdict"]]
+    return lines
