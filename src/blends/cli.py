@@ -288,17 +288,18 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate, 
     console = Console(stderr=True)
     config = _load_config(config_file)
     _check_out(out_dir, run_dir)
-    try:
-        model = load_model(model_dir)
-    except CheckpointError as exc:
-        raise UserError(str(exc)) from exc
     differing = filter_config_mismatch(model_dir, config.filter)
     if differing and not any_filter_config:
         raise UserError(f"{model_dir}: trained with another filter configuration "
                         f"({'; '.join(differing)}); smooth with the training configuration "
                         "or pass --any-filter-config")
     for item in differing:
-        console.print(f"[yellow]warning:[/] model trained with another filter setting: {item}")
+        console.print(f"warning: model trained with another filter setting: {item}",
+                      markup=False)
+    try:
+        model = load_model(model_dir)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from exc
     flight = _load_run(run_dir)
     try:
         intervals = absolute_outages(flight, _parse_outages(outages))

@@ -67,21 +67,24 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
     from blends.evaluation.metrics import evaluate_methods
 
     findings = require_plausible(flight)
-    if model is None:
-        classical = run_classical(flight, config.filter, outages, methods, progress=progress)
-        trajectories, timings = dict(classical.trajectories), dict(classical.timings)
-    else:
-        from blends.experiment import smooth_flight
-
-        smoothed = smooth_flight(flight, model, config, outages)
-        classical, trajectories = smoothed.classical, smoothed.trajectories
-        timings = smoothed.timings
-    metrics = None
-    if flight.truth is not None:
-        metrics = evaluate_methods(flight, trajectories, list(outages), timings=timings)
-    summary = flight_summary(flight, classical, timings, config, metrics, findings)
     out = Path(out_dir)
+    # The set is staged from the start, so an interruption at any point leaves the
+    # previous set as it was and nothing else behind.
     with output_set(out) as stage:
+        if model is None:
+            classical = run_classical(flight, config.filter, outages, methods,
+                                      progress=progress)
+            trajectories, timings = dict(classical.trajectories), dict(classical.timings)
+        else:
+            from blends.experiment import smooth_flight
+
+            smoothed = smooth_flight(flight, model, config, outages)
+            classical, trajectories = smoothed.classical, smoothed.trajectories
+            timings = smoothed.timings
+        metrics = None
+        if flight.truth is not None:
+            metrics = evaluate_methods(flight, trajectories, list(outages), timings=timings)
+        summary = flight_summary(flight, classical, timings, config, metrics, findings)
         staged = write_trajectory_csvs(stage, trajectories, flight.ref,
                                        flight.imu.t if imu_rate else None)
         with atomic_open(stage / "summary.json", "w") as fh:
