@@ -243,11 +243,11 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
     """Train BLENDS on INSANE run folders (outages inserted, filters cached)."""
     from rich.console import Console
 
-    from blends.experiment import train_campaign
-
     console = Console(stderr=True)
     config = _load_config(config_file)
     _check_out(model_dir, data_dir, overwrite=overwrite)
+    from blends.experiment import train_campaign  # torch: only once the options are right
+
     split = lambda v: [r.strip() for r in v.split(",") if r.strip()] if v else None  # noqa: E731
     try:
         with console.status("preparing") as status:

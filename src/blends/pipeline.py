@@ -22,6 +22,7 @@ from blends.navigation.filters import (
     backward_filter,
     forward_filter,
     imu_gaps,
+    prepare_fixes,
 )
 from blends.navigation.records import FilterRecords, Trajectory
 from blends.navigation.smoothers import rtss, tfs
@@ -132,6 +133,11 @@ def run_classical(flight: Flight, config: FilterConfig, outages: Sequence[Interv
     if unknown:
         raise ValueError(f"unknown method(s) {sorted(unknown)}; expected {CLASSICAL_METHODS}")
     fixes = flight.gnss if measurements is None else measurements
+    prepared = prepare_fixes(fixes, config, tuple(outages))
+    if not np.any((prepared.t >= flight.imu.t[0]) & (prepared.t <= flight.imu.t[-1])):
+        raise SegmentError(f"{flight.name}: no GNSS fixes left inside the IMU span "
+                           f"({prepared.n_withheld} withheld by the outages): nothing to align "
+                           "or correct the inertial solution with")
     spans = imu_spans(flight.imu, config.imu_bridge_max_s)
     if len(spans) == 1:
         result = _run_segment(flight.imu, fixes, config, outages, methods, progress)

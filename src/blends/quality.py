@@ -113,6 +113,8 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
         warnings += q["warnings"] + q["noise"].get("warnings", [])
         if q["divergence_unresolved"]:
             reasons.append(f"segment {n}: the filter diverged and did not recover")
+    if fixes["used"] == 0:
+        reasons.append("no GNSS fix was used: the trajectory is purely inertial")
     limit = rejection_limit(gating_probability)
     offered = fixes["offered_after_alignment"]
     if offered >= MIN_FIXES_FOR_VERDICT and fixes["rejected_after_alignment"] > limit * offered:
