@@ -261,8 +261,11 @@ def _gnss_specific_force(flight: Flight, grid: np.ndarray):
 
 
 def _angles(f: np.ndarray, lag: int) -> np.ndarray:
+    """Angle between f[k] and f[k + lag]; NaN where either is zero (no samples) or NaN."""
     a, b = f[:-lag], f[lag:]
-    cos = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1)
+                                             * np.linalg.norm(b, axis=1))
     return np.arccos(np.clip(cos, -1.0, 1.0))
 
 

@@ -1,0 +1,116 @@
+"""Every fault of a real log, through ``blends filter``: it navigates within 1.25x the GNSS
+fixes' own error against the truth, or it refuses (exit 2 or 3) and says why. Never
+exit 0 with a wrong result."""
+
+import dataclasses
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from blends.cli import cli
+from blends.data import faults
+from blends.data.insane import write_insane
+from blends.data.simulator import FlightPlan, simulate_flight
+from blends.evaluation.trajectory_io import read_trajectory_csv
+from blends.navigation import earth
+from blends.navigation.rotation import quat_to_dcm
+
+
+@pytest.fixture(scope="module")
+def base():
+    return simulate_flight(FlightPlan("sc", 1, 60.0, ("figure8",)), None, 1)
+
+
+def _log(flight):
+    """What a logger writes: no truth, no RTK (the error is measured against the
+    in-memory truth)."""
+    return dataclasses.replace(flight, truth=None, rtk=None)
+
+
+def _fixes_rms(flight, t_from):
+    """3-D RMS of the fixes against the truth antenna position at the time they report."""
+    g, tr = flight.gnss, flight.truth
+    t = g.t - flight.meta["gnss_latency_s"]
+    sel = (t >= t_from) & (t <= tr.t[-1])
+    p = earth.geodetic_to_ned(g.lat[sel], g.lon[sel], g.alt[sel], flight.ref)
+    p_true = np.column_stack([np.interp(t[sel], tr.t, tr.p_ned[:, j]) for j in range(3)])
+    q = np.column_stack([np.interp(t[sel], tr.t, tr.q_nb[:, j]) for j in range(4)])
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    p_true += quat_to_dcm(q) @ np.asarray(flight.meta["gnss_lever_arm_m"])
+    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1))))
+
+
+def _error_ratio(flight, out):
+    """EKF 3-D RMS error once aligned, over the fixes' own RMS in the same span."""
+    t_aligned = json.loads((out / "summary.json").read_text())["quality"]["alignment"]["window"][1]
+    cols = read_trajectory_csv(out / "ekf.csv")
+    tr = flight.truth
+    sel = (cols["t"] >= t_aligned) & (cols["t"] <= tr.t[-1])
+    p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])[sel]
+    p_true = np.column_stack([np.interp(cols["t"][sel], tr.t, tr.p_ned[:, j]) for j in range(3)])
+    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1)))) / _fixes_rms(flight,
+                                                                                   t_aligned)
+
+
+def _gnss_file_of_another_place(base, run, scratch):
+    """The run with px4_gps.csv from a flight 15 deg of latitude away (its own ENU columns
+    about its own reference, as a file of another run would have them)."""
+    write_insane(_log(base), run)
+    other = dataclasses.replace(_log(faults.gnss_elsewhere(base, 15.0)), name="other",
+                                ref=(base.ref[0] + math.radians(15.0), *base.ref[1:]))
+    write_insane(other, scratch)
+    shutil.copy(scratch / "other_sensors" / "px4_gps.csv", run / "sc_sensors" / "px4_gps.csv")
+
+
+REFUSE, NAVIGATE, EITHER = "refuse", "navigate", "either"
+SCENARIOS = {
+    # name: (fault, expected outcome, words the output must contain)
+    "clean": (lambda f: f, NAVIGATE, ()),
+    "imu drop 1 s": (lambda f: faults.imu_drop(f, 1.0, start_s=35.0), EITHER, ()),
+    "imu drop 5 s": (lambda f: faults.imu_drop(f, 5.0, start_s=35.0), EITHER, ("segments",)),
+    "imu drop 30 s": (lambda f: faults.imu_drop(f, 30.0, start_s=15.0), EITHER, ("segments",)),
+    "accel in g": (lambda f: faults.accel_units(f, "g"), REFUSE, ("px4_imu.csv", "in g")),
+    "accel in mg": (lambda f: faults.accel_units(f, "mg"), REFUSE, ("px4_imu.csv", "in mg")),
+    "gyro in deg/s": (faults.gyro_units, REFUSE, ("px4_imu.csv", "deg/s")),
+    "z flipped": (faults.flip_z, REFUSE, ("px4_imu.csv", "z axis looks flipped")),
+    "IMU time in ns": (lambda f: faults.imu_time_units(f, "ns"), REFUSE, ("px4_imu.csv", "ns")),
+    "IMU time in us": (lambda f: faults.imu_time_units(f, "us"), REFUSE, ("px4_imu.csv", "us")),
+    "GNSS clock +1000 s": (lambda f: faults.gnss_clock_offset(f, 1000.0), REFUSE,
+                           ("px4_gps.csv", "no overlap")),
+    "GNSS clock +3 s": (lambda f: faults.gnss_clock_offset(f, 3.0), EITHER, ()),
+    "GNSS of another place": (None, REFUSE, ("px4_gps.csv", "km from the run's reference",
+                                             "ENU columns disagree")),
+}
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_a_faulty_log_navigates_or_is_refused_with_a_reason(base, tmp_path, name):
+    fault, expected, words = SCENARIOS[name]
+    run = tmp_path / "run"
+    if fault is None:
+        _gnss_file_of_another_place(base, run, tmp_path / "other")
+    else:
+        write_insane(_log(fault(base)), run)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(cli, ["filter", str(run), "--out", str(out), "--methods", "ekf"])
+    assert isinstance(res.exception, SystemExit) or res.exception is None, res.exception
+    assert "Traceback" not in res.output
+    text = " ".join(res.output.split())
+    for word in words:
+        assert word in text, f"{name}: {word!r} not in\n{res.output}"
+    if res.exit_code == 0:
+        assert expected != REFUSE, f"{name}: expected a refusal\n{res.output}"
+        ratio = _error_ratio(base, out)
+        assert ratio <= 1.25, f"{name}: exit 0 with {ratio:.2f}x the fixes' error"
+        return
+    assert expected != NAVIGATE, f"{name}: refused a clean flight:\n{res.output}"
+    assert res.exit_code in (2, 3), res.output
+    if res.exit_code == 2:
+        assert not out.exists()
+    else:  # outputs written, summary says why
+        verdict = json.loads((out / "summary.json").read_text())["quality"]["verdict"]
+        assert verdict != "ok" and "not trustworthy" in text.lower(), res.output
