@@ -34,7 +34,7 @@ import math
 import numpy as np
 
 from blends.config import G0
-from blends.data.flight import Flight
+from blends.data.flight import Flight, ImuData
 from blends.navigation import earth
 from blends.navigation.rotation import quat_from_rotvec, quat_multiply, quat_to_dcm
 
@@ -330,13 +330,23 @@ def _track_finding(flight: Flight) -> Finding | None:
         return None
     scores = np.array([r["chi2"] for r in results])
     best = int(np.nanargmin(scores))  # finite at lag 0 at least
+    imu_file = source_file(flight, "imu")
+    in_rad = dataclasses.replace(flight, imu=ImuData(flight.imu.t, np.radians(flight.imu.gyro),
+                                                     flight.imu.accel))
+    if track_consistency(in_rad)[0]["chi2"] <= limit:
+        return Finding(
+            "gyro_units", imu_file,
+            f"the gyro-integrated rotation turns the specific force by other angles than the "
+            f"GNSS track shows (mean normalized square {tc['chi2']:.1f}, limit {limit:.2f}), "
+            "and agrees with it once the rates are read as deg/s; expected rad/s: the gyro "
+            "looks like it is in deg/s", True, tc["chi2"])
     hint = ""
     if scores[best] <= limit and abs(lags[best]) >= 0.25:
         hint = (f"; they agree with the GNSS stamps taken as {lags[best]:+.2f} s late (a "
                 "GNSS clock offset)")
     return Finding(
         "gnss_track", source_file(flight, "gnss"),
-        f"the GNSS track disagrees with the IMU ({source_file(flight, 'imu')}): the angle "
+        f"the GNSS track disagrees with the IMU ({imu_file}): the angle "
         f"through which the specific force turns in {PAIR_S:g} s differs between the two by "
         f"{np.sqrt(np.mean(tc['residual_deg'] ** 2)):.1f} deg RMS where their noise gives "
         f"{np.sqrt(np.mean(tc['sigma_deg'] ** 2)):.1f} deg (mean normalized square "

@@ -1,0 +1,78 @@
+"""Input plausibility: each log fault is named with its file; clean flights from any start
+(on the pad, in flight) raise nothing."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from blends.data import faults
+from blends.data.flight import ImuData
+from blends.data.plausibility import (
+    PlausibilityError,
+    check_flight,
+    require_plausible,
+    track_consistency,
+)
+from blends.data.simulator import FlightPlan, simulate_flight
+
+FILES = {"imu": "log/px4_imu.csv", "gnss": "log/px4_gps.csv"}
+
+
+def _flight(seed, pattern, duration=50.0):
+    f = simulate_flight(FlightPlan("p", 2, duration, (pattern,)), None, seed)
+    return dataclasses.replace(f, files=FILES)
+
+
+@pytest.fixture(scope="module")
+def figure8():
+    return _flight(6, "figure8")  # brisk enough for the track to show a clock offset
+
+
+def _in_flight_start(flight, cut_s):
+    """The log of a logger restarted ``cut_s`` after the real start: no rest at all."""
+    keep = flight.imu.t >= flight.t0 + cut_s
+    imu = ImuData(flight.imu.t[keep], flight.imu.gyro[keep], flight.imu.accel[keep])
+    return dataclasses.replace(flight, imu=imu,
+                               gnss=flight.gnss.select(flight.gnss.t >= flight.t0 + cut_s))
+
+
+@pytest.mark.parametrize("seed, pattern", [(4, "lawnmower"), (5, "circle")])
+def test_clean_flights_from_the_pad_or_in_flight_raise_nothing(figure8, seed, pattern):
+    for flight in (figure8, _flight(seed, pattern)):
+        for log in (flight, _in_flight_start(flight, 12.0)):
+            assert check_flight(log) == []
+            assert require_plausible(log) == []
+
+
+@pytest.mark.parametrize("fault, check, words", [
+    (lambda f: faults.accel_units(f, "g"), "accel_units", ("px4_imu.csv", "in g", "9.7")),
+    (lambda f: faults.accel_units(f, "mg"), "accel_units", ("px4_imu.csv", "in mg")),
+    (faults.gyro_units, "gyro_units", ("px4_imu.csv", "deg/s", "rad/s")),
+    (faults.flip_z, "z_axis", ("px4_imu.csv", "-z")),
+    (lambda f: faults.imu_time_units(f, "ns"), "imu_time_units", ("px4_imu.csv", "ns")),
+    (lambda f: faults.imu_time_units(f, "us"), "imu_time_units", ("px4_imu.csv", "us")),
+    (lambda f: faults.gnss_clock_offset(f, 1000.0), "time_overlap", ("px4_gps.csv", "overlap")),
+    (lambda f: faults.gnss_elsewhere(f, 15.0), "gnss_place", ("px4_gps.csv", "km")),
+])
+def test_each_fault_is_refused_by_its_own_check(figure8, fault, check, words):
+    with pytest.raises(PlausibilityError) as info:
+        require_plausible(fault(figure8))
+    assert check in [f.check for f in info.value.findings]
+    for word in words:
+        assert word in str(info.value)
+
+
+def test_the_track_check_sees_a_gyro_scale_and_a_clock_offset(figure8):
+    clean = track_consistency(figure8)[0]
+    assert clean["n_independent"] > 5 and clean["chi2"] < 2.0
+    assert track_consistency(faults.gyro_units(figure8))[0]["chi2"] > 10 * clean["chi2"]
+    findings = check_flight(faults.gnss_clock_offset(figure8, 3.0))
+    assert [f.check for f in findings] == ["gnss_track"] and not findings[0].fatal
+    late = float(str(findings[0]).split("taken as ")[1].split(" s late")[0])
+    assert late == pytest.approx(3.0, abs=0.75)
+    # The lag search is symmetric: an early clock is found as early.
+    results = track_consistency(faults.gnss_clock_offset(figure8, -3.0),
+                                np.arange(-5.0, 5.01, 0.25))
+    best = np.arange(-5.0, 5.01, 0.25)[int(np.nanargmin([r["chi2"] for r in results]))]
+    assert best == pytest.approx(-3.0, abs=0.75)
