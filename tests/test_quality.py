@@ -1,0 +1,54 @@
+"""The verdict: ok for a filter that matches its data, reasons when it does not."""
+
+import dataclasses
+
+import pytest
+from scipy.stats import chi2
+
+from blends.config import FilterConfig
+from blends.data.flight import PositionFixes
+from blends.data.plausibility import Finding
+from blends.data.simulator import consistent_flight
+from blends.pipeline import run_classical
+from blends.quality import assemble_quality, format_quality, rejection_limit
+
+# The flight's fixes have exactly the variances they report.
+CONFIG = FilterConfig(gnss_noise="reported", gnss_reported_scale=1.0, gnss_sigma_floor_m=0.0,
+                      gnss_latency_s=0.0)
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return consistent_flight(60.0, CONFIG, 11, motion="figure8", gnss_sigma_m=(0.5, 0.5, 1.0))
+
+
+@pytest.fixture(scope="module")
+def result(flight):
+    return run_classical(flight, CONFIG, methods=("ekf",))
+
+
+def test_the_rejection_limit_is_the_gate_at_twice_the_sigma():
+    assert rejection_limit(0.9999) == pytest.approx(chi2.sf(chi2.ppf(0.9999, 3) / 4, 3))
+    assert 0.1 < rejection_limit(0.9999) < 0.2
+
+
+def test_a_consistent_filter_gets_ok_and_an_overconfident_one_does_not(flight, result):
+    good = assemble_quality(result)
+    assert good["verdict"] == "ok", good["verdict"]
+    assert 1.5 < good["nis"]["mean"] < 4.5
+    assert good["fixes"]["used"] > 200 and good["segments"][0]["start"] == flight.t0
+    # The receiver claims 10x less noise than it has: innovations 10 sigma.
+    g = flight.gnss
+    claims = dataclasses.replace(flight, gnss=PositionFixes(g.t, g.lat, g.lon, g.alt,
+                                                             g.var_ned / 100.0))
+    bad = assemble_quality(run_classical(claims, CONFIG, methods=("ekf",)))
+    assert bad["verdict"] != "ok"
+    assert any("windows" in r for r in bad["verdict"])
+    lines = format_quality(bad, flight.t0)
+    assert lines[0] == "quality: NOT TRUSTWORTHY" and any("reason:" in x for x in lines)
+
+
+def test_a_plausibility_finding_is_a_reason(result):
+    finding = Finding("gnss_track", "log/px4_gps.csv", "the track disagrees", False)
+    q = assemble_quality(result, [finding])
+    assert q["verdict"] == ["log/px4_gps.csv: the track disagrees"]
