@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import INSANE_FIXTURE, load_make_fixture
 
-from blends.data import insane
+from blends.data import insane, insane_writer
 from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
 from blends.data.insane import (
     InsaneFormatError,
@@ -399,8 +399,8 @@ CASES = {
         + ls[1:]), (1, None), r"missing cov_p_z"),
     "header duplicate": ("rtk_gps1.csv", lambda s: set_cell(s / "rtk_gps1.csv", 1, 1, " t"),
                          (1, 2), r"expected each column once"),
-    "truncated": ("px4_imu.csv", lambda s: (s / "px4_imu.csv").write_bytes(
-        (s / "px4_imu.csv").read_bytes()[:-9]), (1178, None), r"truncated"),
+    "truncated header": ("px4_imu.csv", lambda s: (s / "px4_imu.csv").write_bytes(
+        (s / "px4_imu.csv").read_bytes().split(b"\n")[0][:-3]), (1, None), r"truncated"),
     "empty file": ("ground_truth/ground_truth_80hz.csv",
                    lambda s: (s / "ground_truth/ground_truth_80hz.csv").write_bytes(b""),
                    (1, None), r"got an empty file"),
@@ -461,6 +461,21 @@ def test_errors_name_file_line_column_and_expectation(insane_run, case):
     assert re.search(pattern, err.message), err.message
     assert str(err).startswith(rel + (f", line {line}" if line else ""))
     assert err.path is not None and Path(err.path).name == Path(rel).name
+
+
+@pytest.mark.parametrize("rel", ["px4_imu.csv", "px4_gps.csv", "rtk_gps1.csv"])
+def test_truncated_last_line_is_dropped_with_a_warning(insane_run, rel):
+    path = sensors_of(insane_run) / rel
+    whole = load_insane(insane_run)
+    lines = path.read_bytes().split(b"\n")[:-1]
+    path.write_bytes(b"\n".join(lines)[:-4])  # power loss in the middle of the last row
+    flight = load_insane(insane_run)
+    warnings = flight.meta["load_report"]["warnings"]
+    assert warnings == [f"{rel}, line {len(lines)}: the last line was cut off (no newline at "
+                        "the end of the file); dropped it"]
+    assert flight.meta["load_report"]["rows"][rel] == len(lines) - 2  # header, cut row
+    part = {"px4_imu.csv": "imu", "px4_gps.csv": "gnss", "rtk_gps1.csv": "rtk"}[rel]
+    np.testing.assert_array_equal(getattr(flight, part).t, getattr(whole, part).t[:-1])
 
 
 def test_not_a_run_folder(tmp_path):
@@ -641,7 +656,7 @@ def test_writer_is_atomic(tmp_path, flight, monkeypatch):
             raise OSError("disk full")
         return real_open(path, *args, **kwargs)
 
-    monkeypatch.setattr(insane, "open", failing_open, raising=False)
+    monkeypatch.setattr(insane_writer, "open", failing_open, raising=False)
     with pytest.raises(OSError, match="disk full"):
         write_insane(flight, tmp_path / "new_run")
     assert list(tmp_path.iterdir()) == []  # no run folder, no temporary

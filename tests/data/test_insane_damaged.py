@@ -150,7 +150,8 @@ def nan_cell(data: bytes) -> bytes:
 GRID = {
     # damage: (function, outcome under "error", outcome under "drop")
     "empty": (lambda d: b"", "raise", "raise"),
-    "truncated mid-line": (lambda d: d[:-5], "raise", "raise"),
+    # A log cut by power loss: the partial last line is dropped with a warning.
+    "truncated mid-line": (lambda d: d[:-5], "load", "load"),
     "nan cell": (nan_cell, "raise", "raise"),
     "garbage cell": (lambda d: replace_cell(d, 0.3, 0.9, "abc"), "raise", "raise"),
     "deleted data line": (lambda d: delete_line(d, 0.5), "load", "load"),

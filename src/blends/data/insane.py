@@ -46,15 +46,25 @@ import json
 import math
 import os
 import re
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
-from blends.data.flight import Flight, FlightDataError, GroundTruth, ImuData, PositionFixes
+from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
+from blends.data.validation import (
+    TIMESTAMP_POLICIES,
+    InputFormatError,
+    Table,
+    check_policy,
+    check_times,
+    finite_number,
+    flight_part,
+    gaps,
+    require_lat_lon,
+    show,
+)
 from blends.navigation import earth
 from blends.navigation.rotation import quat_multiply
 
@@ -62,7 +72,7 @@ __all__ = [
     "InsaneFormatError",
     "CampaignEntry",
     "load_insane",
-    "write_insane",
+    "write_insane",  # noqa: F822 (resolved by __getattr__ below)
     "load_campaign",
     "find_runs",
     "TIMESTAMP_POLICIES",
@@ -70,12 +80,10 @@ __all__ = [
     "RTK_REVISED_VAR_NED",
 ]
 
-TIMESTAMP_POLICIES = ("error", "drop")
 NOFIX_COV_LIMIT = 1e12  # no-fix rows carry cov = (UINT32_MAX / 1000)^2 = 1.84e13
 # The revised RTK file has no variances; its rows are fixed or float. RTK-fixed floor
 # (sigma 1.4 cm horizontal, 1.0 cm vertical), in NED.
 RTK_REVISED_VAR_NED = (1.96e-4, 1.96e-4, 1.0e-4)
-_MAX_LISTED = 20  # problems listed one by one in the report, per file
 
 # Hamilton quaternions of M_enu2ned (pi about (1, 1, 0)/sqrt 2) and of diag(1, -1, -1)
 # (pi about x): q_nb = Q_ENU2NED * q_enu_flu * Q_FLU2FRD.
@@ -88,50 +96,13 @@ _FLU_FRD = np.array([1.0, -1.0, -1.0])
 # ----------------------------------------------------------------------------- errors
 
 
-class InsaneFormatError(ValueError):
+class InsaneFormatError(InputFormatError):
     """An INSANE file that cannot be read as the format prescribes.
 
-    Attributes: ``file`` (path relative to the sensors folder, e.g. ``"px4_imu.csv"`` or
-    ``"ground_truth/ground_truth_80hz.csv"``), ``line`` (1-based, or None), ``column``
-    (name, or 1-based index where there is no name; or None), ``message`` (what was
-    expected and what was found) and ``path`` (absolute path, or None).
+    ``file`` is the path relative to the sensors folder, e.g. ``"px4_imu.csv"`` or
+    ``"ground_truth/ground_truth_80hz.csv"``; the other attributes are those of
+    :class:`~blends.data.validation.InputFormatError` (``line`` is a line of the file).
     """
-
-    def __init__(self, file: str, message: str, *, line: int | None = None,
-                 column: str | int | None = None, path: str | os.PathLike | None = None):
-        self.file = str(file)
-        self.message = message
-        self.line = None if line is None else int(line)
-        self.column = column
-        self.path = None if path is None else str(path)
-        super().__init__(self._text())
-
-    def _text(self) -> str:
-        where = [self.file]
-        if self.line is not None:
-            where.append(f"line {self.line}")
-        if self.column is not None:
-            where.append(f"column {self.column}")
-        return ", ".join(where) + ": " + self.message
-
-    def __str__(self) -> str:
-        return self._text()
-
-    def __reduce__(self):
-        # Picklable across processes (pytest-xdist, multiprocessing) despite keyword args.
-        return (_rebuild_error, (self.file, self.message, self.line, self.column, self.path))
-
-
-def _rebuild_error(file, message, line, column, path):
-    return InsaneFormatError(file, message, line=line, column=column, path=path)
-
-
-def _show(cell: bytes | str, limit: int = 40) -> str:
-    """A cell as quoted in messages: 'abc'."""
-    text = cell.decode("utf-8", "replace") if isinstance(cell, bytes) else cell
-    if len(text) > limit:
-        text = text[:limit] + "..."
-    return repr(text)
 
 
 # ----------------------------------------------------------------------------- CSV tables
@@ -176,42 +147,12 @@ _NONFINITE_WORDS = {b"nan", b"inf", b"infinity"}
 
 
 @dataclasses.dataclass
-class _Table:
-    """Parsed numeric CSV rows, remembering each row's line in the file."""
+class _Table(Table):
+    """Parsed numeric CSV rows of one INSANE file."""
 
-    spec: _Spec
-    path: Path
-    names: tuple[str, ...]  # column names in file order
-    data: np.ndarray  # (n, ncol) float64
-    rows: np.ndarray  # (n,) original 0-based data-row index
-    first_line: int  # file line of data row 0
-    has_header: bool
-
-    def __len__(self) -> int:
-        return self.data.shape[0]
-
-    def col(self, name: str) -> np.ndarray:
-        return self.data[:, self.names.index(name)]
-
-    def line(self, i: int) -> int:
-        return self.first_line + int(self.rows[i])
-
-    def take(self, mask: np.ndarray) -> _Table:
-        return dataclasses.replace(self, data=self.data[mask], rows=self.rows[mask])
-
-    def error(self, message: str, *, row: int | None = None,
-              column: str | int | None = None) -> InsaneFormatError:
-        return InsaneFormatError(self.spec.rel, message,
-                                 line=None if row is None else self.line(row),
-                                 column=column, path=self.path)
-
-    def require(self, name: str, ok: np.ndarray, expected: str) -> None:
-        """Raise at the first row where ``ok`` is false."""
-        bad = np.flatnonzero(~ok)
-        if bad.size:
-            i = int(bad[0])
-            raise self.error(f"expected {expected}, got {float(self.col(name)[i])!r}", row=i,
-                             column=name)
+    spec: _Spec | None = None
+    has_header: bool = True
+    error_class = InsaneFormatError
 
 
 def _read_bytes(path: Path, rel: str) -> bytes:
@@ -243,10 +184,10 @@ def _check_header(spec: _Spec, path: Path, text: str) -> tuple[str, ...]:
     for i, tok in enumerate(tokens):
         if tok not in known:
             raise InsaneFormatError(spec.rel, f"expected a header like '{official}', got "
-                                    f"{_show(tok)}", line=1, column=i + 1, path=path)
+                                    f"{show(tok)}", line=1, column=i + 1, path=path)
         if tok in tokens[:i]:
             raise InsaneFormatError(spec.rel, f"expected each column once in the header, got "
-                                    f"{_show(tok)} twice", line=1, column=i + 1, path=path)
+                                    f"{show(tok)} twice", line=1, column=i + 1, path=path)
     for cand in candidates:
         if set(tokens) == set(cand):
             return tuple(tokens)  # columns are looked up by name, in the file's order
@@ -270,15 +211,85 @@ def _bad_cell(body: bytes, names: tuple[str, ...], first_line: int, rel: str, pa
                 what = "a finite number"
             else:
                 what = "a number"
-            got = "an empty cell" if not c else _show(c)
+            got = "an empty cell" if not c else show(c)
             column = names[ci] if ci < len(names) else ci + 1
             return InsaneFormatError(rel, f"expected {what}, got {got}", line=first_line + li,
                                      column=column, path=path)
     return None
 
 
-def _read_table(root: Path, spec: _Spec) -> _Table:
-    """Read a numeric CSV strictly: header or not, column counts, numbers, finiteness."""
+def _fast_values(body: bytes, ncol: int) -> np.ndarray | None:
+    """The normal case at C speed: ``body`` as an (n, ncol) array of finite numbers, or
+    None when anything is off, leaving the strict reader to find and name the problem."""
+    import pyarrow as pa
+    from pyarrow import csv as pacsv
+
+    names = [str(k) for k in range(ncol)]
+    try:
+        table = pacsv.read_csv(
+            pa.py_buffer(body),
+            read_options=pacsv.ReadOptions(column_names=names),
+            parse_options=pacsv.ParseOptions(quote_char=False, escape_char=False,
+                                             ignore_empty_lines=False),
+            convert_options=pacsv.ConvertOptions(
+                column_types={k: pa.float64() for k in names}, null_values=[],
+                strings_can_be_null=False, quoted_strings_can_be_null=False))
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return None
+    if table.num_rows != body.count(b"\n") or any(c.null_count for c in table.columns):
+        return None
+    values = np.column_stack([c.to_numpy() for c in table.columns]) if ncol else None
+    if values is None or not np.all(np.isfinite(values)):
+        return None
+    return values
+
+
+def _strict_values(body: bytes, names: tuple[str, ...], first_line: int, rel: str,
+                   path: Path) -> np.ndarray:
+    """The per-value reader: raises at the first problem, naming line and column."""
+    ncol = len(names)
+    buf = np.frombuffer(body, dtype=np.uint8)
+    newlines = np.flatnonzero(buf == 10)
+    commas = np.flatnonzero(buf == 44)
+    per_line = np.diff(np.searchsorted(commas, newlines), prepend=0)
+    wrong = np.flatnonzero(per_line != ncol - 1)
+    if wrong.size:
+        i = int(wrong[0])
+        start = 0 if i == 0 else int(newlines[i - 1]) + 1
+        text = body[start:int(newlines[i])]
+        got = "an empty line" if not text.strip() else f"{int(per_line[i]) + 1}"
+        raise InsaneFormatError(rel, f"expected {ncol} comma-separated values "
+                                f"({', '.join(names)}), got {got}", line=first_line + i,
+                                path=path)
+
+    bad_char = _NOT_NUMERIC_CHAR.search(body)
+    if bad_char is not None:
+        stop = body.find(b"\n", bad_char.start())
+        err = _bad_cell(body, names, first_line, rel, path, stop)
+        if err is not None:
+            raise err
+    tokens = body.replace(b"\n", b",").split(b",")
+    tokens.pop()  # after the final newline
+    try:
+        values = np.fromiter(map(float, tokens), dtype=np.float64, count=len(tokens))
+    except ValueError:
+        err = _bad_cell(body, names, first_line, rel, path)
+        raise (err or InsaneFormatError(rel, "expected numbers", path=path)) from None
+    nonfinite = np.flatnonzero(~np.isfinite(values))
+    if nonfinite.size:
+        k = int(nonfinite[0])
+        got = show(tokens[k].strip())
+        raise InsaneFormatError(rel, f"expected a finite number, got {got}",
+                                line=first_line + k // ncol, column=names[k % ncol], path=path)
+    return values.reshape(-1, ncol)
+
+
+def _read_table(root: Path, spec: _Spec, warnings: list[str] | None = None) -> _Table:
+    """Read a numeric CSV strictly: header or not, column counts, numbers, finiteness.
+
+    A last line without its newline was cut off (a log stopped by power loss): it is
+    dropped and a warning naming the file and line is appended to ``warnings``.
+    """
     path = root / spec.rel
     raw = _read_bytes(path, spec.rel)
     if raw.startswith(codecs.BOM_UTF8):
@@ -288,8 +299,14 @@ def _read_table(root: Path, spec: _Spec) -> _Table:
                                 "got an empty file", line=1, path=path)
     if not raw.endswith(b"\n"):
         # The writer ends every row with a newline; a missing one means a cut-off file.
-        raise InsaneFormatError(spec.rel, "expected the last line to end with a newline, got "
-                                "a truncated line", line=raw.count(b"\n") + 1, path=path)
+        cut_line = raw.count(b"\n") + 1
+        if cut_line == 1:
+            raise InsaneFormatError(spec.rel, "expected the last line to end with a newline, "
+                                    "got a truncated line", line=cut_line, path=path)
+        raw = raw[:raw.rindex(b"\n") + 1]
+        if warnings is not None:
+            warnings.append(f"{spec.rel}, line {cut_line}: the last line was cut off (no "
+                            "newline at the end of the file); dropped it")
     raw = raw.replace(b"\r\n", b"\n")
     end = raw.index(b"\n")
     first = raw[:end]
@@ -303,120 +320,23 @@ def _read_table(root: Path, spec: _Spec) -> _Table:
     body = body.rstrip(b" \t\r\n")
     ncol = len(names)
     if not body:
-        return _Table(spec, path, names, np.empty((0, ncol)), np.empty(0, np.int64),
-                      first_line, has_header)
-    body += b"\n"
-
-    buf = np.frombuffer(body, dtype=np.uint8)
-    newlines = np.flatnonzero(buf == 10)
-    commas = np.flatnonzero(buf == 44)
-    per_line = np.diff(np.searchsorted(commas, newlines), prepend=0)
-    wrong = np.flatnonzero(per_line != ncol - 1)
-    if wrong.size:
-        i = int(wrong[0])
-        start = 0 if i == 0 else int(newlines[i - 1]) + 1
-        text = body[start:int(newlines[i])]
-        got = "an empty line" if not text.strip() else f"{int(per_line[i]) + 1}"
-        raise InsaneFormatError(spec.rel, f"expected {ncol} comma-separated values "
-                                f"({', '.join(names)}), got {got}", line=first_line + i,
-                                path=path)
-
-    bad_char = _NOT_NUMERIC_CHAR.search(body)
-    if bad_char is not None:
-        stop = body.find(b"\n", bad_char.start())
-        err = _bad_cell(body, names, first_line, spec.rel, path, stop)
-        if err is not None:
-            raise err
-    tokens = body.replace(b"\n", b",").split(b",")
-    tokens.pop()  # after the final newline
-    try:
-        values = np.fromiter(map(float, tokens), dtype=np.float64, count=len(tokens))
-    except ValueError:
-        err = _bad_cell(body, names, first_line, spec.rel, path)
-        raise (err or InsaneFormatError(spec.rel, "expected numbers", path=path)) from None
-    nonfinite = np.flatnonzero(~np.isfinite(values))
-    if nonfinite.size:
-        k = int(nonfinite[0])
-        got = _show(tokens[k].strip())
-        raise InsaneFormatError(spec.rel, f"expected a finite number, got {got}",
-                                line=first_line + k // ncol, column=names[k % ncol], path=path)
-    data = values.reshape(-1, ncol)
-    return _Table(spec, path, names, data, np.arange(data.shape[0]), first_line, has_header)
+        data = np.empty((0, ncol))
+    else:
+        body += b"\n"
+        data = _fast_values(body, ncol)
+        if data is None:
+            data = _strict_values(body, names, first_line, spec.rel, path)
+    return _Table(spec.rel, path, names, data, np.arange(data.shape[0]), first_line,
+                  spec=spec, has_header=has_header)
 
 
 def _read_logged(root: Path, spec: _Spec, report: dict) -> _Table:
-    table = _read_table(root, spec)
+    table = _read_table(root, spec, report["warnings"])
     report["files_read"].append(spec.rel)
     report["rows"][spec.rel] = len(table)
     if not table.has_header:
         report["headerless"].append(spec.rel)
     return table
-
-
-# ----------------------------------------------------------------------------- time checks
-
-
-def _check_times(table: _Table, t: np.ndarray, policy: str, report: dict
-                 ) -> tuple[_Table, np.ndarray]:
-    """Find duplicate and backward time steps; raise or drop them (never reorder).
-
-    ``t`` is the row times on the IMU clock; returns the kept table and its times.
-    """
-    n = t.size
-    bad = np.zeros(n, dtype=bool)
-    latest = np.maximum.accumulate(t) if n else t
-    if n > 1:
-        # A row is out of order if it is not later than every row before it.
-        bad[1:] = t[1:] <= latest[:-1]
-    idx = np.flatnonzero(bad)
-    dt = np.diff(t)
-    entry = {
-        "rows": int(n),
-        "duplicates": int(np.count_nonzero(dt == 0.0)),
-        "backward_steps": int(np.count_nonzero(dt < 0.0)),
-        "out_of_order_rows": int(idx.size),
-        "dropped": 0,
-        "problems": [
-            {"line": table.line(int(i)),
-             "kind": "duplicate" if t[i] == latest[i - 1] else "backward",
-             "t": float(t[i]), "t_latest_before": float(latest[i - 1])}
-            for i in idx[:_MAX_LISTED]
-        ],
-    }
-    report["timestamps"][table.spec.rel] = entry
-    report["timestamp_problems"] += int(idx.size)
-    if idx.size == 0:
-        return table, t
-    if policy == "error":
-        i = int(idx[0])  # rows before i increase strictly, so row i-1 is the one it fails
-        kind = "a duplicate time" if t[i] == t[i - 1] else "a backward step"
-        raise table.error(
-            f"expected times to increase, got t={float(t[i])!r} after t={float(t[i - 1])!r} on "
-            f"line {table.line(i - 1)} ({kind}; {idx.size} row(s) of this file are out of order"
-            f" or duplicated; timestamp_policy='drop' drops them)", row=i, column="t")
-    entry["dropped"] = int(idx.size)
-    report["timestamp_rows_dropped"] += int(idx.size)
-    return table.take(~bad), t[~bad]
-
-
-def _gaps(table: _Table, t: np.ndarray, limit: float) -> dict:
-    dt = np.diff(t)
-    big = np.flatnonzero(dt > limit)
-    return {
-        "limit_s": float(limit),
-        "count": int(big.size),
-        "max_dt_s": float(dt.max()) if dt.size else 0.0,
-        "gaps": [{"line": table.line(int(i) + 1), "t_before": float(t[i]),
-                  "t_after": float(t[i + 1]), "dt_s": float(dt[i])} for i in big[:_MAX_LISTED]],
-    }
-
-
-def _flight_part(table: _Table, build):
-    """Build a Flight container, reporting any residual model violation against the file."""
-    try:
-        return build()
-    except FlightDataError as err:
-        raise table.error(f"expected data the Flight model accepts: {err}") from None
 
 
 # ----------------------------------------------------------------------------- README, yaml
@@ -443,12 +363,12 @@ def _read_reference(root: Path) -> tuple[float, float, float]:
         fields = [f.strip() for f in line[m.end():].split(",")]
         if len(fields) != 3:
             raise InsaneFormatError(README, "expected '[Latitude,Longitude,Altitude] = lat, lon, "
-                                    f"alt' (3 numbers), got {_show(line.strip(), 80)}",
+                                    f"alt' (3 numbers), got {show(line.strip(), 80)}",
                                     line=lineno, path=path)
         values = []
         for name, field in zip(("Latitude", "Longitude", "Altitude"), fields, strict=True):
             if not _NUM_STR.fullmatch(field) or not math.isfinite(float(field)):
-                raise InsaneFormatError(README, f"expected a finite number, got {_show(field)}",
+                raise InsaneFormatError(README, f"expected a finite number, got {show(field)}",
                                         line=lineno, column=name, path=path)
             values.append(float(field))
         lat, lon, alt = values
@@ -461,17 +381,6 @@ def _read_reference(root: Path) -> tuple[float, float, float]:
         return lat, lon, alt
     raise InsaneFormatError(README, "expected a line '[Latitude,Longitude,Altitude] = lat, lon, "
                             "alt' giving the ENU reference, found none", path=path)
-
-
-def _finite(value) -> float | None:
-    """``value`` as a finite float if it is a JSON/YAML number (not a bool), else None."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    try:
-        out = float(value)
-    except OverflowError:
-        return None
-    return out if math.isfinite(out) else None
 
 
 _TIME_KEYS_REQUIRED = ("t_pximu_imugt",)
@@ -490,7 +399,7 @@ def _read_time_info(root: Path) -> dict[str, float]:
                                 path=path) from None
     if not isinstance(doc, dict):
         raise InsaneFormatError(TIME_INFO, "expected 'key: value' lines such as 't_pximu_imugt: "
-                                f"0.120000', got {_show(str(doc))}", path=path)
+                                f"0.120000', got {show(str(doc))}", path=path)
 
     def line_of(key: str) -> int | None:
         for lineno, line in enumerate(text.splitlines(), 1):
@@ -505,10 +414,10 @@ def _read_time_info(root: Path) -> dict[str, float]:
                 raise InsaneFormatError(TIME_INFO, f"expected a key '{key}' (seconds), found none",
                                         column=key, path=path)
             continue
-        value = _finite(doc[key])
+        value = finite_number(doc[key])
         if value is None:
             raise InsaneFormatError(TIME_INFO, f"expected a finite number of seconds, got "
-                                    f"{_show(str(doc[key]))}", line=line_of(key), column=key,
+                                    f"{show(str(doc[key]))}", line=line_of(key), column=key,
                                     path=path)
         out[key] = value
     return out
@@ -557,11 +466,11 @@ def load_campaign(directory: str | os.PathLike, *, check_runs: bool = True
     for i, item in enumerate(doc["flights"]):
         where = f"flights[{i}]"
         if not isinstance(item, dict):
-            raise fail(where, f"expected an object, got {_show(json.dumps(item))}")
+            raise fail(where, f"expected an object, got {show(json.dumps(item))}")
         name = item.get("name")
         if (not isinstance(name, str) or not name or name in (".", "..")
                 or "/" in name or "\\" in name):
-            raise fail(f"{where}.name", f"expected a run folder name, got {_show(str(name))}")
+            raise fail(f"{where}.name", f"expected a run folder name, got {show(str(name))}")
         if name in seen:
             raise fail(f"{where}.name", f"expected each name once, got {name!r} twice")
         seen.add(name)
@@ -569,15 +478,15 @@ def load_campaign(directory: str | os.PathLike, *, check_runs: bool = True
         if zone is not None and (isinstance(zone, bool) or not isinstance(zone, int)
                                  or zone < 0):
             raise fail(f"{where}.zone", f"expected a zone number (integer >= 0) or null, got "
-                       f"{_show(json.dumps(zone))}")
+                       f"{show(json.dumps(zone))}")
         split = item.get("split")
         if split not in SPLITS:
             raise fail(f"{where}.split", f"expected one of {', '.join(map(repr, SPLITS))}, "
-                       f"got {_show(json.dumps(split))}")
-        dur = _finite(item.get("duration_s"))
+                       f"got {show(json.dumps(split))}")
+        dur = finite_number(item.get("duration_s"))
         if dur is None or dur < 0:
             raise fail(f"{where}.duration_s", f"expected a duration >= 0 in seconds, got "
-                       f"{_show(json.dumps(item.get('duration_s')))}")
+                       f"{show(json.dumps(item.get('duration_s')))}")
         if check_runs and _sensors_dir_of(root / name) is None:
             raise fail(f"{where}.name", f"expected a run folder '{name}' beside {CAMPAIGN}")
         entries.append(CampaignEntry(name, zone, split, dur))
@@ -619,11 +528,6 @@ def find_runs(directory: str | os.PathLike) -> list[Path]:
 # ----------------------------------------------------------------------------- loader
 
 
-def _valid_lat_lon(table: _Table) -> None:
-    table.require("lat", np.abs(table.col("lat")) <= 90.0, "a latitude in [-90, 90] deg")
-    table.require("long", np.abs(table.col("long")) <= 180.0, "a longitude in [-180, 180] deg")
-
-
 def _nofix(table: _Table) -> np.ndarray:
     cov = np.column_stack([table.col(f"cov_p_{a}") for a in "xyz"])
     return np.any(cov > NOFIX_COV_LIMIT, axis=1) | ((table.col("lat") == 0.0)
@@ -632,7 +536,7 @@ def _nofix(table: _Table) -> np.ndarray:
 
 def _fixes(table: _Table, t: np.ndarray, var_ned: np.ndarray,
            status: np.ndarray | None) -> PositionFixes:
-    return _flight_part(table, lambda: PositionFixes(
+    return flight_part(table, lambda: PositionFixes(
         t, np.radians(table.col("lat")), np.radians(table.col("long")), table.col("alt").copy(),
         var_ned, status))
 
@@ -646,11 +550,11 @@ def _load_gnss(root: Path, policy: str, max_fix_gap_s: float, ref: tuple, report
     table = _read_logged(root, GPS_SPEC, report)
     if len(table) == 0:
         raise table.error("expected at least one data row, got none")
-    _valid_lat_lon(table)
+    require_lat_lon(table, "lat", "long")
     for axis in "xyz":
         table.require(f"cov_p_{axis}", table.col(f"cov_p_{axis}") > 0.0,
                       "a positive variance [m^2]")
-    table, t = _check_times(table, table.col("t"), policy, report)
+    table, t = check_times(table, table.col("t"), policy, report)
     nofix = _nofix(table)
     report["gnss_nofix_dropped"] = int(np.count_nonzero(nofix))
     table, t = table.take(~nofix), t[~nofix]
@@ -658,7 +562,7 @@ def _load_gnss(root: Path, policy: str, max_fix_gap_s: float, ref: tuple, report
         raise InsaneFormatError(GPS_SPEC.rel, "expected at least one usable fix, got only no-fix "
                                 "placeholder rows (cov > 1e12 or lat == long == 0)",
                                 path=table.path)
-    report["gaps"][GPS_SPEC.rel] = _gaps(table, t, max_fix_gap_s)
+    report["gaps"][GPS_SPEC.rel] = gaps(table, t, max_fix_gap_s)
     # Diagnostic: the file's own ENU against a conversion about the README reference.
     enu = earth.geodetic_to_enu(np.radians(table.col("lat")), np.radians(table.col("long")),
                                 table.col("alt"), ref)
@@ -678,8 +582,8 @@ def _load_rtk(root: Path, policy: str, max_fix_gap_s: float, t_shift: float, rep
     else:
         report["absent_files"] += [RTK_SPEC.rel, RTK_REV_SPEC.rel]
         return None
-    rel = table.spec.rel
-    _valid_lat_lon(table)
+    rel = table.file
+    require_lat_lon(table, "lat", "long")
     if raw:
         for axis in "xyz":
             table.require(f"cov_p_{axis}", table.col(f"cov_p_{axis}") > 0.0,
@@ -690,21 +594,21 @@ def _load_rtk(root: Path, policy: str, max_fix_gap_s: float, t_shift: float, rep
         table.require("gps_fix_type", (fix == np.round(fix)) & (fix >= 0) & (fix <= 5),
                       "a fix type 0..5")
         # The raw file is stamped on the GNSS clock; the revised one is on the IMU clock.
-        table, t = _check_times(table, table.col("t") - t_shift, policy, report)
+        table, t = check_times(table, table.col("t") - t_shift, policy, report)
         nofix = _nofix(table)
         report["rtk_nofix_dropped"] = int(np.count_nonzero(nofix))
         table, t = table.take(~nofix), t[~nofix]
         var = _enu_var_to_ned(table)
         status = table.col("rtk_status").astype(np.int64)
     else:
-        table, t = _check_times(table, table.col("t").copy(), policy, report)
+        table, t = check_times(table, table.col("t").copy(), policy, report)
         var = np.tile(RTK_REVISED_VAR_NED, (len(table), 1))
         status = None
     if len(table) == 0:
         return None
     report["rtk_source"] = rel
     report["rtk_var_assumed"] = not raw
-    report["gaps"][rel] = _gaps(table, t, max_fix_gap_s)
+    report["gaps"][rel] = gaps(table, t, max_fix_gap_s)
     return _fixes(table, t, var, status)
 
 
@@ -725,9 +629,9 @@ def _load_truth(root: Path, policy: str, max_fix_gap_s: float, report: dict):
         i = int(bad[0])
         raise table.error(f"expected a unit quaternion (q_w, q_x, q_y, q_z), got norm "
                           f"{float(norm[i]):.6g}", row=i, column="q_w")
-    table, t = _check_times(table, table.col("t").copy(), policy, report)
+    table, t = check_times(table, table.col("t").copy(), policy, report)
     report["truth_source"] = spec.rel
-    report["gaps"][spec.rel] = _gaps(table, t, max_fix_gap_s)
+    report["gaps"][spec.rel] = gaps(table, t, max_fix_gap_s)
     q = np.column_stack([table.col(f"q_{a}") for a in "wxyz"])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q_nb = quat_multiply(quat_multiply(_Q_ENU2NED, q), _Q_FLU2FRD)
@@ -741,7 +645,7 @@ def _load_truth(root: Path, policy: str, max_fix_gap_s: float, report: dict):
         q_nb[flip] *= -1.0
         report["truth_quat_sign_flips"] = int(np.count_nonzero(neg))
     p_ned = np.column_stack([table.col("p_y"), table.col("p_x"), -table.col("p_z")])
-    return _flight_part(table, lambda: GroundTruth(t, p_ned, q_nb))
+    return flight_part(table, lambda: GroundTruth(t, p_ned, q_nb))
 
 
 def _campaign_entry(sensors: Path, name: str, report: dict) -> CampaignEntry | None:
@@ -777,6 +681,7 @@ def _new_report(sensors: Path, policy: str, max_gap_s: float) -> dict[str, Any]:
         "truth_quat_sign_flips": 0,
         "headerless": [],
         "campaign": None,
+        "warnings": [],
     }
 
 
@@ -804,9 +709,7 @@ def load_insane(path: str | os.PathLike, timestamp_policy: str = "error", *,
     Raises :class:`InsaneFormatError` for any problem with the files, FileNotFoundError if
     ``path`` does not exist, ValueError for a bad argument.
     """
-    if timestamp_policy not in TIMESTAMP_POLICIES:
-        raise ValueError(f"timestamp_policy: expected one of {TIMESTAMP_POLICIES}, got "
-                         f"{timestamp_policy!r}")
+    check_policy(timestamp_policy)
     for arg, value in (("max_gap_s", max_gap_s), ("max_fix_gap_s", max_fix_gap_s)):
         if not (isinstance(value, int | float) and value > 0 and math.isfinite(value)):
             raise ValueError(f"{arg}: expected a positive number of seconds, got {value!r}")
@@ -830,13 +733,13 @@ def load_insane(path: str | os.PathLike, timestamp_policy: str = "error", *,
     t_shift = time_info["t_pximu_imugt"]
 
     imu_t = _read_logged(sensors, IMU_SPEC, rep)
-    imu_t, t_imu = _check_times(imu_t, imu_t.col("t").copy(), timestamp_policy, rep)
+    imu_t, t_imu = check_times(imu_t, imu_t.col("t").copy(), timestamp_policy, rep)
     if len(imu_t) < 2:
         raise imu_t.error(f"expected at least 2 IMU samples, got {len(imu_t)}")
-    rep["imu_gaps"] = _gaps(imu_t, t_imu, max_gap_s)
+    rep["imu_gaps"] = gaps(imu_t, t_imu, max_gap_s)
     accel = np.column_stack([imu_t.col(f"a_{a}") for a in "xyz"]) * _FLU_FRD
     gyro = np.column_stack([imu_t.col(f"w_{a}") for a in "xyz"]) * _FLU_FRD
-    imu = _flight_part(imu_t, lambda: ImuData(t_imu, gyro, accel))
+    imu = flight_part(imu_t, lambda: ImuData(t_imu, gyro, accel))
 
     gnss = _load_gnss(sensors, timestamp_policy, max_fix_gap_s, ref, rep)
     rtk = _load_rtk(sensors, timestamp_policy, max_fix_gap_s, t_shift, rep)
@@ -856,199 +759,11 @@ def load_insane(path: str | os.PathLike, timestamp_policy: str = "error", *,
                   source=f"insane:{given.resolve()}", meta=meta)
 
 
-# ----------------------------------------------------------------------------- writer
+def __getattr__(name: str):
+    # write_insane lives in insane_writer (which imports this module's format tables);
+    # resolved on first use so that both import orders work.
+    if name == "write_insane":
+        from blends.data.insane_writer import write_insane
 
-
-def _rows(data: np.ndarray) -> str:
-    """dlmwrite(..., 'delimiter', ',', 'precision', 17): %.17g, ',' without spaces."""
-    if data.shape[0] == 0:
-        return ""
-    fmt = ",".join(["%.17g"] * data.shape[1])
-    return "\n".join(fmt % tuple(row) for row in data.tolist()) + "\n"
-
-
-def _csv(spec: _Spec, data: np.ndarray, header: bool = True) -> str:
-    return (spec.official_header() + "\n" if header else "") + _rows(data)
-
-
-def _stats(n: int, t: np.ndarray) -> str:
-    span = float(t[-1] - t[0]) if n > 1 else 0.0
-    rate = (n - 1) / span if span > 0 else 0.0
-    return f"\tMeasurements: {n} \n\tSensor rate: {rate:.2f}Hz \n"
-
-
-def _decimate(t: np.ndarray, period: float) -> np.ndarray:
-    """Indices of the first sample in each ``period`` bin (the 8 Hz truth lane)."""
-    bins = np.floor((t - t[0]) / period)
-    return np.flatnonzero(np.concatenate([[True], np.diff(bins) > 0]))
-
-
-def _rtk_velocity_enu(r: PositionFixes, r_enu: np.ndarray, truth: GroundTruth | None
-                      ) -> np.ndarray:
-    """PositionFixes carry no velocity: the truth velocity where known (simulation), else
-    the time derivative of the RTK track."""
-    if (truth is not None and truth.v_ned is not None and len(truth) > 1
-            and truth.t[0] <= r.t[0] and r.t[-1] <= truth.t[-1]):
-        v_ned = np.column_stack([np.interp(r.t, truth.t, truth.v_ned[:, k]) for k in range(3)])
-        return earth.ned_to_enu(v_ned)
-    if len(r) > 1:
-        return np.gradient(r_enu, r.t, axis=0)
-    return np.zeros((len(r), 3))
-
-
-def _render(flight: Flight, t_shift: float, t_mag_gps: float) -> dict[str, str]:
-    ref_deg = (math.degrees(flight.ref[0]), math.degrees(flight.ref[1]), flight.ref[2])
-    ref_txt = "{:f}, {:f}, {:f}".format(*ref_deg)  # MATLAB's %f
-    # README holds 6 decimals; everything is written about exactly what the loader reads.
-    ref_file_deg = tuple(float(v) for v in ref_txt.split(","))
-    ref_file = (math.radians(ref_file_deg[0]), math.radians(ref_file_deg[1]), ref_file_deg[2])
-    files: dict[str, str] = {}
-
-    imu = flight.imu
-    imu_rows = np.column_stack([imu.t, imu.accel * _FLU_FRD, imu.gyro * _FLU_FRD])
-    files[IMU_SPEC.rel] = _csv(IMU_SPEC, imu_rows)
-
-    def enu_of(fixes: PositionFixes) -> np.ndarray:
-        return earth.geodetic_to_enu(fixes.lat, fixes.lon, fixes.alt, ref_file)
-
-    def cov_enu(fixes: PositionFixes) -> np.ndarray:
-        v = fixes.var_ned
-        return np.column_stack([v[:, 1], v[:, 0], v[:, 2]])
-
-    g = flight.gnss
-    g_enu = enu_of(g)
-    files[GPS_SPEC.rel] = _csv(GPS_SPEC, np.column_stack(
-        [g.t, np.degrees(g.lat), np.degrees(g.lon), g.alt, g_enu, cov_enu(g)]))
-
-    readme = ("Reference GPS coordinates for local ENU conversion\n"
-              f"\t [Latitude,Longitude,Altitude] = {ref_txt}\n\nData Stream Information:\n"
-              "PX4 IMU format: \n\tENU [" + ", ".join(_IMU_COLS) + "]\n"
-              + _stats(len(imu), imu.t)
-              + "PX4 GPS format:\n\t[" + GPS_SPEC.official_header() + "]\n"
-              + _stats(len(g), g.t)
-              + f"\tDistance: {float(np.sum(np.linalg.norm(np.diff(g_enu, axis=0), axis=1))):.2f}"
-              "m\n")
-
-    r = flight.rtk
-    if r is not None and len(r):
-        r_enu = enu_of(r)
-        v_enu = _rtk_velocity_enu(r, r_enu, flight.truth)
-        status = (np.zeros(len(r)) if r.status is None else r.status.astype(np.float64))
-        t_gnss = r.t + t_shift
-        files[RTK_SPEC.rel] = _csv(RTK_SPEC, np.column_stack(
-            [t_gnss, t_gnss, np.degrees(r.lat), np.degrees(r.lon), r.alt, r_enu, v_enu,
-             cov_enu(r), np.full(len(r), 3.0), status]))
-        readme += "RTK GPS 1 format:\n\t[" + ", ".join(_RTK_COLS) + "]\n" + _stats(len(r), r.t)
-
-    tr = flight.truth
-    if tr is not None and len(tr):
-        p_ned = tr.p_ned
-        if ref_file != flight.ref:
-            p_ned = earth.geodetic_to_ned(*earth.ned_to_geodetic(p_ned, flight.ref), ref_file)
-        q_enu_flu = quat_multiply(quat_multiply(_Q_ENU2NED * [1, -1, -1, -1], tr.q_nb),
-                                  _Q_FLU2FRD * [1, -1, -1, -1])
-        # MATLAB rotm2quat returns q_w >= 0, hence the sign flips the loader must undo.
-        q_enu_flu[q_enu_flu[:, 0] < 0.0] *= -1.0
-        gt = np.column_stack([tr.t, earth.ned_to_enu(p_ned), q_enu_flu])
-        files[GT80_SPEC.rel] = _csv(GT80_SPEC, gt)
-        files[GT8_SPEC.rel] = _csv(GT8_SPEC, gt[_decimate(tr.t, 0.125)])
-        files[IMU_COPY_SPEC.rel] = _csv(IMU_COPY_SPEC, imu_rows, header=False)
-        if r is not None and len(r):
-            keep = np.ones(len(r), bool) if r.status is None else r.status >= 0
-            files[RTK_REV_SPEC.rel] = _csv(RTK_REV_SPEC, np.column_stack(
-                [r.t, np.degrees(r.lat), np.degrees(r.lon), r.alt, v_enu])[keep], header=False)
-        t_begin, t_end = float(tr.t[0]), float(tr.t[-1])
-    else:
-        t_begin, t_end = float(imu.t[0]), float(imu.t[-1])
-
-    files[TIME_INFO] = ("# Time Info\n"
-                        f"t_total: {t_end - t_begin:.3f} # in seconds\n"
-                        f"t_begin: {t_begin:.23f} # in seconds\n"
-                        f"t_end: {t_end:.23f} # in seconds\n\n"
-                        "# Time Offsets\n"
-                        f"t_mag_gps: {t_mag_gps:.6f} # in seconds\n"
-                        f"t_pximu_imugt: {t_shift:.6f} # in seconds\n")
-    files[README] = readme
-    return files
-
-
-def write_insane(flight: Flight, run_dir: str | os.PathLike, *,
-                 t_pximu_imugt: float | None = None, t_mag_gps: float | None = None,
-                 overwrite: bool = False) -> Path:
-    """Write ``flight`` as ``<run_dir>/<flight.name>_sensors/`` in INSANE's format.
-
-    Files as the official export writes them (README.txt, time_info.yaml, px4_imu.csv in
-    FLU, px4_gps.csv with the trailing-comma header, rtk_gps1.csv on the GNSS clock
-    ``t = t_imu + t_pximu_imugt``, and with truth the ground_truth/ files): headers with
-    ", ", rows with "," and 17 significant digits. The offsets default to
-    ``flight.meta["t_pximu_imugt"]`` / ``["t_mag_gps"]`` (0.0 without them) and are rounded
-    to the 6 decimals time_info.yaml holds, so loading shifts RTK back exactly.
-
-    Details a reader of the output should know: the README reference has 6 decimals, so
-    positions are written about that rounded point (truth converted geodetically when it
-    differs from ``flight.ref``); the RTK velocity columns are the truth velocity when the
-    truth has one, else the time derivative of the RTK track; gps_fix_type is 3; an RTK
-    track without status is written as float (0); the 8 Hz truth lane is the first truth
-    sample in each 0.125 s bin; truth velocity itself is not written (INSANE has none),
-    so it does not survive a round trip.
-
-    The folder is built under a hidden temporary name beside its destination and renamed
-    into place, so a failure leaves nothing behind. An existing sensors folder is replaced
-    only with ``overwrite=True``. Returns the sensors folder.
-    """
-    name = flight.name
-    if not name or name in (".", "..") or "/" in name or "\\" in name:
-        raise ValueError(f"flight.name: expected a folder name, got {name!r}")
-    off = flight.meta.get("t_pximu_imugt", 0.0) if t_pximu_imugt is None else t_pximu_imugt
-    mag = flight.meta.get("t_mag_gps", 0.0) if t_mag_gps is None else t_mag_gps
-    mag = 0.0 if mag is None else mag
-    for arg, value in (("t_pximu_imugt", off), ("t_mag_gps", mag)):
-        if not math.isfinite(float(value)):
-            raise ValueError(f"{arg}: expected a finite number of seconds, got {value!r}")
-    off = float(f"{float(off):.6f}")
-    mag = float(f"{float(mag):.6f}")
-    files = _render(flight, off, mag)  # everything in memory before the disk is touched
-
-    run_dir = Path(run_dir)
-    sensors_name = f"{name}_sensors"
-
-    def fill(folder: Path) -> None:
-        for rel, text in files.items():
-            target = folder / rel
-            target.parent.mkdir(parents=True, exist_ok=True)
-            with open(target, "w", encoding="ascii", newline="\n") as fh:
-                fh.write(text)
-
-    if run_dir.exists():
-        target = run_dir / sensors_name
-        if target.exists() and not overwrite:
-            raise FileExistsError(f"{target} exists (pass overwrite=True to replace it)")
-        tmp = Path(tempfile.mkdtemp(prefix=f".{sensors_name}.", suffix=".tmp", dir=run_dir))
-        try:
-            fill(tmp)
-            if target.exists():
-                old = Path(tempfile.mkdtemp(prefix=f".{sensors_name}.", suffix=".old",
-                                            dir=run_dir))
-                os.rename(target, old / sensors_name)
-                try:
-                    os.rename(tmp, target)
-                except BaseException:
-                    os.rename(old / sensors_name, target)  # put the previous run back
-                    shutil.rmtree(old, ignore_errors=True)
-                    raise
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(tmp, target)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return target
-    run_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{run_dir.name}.", suffix=".tmp", dir=run_dir.parent))
-    try:
-        fill(tmp / sensors_name)
-        os.rename(tmp, run_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return run_dir / sensors_name
+        return write_insane
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
