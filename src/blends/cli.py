@@ -42,12 +42,19 @@ def _parse_outages(values):
 
 
 def _load_run(run_dir, policy="error"):
-    from blends.data.insane import InsaneFormatError, load_insane
+    """An INSANE run folder or a PX4 .ulg log; the loader's warnings go to the console."""
+    from rich.console import Console
+    from rich.markup import escape
+
+    from blends.data.runs import InputFormatError, load_run
 
     try:
-        return load_insane(run_dir, timestamp_policy=policy)
-    except (InsaneFormatError, FileNotFoundError, NotADirectoryError) as exc:
+        flight = load_run(run_dir, timestamp_policy=policy)
+    except (InputFormatError, FileNotFoundError, NotADirectoryError) as exc:
         raise UserError(str(exc)) from exc
+    for warning in flight.meta.get("load_report", {}).get("warnings", []):
+        Console(stderr=True).print(f"[yellow]warning:[/] {escape(warning)}", highlight=False)
+    return flight
 
 
 def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
@@ -59,7 +66,7 @@ def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
 
 
 @cli.command("filter")
-@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("run_dir", type=click.Path(exists=True))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Folder for ekf.csv, tfs.csv, rtss.csv and summary.json.")
 @click.option("--outage", "outages", multiple=True, metavar="START:DURATION",
@@ -74,7 +81,7 @@ def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
 @click.option("--imu-rate", is_flag=True,
               help="Write the trajectories at the IMU sample times (default: record epochs).")
 def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, imu_rate):
-    """Run the EKF and the classical smoothers on one INSANE run folder."""
+    """Run the EKF and the classical smoothers on one run (INSANE folder or PX4 .ulg)."""
     from rich.console import Console
 
     from blends.jobs import process_flight
@@ -210,7 +217,7 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
 
 
 @cli.command("smooth")
-@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("run_dir", type=click.Path(exists=True))
 @click.option("--model", "model_dir", required=True, type=click.Path(exists=True,
                                                                      file_okay=False))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))

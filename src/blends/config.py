@@ -83,6 +83,9 @@ class FilterConfig:
     # above the IMU as the dataset authors assume (insane-format.md 4.1, 2.8).
     gnss_latency_s: float = 0.11
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, -0.21)  # antenna in body FRD
+    # ULog flights: the log's EKF2_GPS_POS_X/Y/Z and EKF2_GPS_DELAY replace the two values
+    # above for that flight; false keeps the configured ones (data/runs.py).
+    use_log_gnss_parameters: bool = True
     gating_probability: float = 0.9999  # chi-square gate on the 3-D innovation
     covariance_rate_hz: float = 50.0  # error-covariance propagation rate (<= IMU rate)
     record_interval_s: float = 0.2  # records while GNSS is absent, at this interval

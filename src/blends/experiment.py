@@ -20,7 +20,8 @@ import numpy as np
 
 from blends.config import Config, to_dict
 from blends.data.flight import Flight
-from blends.data.insane import find_runs, load_campaign, load_insane
+from blends.data.insane import find_runs, load_campaign
+from blends.data.runs import load_run
 from blends.evaluation import plots
 from blends.evaluation.metrics import (
     compute_series,
@@ -77,7 +78,8 @@ def campaign_runs(data_dir: str | Path) -> CampaignRuns:
         return CampaignRuns(root, splits, {e.name: e.zone for e in entries})
     names = [p.name for p in find_runs(root)]
     if not names:
-        raise FileNotFoundError(f"{root}: no INSANE run folders and no campaign.json")
+        raise FileNotFoundError(f"{root}: no INSANE run folders, no .ulg logs and no "
+                                "campaign.json")
     return CampaignRuns(root, {"train": [], "val": [], "test": names},
                         {n: None for n in names})
 
@@ -85,7 +87,7 @@ def campaign_runs(data_dir: str | Path) -> CampaignRuns:
 def load_flights(runs: CampaignRuns, names: Sequence[str]) -> list[Flight]:
     flights = []
     for name in names:
-        flight = load_insane(runs.root / name)
+        flight = load_run(runs.root / name)
         if flight.zone is None and runs.zones.get(name) is not None:
             flight = dataclasses.replace(flight, zone=runs.zones[name])
         flights.append(flight)
@@ -237,7 +239,7 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
         progress(f"{flight.name}: paper protocol")
         outages = random_outages(flight, 1, exp.test_outage_s, rng, exp.outage_margin_s)
         smoothed = smooth_flight(flight, model, config, outages)
-        trajectories = dict(smoothed.trajectories)
+        trajectories = {**smoothed.trajectories, **flight.peers}  # px4: its own GNSS
         oracle = _oracle_tfs(oracle_flights.get(flight.name), config, outages)
         if oracle is not None:
             trajectories["tfs_oracle"] = oracle

@@ -64,6 +64,7 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
         smoothed = smooth_flight(flight, model, config, outages)
         classical, trajectories = smoothed.classical, smoothed.trajectories
         timings = smoothed.timings
+    trajectories.update(flight.peers)  # the source's own estimate (ULog: px4), beside ours
     metrics = None
     if flight.truth is not None:
         metrics = evaluate_methods(flight, trajectories, list(outages), timings=timings)

@@ -15,6 +15,7 @@ import numpy as np
 
 from blends.config import FilterConfig
 from blends.data.flight import Flight, PositionFixes
+from blends.data.runs import flight_filter_config
 from blends.navigation.filters import ForwardResult, backward_filter, forward_filter
 from blends.navigation.records import FilterRecords, Trajectory
 from blends.navigation.smoothers import rtss, tfs
@@ -74,6 +75,8 @@ def run_classical(flight: Flight, config: FilterConfig, outages: Sequence[Interv
     unknown = set(methods) - set(CLASSICAL_METHODS)
     if unknown:
         raise ValueError(f"unknown method(s) {sorted(unknown)}; expected {CLASSICAL_METHODS}")
+    if measurements is None:  # the caller's own fixes come with their own lever arm
+        config = flight_filter_config(flight, config)
     fixes = flight.gnss if measurements is None else measurements
     report = progress or (lambda _msg: None)
     timings: dict[str, float] = {}

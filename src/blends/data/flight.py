@@ -139,6 +139,9 @@ class Flight:
     zone: int | None = None
     source: str = ""
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # Trajectories the source itself carries (a ULog's onboard estimate as "px4"), shown
+    # beside ours; navigation.records.Trajectory objects keyed by method name.
+    peers: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         ref = tuple(float(v) for v in self.ref)

@@ -139,6 +139,7 @@ IMU_COPY_SPEC = _Spec("ground_truth/px4_imu_data.csv", _IMU_COLS)
 README = "README.txt"
 TIME_INFO = "time_info.yaml"
 CAMPAIGN = "campaign.json"
+ULOG_SUFFIX = ".ulg"  # campaign entries and find_runs also take PX4 logs
 
 _NUM = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 _NUM_STR = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
@@ -487,8 +488,10 @@ def load_campaign(directory: str | os.PathLike, *, check_runs: bool = True
         if dur is None or dur < 0:
             raise fail(f"{where}.duration_s", f"expected a duration >= 0 in seconds, got "
                        f"{show(json.dumps(item.get('duration_s')))}")
-        if check_runs and _sensors_dir_of(root / name) is None:
-            raise fail(f"{where}.name", f"expected a run folder '{name}' beside {CAMPAIGN}")
+        if check_runs and _sensors_dir_of(root / name) is None and not (
+                name.lower().endswith(ULOG_SUFFIX) and (root / name).is_file()):
+            raise fail(f"{where}.name", f"expected a run folder or a {ULOG_SUFFIX} log "
+                       f"'{name}' beside {CAMPAIGN}")
         entries.append(CampaignEntry(name, zone, split, dur))
     return entries
 
@@ -511,13 +514,19 @@ def _sensors_dir_of(path: Path) -> Path | None:
 
 
 def find_runs(directory: str | os.PathLike) -> list[Path]:
-    """Run folders in ``directory`` (``X/`` holding ``X_sensors/``, or a bare ``X_sensors/``),
-    naturally sorted (mars_2 before mars_10). Hidden folders (writer temporaries) are skipped.
+    """Runs in ``directory``: folders (``X/`` holding ``X_sensors/``, or a bare
+    ``X_sensors/``) and PX4 logs (``X.ulg``), naturally sorted (mars_2 before mars_10).
+    Hidden entries (writer temporaries) are skipped.
     """
     root = Path(directory)
     runs = []
     for child in root.iterdir():
-        if not child.is_dir() or child.name.startswith("."):
+        if child.name.startswith("."):
+            continue
+        if child.suffix.lower() == ULOG_SUFFIX and child.is_file():
+            runs.append(child)
+            continue
+        if not child.is_dir():
             continue
         if (child / f"{child.name}_sensors").is_dir() or (
                 child.name.endswith("_sensors") and (child / IMU_SPEC.rel).is_file()):
