@@ -14,9 +14,10 @@ Topics read (DESIGN.md section 11), instance 0 of each:
   ``eph``/``epv`` are 1-sigma horizontal (per axis) and vertical. Fix types 5 and 6 (RTK
   float and fixed) are also the flight's RTK fixes, status 0 and 1.
 * PX4's onboard estimate: ``vehicle_global_position``, else
-  ``vehicle_global_position_groundtruth``, with ``vehicle_local_position`` velocity and
-  ``vehicle_attitude`` where logged, as the peer trajectory ``px4`` in ``Flight.peers``
-  (position sigmas from its ``eph``/``epv``; everything it does not report is NaN).
+  ``vehicle_global_position_groundtruth``, with ``vehicle_attitude`` and the
+  ``vehicle_local_position`` velocity (else the track's derivative), as the peer
+  trajectory ``px4`` in ``Flight.peers``: position sigmas from its ``eph``/``epv``, the
+  rest of the covariance NaN (not reported), biases zero (not read).
 * Ground truth (simulation only): ``vehicle_global_position_groundtruth`` with
   ``vehicle_attitude_groundtruth``, when its height agrees with the fixes' (old SITL logs
   leave it 0; then it is not used, with a warning).
@@ -332,17 +333,30 @@ def _load_estimate(log: _Log, policy: str) -> Trajectory | None:
     if len(table) < 2:
         return None
     log.report["estimate_source"] = topic
-    x = np.full((t.size, st.NX), np.nan)
+    x = np.zeros((t.size, st.NX))  # biases: PX4 keeps its own, not compared here
     x[:, st.LAT], x[:, st.LON], x[:, st.H] = np.radians(lat), np.radians(lon), alt
+    x[:, 3:6] = np.nan
     if log.has("vehicle_local_position"):
         vel = log.table("vehicle_local_position", {
             "t": log.times("vehicle_local_position"), "vx": "vx", "vy": "vy", "vz": "vz"})
         vel, t_v = check_times(vel, vel.col("t") * 1e-6, policy, log.report)
         if len(vel) > 1:
             x[:, 3:6] = _interp_columns(t, t_v, vel.data[:, 1:4])
+    else:  # the velocity of the track itself
+        x[:, 3:6] = np.gradient(earth.geodetic_to_ned(x[:, st.LAT], x[:, st.LON], x[:, st.H],
+                                                      (x[0, st.LAT], x[0, st.LON], x[0, st.H])),
+                                t, axis=0)
     q = _quaternions(log, "vehicle_attitude", t, policy)
-    if q is not None:
-        x[:, st.QUAT] = q
+    x[:, st.QUAT] = np.nan if q is None else q
+    # Epochs outside the velocity or attitude topics' spans are left out: a trajectory
+    # state is whole or absent.
+    whole = np.all(np.isfinite(x), axis=1)
+    if np.count_nonzero(whole) < 2:
+        log.report["warnings"].append(f"{log.name}: {topic} has no epochs with velocity and "
+                                      "attitude (vehicle_local_position, vehicle_attitude); "
+                                      "the onboard estimate is not shown")
+        return None
+    table, t, x = table.take(whole), t[whole], x[whole]
     P = np.full((t.size, st.NE, st.NE), np.nan)
     eph, epv = table.col("eph"), table.col("epv")
     for k, sigma in enumerate((eph, eph, epv)):
