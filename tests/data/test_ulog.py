@@ -161,3 +161,53 @@ def test_shared_px4_logs_filter_like_an_insane_run(name, tmp_path):
     # The shared logs' fixes hop within a few metres of the first one.
     cols = read_trajectory_csv(tmp_path / "tfs.csv")
     assert np.abs(np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])).max() < 50.0
+
+
+def test_ulog_flight_filters_like_the_same_flight_written_as_insane(sim, logs, tmp_path):
+    import dataclasses
+
+    from blends.data.insane import write_insane
+    from blends.navigation import earth
+
+    # The same fixes as the log holds (its leading no-fix rows left out).
+    write_insane(dataclasses.replace(sim, gnss=sim.gnss.select(np.arange(len(sim.gnss)) >= 3),
+                                     rtk=None), tmp_path / "sim")
+    out = {}
+    for kind, run in (("insane", tmp_path / "sim"), ("ulog", logs["int"])):
+        res = CliRunner().invoke(cli, ["filter", str(run), "--out", str(tmp_path / kind)])
+        assert res.exit_code == 0, res.output
+        out[kind] = {m: read_trajectory_csv(tmp_path / kind / f"{m}.csv")
+                     for m in ("ekf", "tfs", "rtss")}
+    assert (tmp_path / "ulog" / "px4.csv").is_file()
+    assert not (tmp_path / "insane" / "px4.csv").exists()
+    for method, a in out["insane"].items():
+        b = out["ulog"][method]
+        np.testing.assert_allclose(b["t"], a["t"], rtol=0, atol=1e-5)
+        ref = (np.radians(a["lat"][0]), np.radians(a["lon"][0]), a["alt"][0])
+        pa = earth.geodetic_to_ned(np.radians(a["lat"]), np.radians(a["lon"]), a["alt"], ref)
+        pb = earth.geodetic_to_ned(np.radians(b["lat"]), np.radians(b["lon"]), b["alt"], ref)
+        # float32 IMU samples and 1 cm fixes in the log: millimetres apart, not metres.
+        assert np.abs(pb - pa).max() < 0.05, method
+        np.testing.assert_allclose(b["sigma_n"], a["sigma_n"], rtol=1e-2)
+
+
+@pytest.mark.slow
+def test_evaluate_on_a_ulog_campaign_shows_the_onboard_estimate(sim, logs, tmp_path):
+    import shutil
+
+    data = tmp_path / "campaign"
+    data.mkdir()
+    shutil.copy(logs["deg"], data / "flight_a.ulg")
+    (data / "campaign.json").write_text(json.dumps({"flights": [
+        {"name": "flight_a.ulg", "zone": 2, "split": "test", "duration_s": 40.0}]}))
+    flight = load_run(data / "flight_a.ulg")
+    assert (flight.zone, flight.meta["split"]) == (2, "test")
+    config = tmp_path / "config.yaml"
+    config.write_text("experiment:\n  outage_margin_s: 5.0\n")
+    res = CliRunner().invoke(cli, ["evaluate", str(data), "--out", str(tmp_path / "report"),
+                                   "--monte-carlo", "0", "--config", str(config)])
+    assert res.exit_code == 0, res.output
+    assert "px4" in res.output
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    px4 = metrics["flights"]["flight_a"]["methods"]["px4"]
+    assert 0.05 < px4["prmse"]["3d"] < 0.6  # the fixture's 0.3 m wander
