@@ -38,8 +38,8 @@ def main() -> None:
     run = root / "flight"
     if not run.exists():
         write_insane(consistent_flight(args.minutes * 60.0, seed=1, motion="mixed"), run)
-    sensors = run / "flight_sensors"
-    size = sum(p.stat().st_size for p in sensors.rglob("*.csv")) / 1e6
+    (sensors,) = run.glob("*_sensors")
+    size = sum(p.stat().st_size for p in run.rglob("*.csv")) / 1e6
     fast = best_of(args.repeat, lambda: load_insane(run))
     fast_path = insane._fast_values
     insane._fast_values = lambda body, ncol: None

@@ -58,3 +58,14 @@ def test_filter_writes_at_imu_rate_on_request(tmp_path):
     cols = read_trajectory_csv(tmp_path / "ekf.csv")
     dt = np.diff(cols["t"])
     assert 0.004 < np.median(dt) < 0.006  # ~196 Hz IMU, not the 5 Hz record epochs
+
+
+def test_filter_shows_the_dropped_truncated_line_on_the_console(insane_run, tmp_path):
+    imu = insane_run / "mars_fx_sensors" / "px4_imu.csv"
+    data = imu.read_bytes()
+    imu.write_bytes(data[:-6])  # power loss in the last row
+    lines = data.count(b"\n")
+    res = CliRunner().invoke(cli, ["filter", str(insane_run), "--out", str(tmp_path / "out"),
+                                   "--methods", "ekf"])
+    assert res.exit_code == 0, res.output
+    assert f"warning: px4_imu.csv, line {lines}: the last line was cut off" in res.output

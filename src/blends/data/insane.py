@@ -219,9 +219,18 @@ def _bad_cell(body: bytes, names: tuple[str, ...], first_line: int, rel: str, pa
     return None
 
 
-def _fast_values(body: bytes, ncol: int) -> np.ndarray | None:
-    """The normal case at C speed: ``body`` as an (n, ncol) array of finite numbers, or
-    None when anything is off, leaving the strict reader to find and name the problem."""
+def _column(chunks) -> np.ndarray:
+    """A null-free float64 arrow column as numpy, read from its buffers (Array.to_numpy
+    would import pandas, a second's start-up)."""
+    parts = [np.frombuffer(c.buffers()[1], dtype=np.float64, count=len(c), offset=c.offset * 8)
+             for c in chunks]
+    return np.concatenate(parts) if len(parts) != 1 else parts[0]
+
+
+def _fast_values(body, ncol: int) -> np.ndarray | None:
+    """The normal case at C speed: ``body`` (bytes or a memoryview of them) as an
+    (n, ncol) array of finite numbers, or None when anything is off, leaving the strict
+    reader to find and name the problem."""
     import pyarrow as pa
     from pyarrow import csv as pacsv
 
@@ -230,6 +239,7 @@ def _fast_values(body: bytes, ncol: int) -> np.ndarray | None:
         table = pacsv.read_csv(
             pa.py_buffer(body),
             read_options=pacsv.ReadOptions(column_names=names),
+            # Blank lines kept: one is a row of one column, so a failure, as it must be.
             parse_options=pacsv.ParseOptions(quote_char=False, escape_char=False,
                                              ignore_empty_lines=False),
             convert_options=pacsv.ConvertOptions(
@@ -237,10 +247,12 @@ def _fast_values(body: bytes, ncol: int) -> np.ndarray | None:
                 strings_can_be_null=False, quoted_strings_can_be_null=False))
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
-    if table.num_rows != body.count(b"\n") or any(c.null_count for c in table.columns):
+    if any(c.null_count for c in table.columns):
         return None
-    values = np.column_stack([c.to_numpy() for c in table.columns]) if ncol else None
-    if values is None or not np.all(np.isfinite(values)):
+    values = np.empty((table.num_rows, ncol))
+    for k, col in enumerate(table.columns):
+        values[:, k] = _column(col.chunks)
+    if not np.isfinite(values).all():
         return None
     return values
 
@@ -295,7 +307,7 @@ def _read_table(root: Path, spec: _Spec, warnings: list[str] | None = None) -> _
     raw = _read_bytes(path, spec.rel)
     if raw.startswith(codecs.BOM_UTF8):
         raw = raw[len(codecs.BOM_UTF8):]
-    if not raw.strip():
+    if not raw or raw.isspace():
         raise InsaneFormatError(spec.rel, f"expected '{spec.official_header()}' and data rows, "
                                 "got an empty file", line=1, path=path)
     if not raw.endswith(b"\n"):
@@ -308,25 +320,29 @@ def _read_table(root: Path, spec: _Spec, warnings: list[str] | None = None) -> _
         if warnings is not None:
             warnings.append(f"{spec.rel}, line {cut_line}: the last line was cut off (no "
                             "newline at the end of the file); dropped it")
-    raw = raw.replace(b"\r\n", b"\n")
+    if b"\r" in raw:
+        raw = raw.replace(b"\r\n", b"\n")
     end = raw.index(b"\n")
     first = raw[:end]
     if _is_number(first.split(b",", 1)[0].strip()):
         # Headerless (ground_truth/*_data*.csv): the first line is data and is kept.
-        names, body, first_line, has_header = spec.columns, raw, 1, False
+        names, start, first_line, has_header = spec.columns, 0, 1, False
     else:
         names = _check_header(spec, path, first.decode("utf-8", "replace"))
-        body, first_line, has_header = raw[end + 1:], 2, True
-    # Blank lines at the very end are an editor artefact, not lost data.
-    body = body.rstrip(b" \t\r\n")
+        start, first_line, has_header = end + 1, 2, True
+    # Blank lines at the very end are an editor artefact, not lost data. The body is
+    # viewed, not copied: an hour's IMU file is 150 MB.
+    stop = len(raw)
+    while stop > start and raw[stop - 1] in b" \t\r\n":
+        stop -= 1
     ncol = len(names)
-    if not body:
+    if stop == start:
         data = np.empty((0, ncol))
     else:
-        body += b"\n"
-        data = _fast_values(body, ncol)
+        view = memoryview(raw)[start:stop + 1]  # through the newline after the last row
+        data = _fast_values(view, ncol) if raw[stop] == 10 else None
         if data is None:
-            data = _strict_values(body, names, first_line, spec.rel, path)
+            data = _strict_values(raw[start:stop] + b"\n", names, first_line, spec.rel, path)
     return _Table(spec.rel, path, names, data, np.arange(data.shape[0]), first_line,
                   spec=spec, has_header=has_header)
 
@@ -490,8 +506,8 @@ def load_campaign(directory: str | os.PathLike, *, check_runs: bool = True
                        f"{show(json.dumps(item.get('duration_s')))}")
         if check_runs and _sensors_dir_of(root / name) is None and not (
                 name.lower().endswith(ULOG_SUFFIX) and (root / name).is_file()):
-            raise fail(f"{where}.name", f"expected a run folder or a {ULOG_SUFFIX} log "
-                       f"'{name}' beside {CAMPAIGN}")
+            raise fail(f"{where}.name", f"expected a run folder '{name}' beside {CAMPAIGN} "
+                       f"(or a {ULOG_SUFFIX} log of that name)")
         entries.append(CampaignEntry(name, zone, split, dur))
     return entries
 
