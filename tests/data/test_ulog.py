@@ -211,3 +211,4 @@ def test_evaluate_on_a_ulog_campaign_shows_the_onboard_estimate(sim, logs, tmp_p
     metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
     px4 = metrics["flights"]["flight_a"]["methods"]["px4"]
     assert 0.05 < px4["prmse"]["3d"] < 0.6  # the fixture's 0.3 m wander
+    assert "px4" in (tmp_path / "report" / "report.md").read_text()
