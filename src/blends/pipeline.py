@@ -24,6 +24,7 @@ from blends.navigation.filters import (
     imu_gaps,
     prepare_fixes,
 )
+from blends.data.runs import flight_filter_config
 from blends.navigation.records import FilterRecords, Trajectory
 from blends.navigation.smoothers import rtss, tfs
 from blends.navigation.state import boxplus
@@ -132,6 +133,8 @@ def run_classical(flight: Flight, config: FilterConfig, outages: Sequence[Interv
     unknown = set(methods) - set(CLASSICAL_METHODS)
     if unknown:
         raise ValueError(f"unknown method(s) {sorted(unknown)}; expected {CLASSICAL_METHODS}")
+    if measurements is None:  # the caller's own fixes come with their own lever arm
+        config = flight_filter_config(flight, config)
     fixes = flight.gnss if measurements is None else measurements
     prepared = prepare_fixes(fixes, config, tuple(outages))
     if not np.any((prepared.t >= flight.imu.t[0]) & (prepared.t <= flight.imu.t[-1])):
