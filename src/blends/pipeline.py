@@ -15,6 +15,7 @@ import numpy as np
 
 from blends.config import FilterConfig
 from blends.data.flight import Flight, ImuData, PositionFixes
+from blends.data.runs import flight_filter_config
 from blends.navigation.alignment import AlignmentError
 from blends.navigation.filters import (
     ForwardResult,
@@ -24,7 +25,6 @@ from blends.navigation.filters import (
     imu_gaps,
     prepare_fixes,
 )
-from blends.data.runs import flight_filter_config
 from blends.navigation.records import FilterRecords, Trajectory
 from blends.navigation.smoothers import rtss, tfs
 from blends.navigation.state import boxplus
