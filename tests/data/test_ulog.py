@@ -152,12 +152,14 @@ def test_shared_px4_logs_filter_like_an_insane_run(name, tmp_path):
     assert f.meta["load_report"]["imu_source"] == "sensor_combined"
     assert len(f.imu) > 1000 and len(f.gnss) >= 30 and "px4" in f.peers
     res = CliRunner().invoke(cli, ["filter", str(path), "--out", str(tmp_path)])
-    assert res.exit_code == 0, res.output
+    # A log whose fixes cover a small part of the IMU span is navigated but flagged.
+    assert res.exit_code in (0, 3), res.output
     for method in ("ekf", "tfs", "rtss", "px4"):
         cols = read_trajectory_csv(tmp_path / f"{method}.csv")
         assert np.all(np.isfinite(cols["lat"])) and cols["t"].size > 10
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["flight"] == path.stem and "config" in summary
+    assert (summary["quality"]["verdict"] == "ok") == (res.exit_code == 0)
     # The shared logs' fixes hop within a few metres of the first one.
     cols = read_trajectory_csv(tmp_path / "tfs.csv")
     assert np.abs(np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])).max() < 50.0
