@@ -143,6 +143,25 @@ def test_damaged_logs_raise_clear_errors(sim, logs, tmp_path, case):
     assert not (tmp_path / "out").exists()
 
 
+def test_time_checks_are_the_shared_ones(sim, tmp_path):
+    def duplicate(topic, columns):
+        if topic == "sensor_combined":
+            columns["timestamp"][100] = columns["timestamp"][99]
+        return columns
+
+    path = MU.write_flight_ulog(sim, tmp_path / "dup.ulg", estimate=False, truth=False,
+                                edit=duplicate)
+    with pytest.raises(ULogFormatError) as info:
+        load_ulog(path)
+    err = info.value
+    assert (err.file, err.unit, err.line, err.column) == ("dup.ulg", "sensor_combined message",
+                                                          101, "t")
+    assert "expected times to increase" in err.message and "a duplicate time" in err.message
+    f = load_ulog(path, timestamp_policy="drop")
+    assert len(f.imu) == len(sim.imu) - 1
+    assert f.meta["load_report"]["timestamps"]["sensor_combined"]["dropped"] == 1
+
+
 @pytest.mark.parametrize("name", SHARED_LOGS)
 def test_shared_px4_logs_filter_like_an_insane_run(name, tmp_path):
     path = SHARED_ULOG / name

@@ -158,7 +158,7 @@ class _Log:
             names.append(name)
             columns.append(np.asarray(data[field], dtype=np.float64))
         table = _Topic(self.name, self.path, tuple(names), np.column_stack(columns),
-                       np.arange(len(columns[0])), 1, unit=f"{topic} message")
+                       np.arange(len(columns[0])), 1, unit=f"{topic} message", part=topic)
         self.report["rows"][topic] = len(table)
         return table
 
@@ -175,7 +175,7 @@ class _Log:
 
 def _checked(log: _Log, table: Table, policy: str, limit: float) -> tuple[Table, np.ndarray]:
     table, t = check_times(table, table.col("t") * 1e-6, policy, log.report)
-    log.report["gaps"][table.unit.split()[0]] = gaps(table, t, limit)
+    log.report["gaps"][table.key] = gaps(table, t, limit)
     return table, t
 
 
@@ -274,7 +274,7 @@ def _load_gnss(log: _Log, policy: str, max_fix_gap_s: float
     table, t = table.take(valid), t[valid]
     lat, lon, alt = _geodetic(table, scales)
     degrees = _Topic(table.file, table.path, ("lat", "lon"), np.column_stack([lat, lon]),
-                     table.rows, 1, unit=table.unit)
+                     table.rows, 1, unit=table.unit, part=table.part)
     require_lat_lon(degrees, "lat", "lon")
     log.report["gaps"][topic] = gaps(table, t, max_fix_gap_s)
     var = np.column_stack([table.col("eph") ** 2, table.col("eph") ** 2,

@@ -114,6 +114,12 @@ class Table:
     rows: np.ndarray  # (n,) original 0-based row index
     first_line: int
     unit: str = "line"
+    part: str = ""  # the part of the file the rows are (a ULog topic); "" for the whole
+
+    @property
+    def key(self) -> str:
+        """Name of these rows in load reports: the part, else the file."""
+        return self.part or self.file
 
     def __len__(self) -> int:
         return self.data.shape[0]
@@ -157,7 +163,7 @@ def check_times(table: Table, t: np.ndarray, policy: str, report: dict
     """Find duplicate and backward time steps; raise or drop them (never reorder).
 
     ``t`` is the row times on the IMU clock; returns the kept table and its times. The
-    per-file entry goes to ``report["timestamps"][table.file]`` and the totals to
+    per-file entry goes to ``report["timestamps"][table.key]`` and the totals to
     ``report["timestamp_problems"]`` and ``report["timestamp_rows_dropped"]``.
     """
     n = t.size
@@ -181,7 +187,7 @@ def check_times(table: Table, t: np.ndarray, policy: str, report: dict
             for i in idx[:MAX_LISTED]
         ],
     }
-    report["timestamps"][table.file] = entry
+    report["timestamps"][table.key] = entry
     report["timestamp_problems"] += int(idx.size)
     if idx.size == 0:
         return table, t
