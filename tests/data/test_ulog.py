@@ -162,6 +162,26 @@ def test_time_checks_are_the_shared_ones(sim, tmp_path):
     assert f.meta["load_report"]["timestamps"]["sensor_combined"]["dropped"] == 1
 
 
+def test_bad_imu_values_name_topic_message_and_field(sim, tmp_path):
+    def damage(topic, columns):
+        if topic == "vehicle_imu":
+            columns["delta_angle_dt"][7] = 0
+        if topic == "sensor_combined":
+            columns["accelerometer_m_s2"][41, 1] = np.nan
+        return columns
+
+    for imu_topic, where, pattern in (
+            ("vehicle_imu", ("vehicle_imu message", 8, "delta_angle_dt"),
+             r"expected a positive dt \[us\], got 0.0"),
+            ("sensor_combined", ("sensor_combined message", 42, "accelerometer_m_s2[1]"),
+             r"expected a finite number, got nan")):
+        path = MU.write_flight_ulog(sim, tmp_path / f"{imu_topic}.ulg", imu_topic=imu_topic,
+                                    estimate=False, truth=False, edit=damage)
+        with pytest.raises(ULogFormatError, match=pattern) as info:
+            load_ulog(path)
+        assert (info.value.unit, info.value.line, info.value.column) == where
+
+
 @pytest.mark.parametrize("name", SHARED_LOGS)
 def test_shared_px4_logs_filter_like_an_insane_run(name, tmp_path):
     path = SHARED_ULOG / name

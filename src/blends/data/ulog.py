@@ -180,7 +180,11 @@ def _checked(log: _Log, table: Table, policy: str, limit: float) -> tuple[Table,
 
 
 def _xyz(prefix: str) -> dict[str, str]:
-    return {f"{prefix}{k}": f"{prefix}[{k}]" for k in range(3)}
+    return {f"{prefix}[{k}]": f"{prefix}[{k}]" for k in range(3)}
+
+
+def _vectors(table: Table, prefix: str) -> np.ndarray:
+    return np.column_stack([table.col(f"{prefix}[{k}]") for k in range(3)])
 
 
 def _load_imu(log: _Log, policy: str, max_gap_s: float) -> ImuData:
@@ -190,20 +194,19 @@ def _load_imu(log: _Log, policy: str, max_gap_s: float) -> ImuData:
                                   **_xyz("accelerometer_m_s2"),
                                   "rel": "accelerometer_timestamp_relative"})
         table = table.take(table.col("rel") != _RELATIVE_INVALID)
-        gyro = lambda tb: np.column_stack([tb.col(f"gyro_rad{k}") for k in range(3)])  # noqa: E731
-        accel = lambda tb: np.column_stack(  # noqa: E731
-            [tb.col(f"accelerometer_m_s2{k}") for k in range(3)])
+        gyro = lambda tb: _vectors(tb, "gyro_rad")  # noqa: E731
+        accel = lambda tb: _vectors(tb, "accelerometer_m_s2")  # noqa: E731
     elif log.has("vehicle_imu"):
         topic = "vehicle_imu"
         table = log.table(topic, {"t": log.times(topic), **_xyz("delta_angle"),
-                                  **_xyz("delta_velocity"), "dt_a": "delta_angle_dt",
-                                  "dt_v": "delta_velocity_dt"})
-        table.require("delta_angle_dt", table.col("dt_a") > 0, "a positive dt [us]")
-        table.require("delta_velocity_dt", table.col("dt_v") > 0, "a positive dt [us]")
-        gyro = lambda tb: np.column_stack(  # noqa: E731
-            [tb.col(f"delta_angle{k}") for k in range(3)]) / (tb.col("dt_a")[:, None] * 1e-6)
-        accel = lambda tb: np.column_stack(  # noqa: E731
-            [tb.col(f"delta_velocity{k}") for k in range(3)]) / (tb.col("dt_v")[:, None] * 1e-6)
+                                  **_xyz("delta_velocity"), "delta_angle_dt": "delta_angle_dt",
+                                  "delta_velocity_dt": "delta_velocity_dt"})
+        for dt in ("delta_angle_dt", "delta_velocity_dt"):
+            table.require(dt, table.col(dt) > 0, "a positive dt [us]")
+        gyro = lambda tb: _vectors(tb, "delta_angle") / (  # noqa: E731
+            tb.col("delta_angle_dt")[:, None] * 1e-6)
+        accel = lambda tb: _vectors(tb, "delta_velocity") / (  # noqa: E731
+            tb.col("delta_velocity_dt")[:, None] * 1e-6)
     elif log.has("sensor_gyro") and log.has("sensor_accel"):
         topic = "sensor_gyro"
         acc, t_acc = _checked(log, log.table("sensor_accel", {
