@@ -225,9 +225,10 @@ def test_ulog_flight_filters_like_the_same_flight_written_as_insane(sim, logs, t
         ref = (np.radians(a["lat"][0]), np.radians(a["lon"][0]), a["alt"][0])
         pa = earth.geodetic_to_ned(np.radians(a["lat"]), np.radians(a["lon"]), a["alt"], ref)
         pb = earth.geodetic_to_ned(np.radians(b["lat"]), np.radians(b["lon"]), b["alt"], ref)
-        # float32 IMU samples and 1 cm fixes in the log: millimetres apart, not metres.
-        assert np.abs(pb - pa).max() < 0.05, method
-        np.testing.assert_allclose(b["sigma_n"], a["sigma_n"], rtol=1e-2)
+        # float32 IMU samples and 1 cm fixes in the log: millimetres apart (3.6 mm
+        # measured), where a frame, unit or lever-arm slip would be decimetres or more.
+        assert np.abs(pb - pa).max() < 0.01, method
+        np.testing.assert_allclose(b["sigma_n"], a["sigma_n"], rtol=5e-3)
 
 
 @pytest.mark.slow
