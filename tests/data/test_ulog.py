@@ -104,6 +104,28 @@ def test_log_parameters_replace_the_configured_ones_unless_told_not_to(logs):
     assert flight_filter_config(f, kept) is kept
 
 
+def test_the_chain_runs_with_the_log_parameters_but_not_for_caller_fixes(logs, monkeypatch):
+    import dataclasses
+
+    from blends import pipeline
+
+    seen = []
+
+    def forward_filter(imu, fixes, config, outages):
+        seen.append((config.lever_arm_m, config.gnss_latency_s))
+        raise RuntimeError("stop after the configuration")
+
+    monkeypatch.setattr(pipeline, "forward_filter", forward_filter)
+    f = load_run(logs["int"])
+    f = dataclasses.replace(f, meta={**f.meta, "log_parameters": {
+        "lever_arm_m": (0.1, -0.2, -0.3), "gnss_latency_s": 0.05}})
+    for measurements in (None, f.gnss):
+        with pytest.raises(RuntimeError, match="stop"):
+            pipeline.run_classical(f, FilterConfig(), measurements=measurements)
+    default = FilterConfig()
+    assert seen == [((0.1, -0.2, -0.3), 0.05), (default.lever_arm_m, default.gnss_latency_s)]
+
+
 def _cut(path: Path, out: Path, keep: int) -> Path:
     out.write_bytes(path.read_bytes()[:keep])
     return out
