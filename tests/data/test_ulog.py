@@ -104,6 +104,28 @@ def test_log_parameters_replace_the_configured_ones_unless_told_not_to(logs):
     assert flight_filter_config(f, kept) is kept
 
 
+def test_the_chain_runs_with_the_log_parameters_but_not_for_caller_fixes(logs, monkeypatch):
+    import dataclasses
+
+    from blends import pipeline
+
+    seen = []
+
+    def forward_filter(imu, fixes, config, outages):
+        seen.append((config.lever_arm_m, config.gnss_latency_s))
+        raise RuntimeError("stop after the configuration")
+
+    monkeypatch.setattr(pipeline, "forward_filter", forward_filter)
+    f = load_run(logs["int"])
+    f = dataclasses.replace(f, meta={**f.meta, "log_parameters": {
+        "lever_arm_m": (0.1, -0.2, -0.3), "gnss_latency_s": 0.05}})
+    for measurements in (None, f.gnss):
+        with pytest.raises(RuntimeError, match="stop"):
+            pipeline.run_classical(f, FilterConfig(), measurements=measurements)
+    default = FilterConfig()
+    assert seen == [((0.1, -0.2, -0.3), 0.05), (default.lever_arm_m, default.gnss_latency_s)]
+
+
 def _cut(path: Path, out: Path, keep: int) -> Path:
     out.write_bytes(path.read_bytes()[:keep])
     return out
@@ -141,6 +163,45 @@ def test_damaged_logs_raise_clear_errors(sim, logs, tmp_path, case):
     res = CliRunner().invoke(cli, ["filter", str(path), "--out", str(tmp_path / "out")])
     assert res.exit_code == 2 and "Traceback" not in res.output
     assert not (tmp_path / "out").exists()
+
+
+def test_time_checks_are_the_shared_ones(sim, tmp_path):
+    def duplicate(topic, columns):
+        if topic == "sensor_combined":
+            columns["timestamp"][100] = columns["timestamp"][99]
+        return columns
+
+    path = MU.write_flight_ulog(sim, tmp_path / "dup.ulg", estimate=False, truth=False,
+                                edit=duplicate)
+    with pytest.raises(ULogFormatError) as info:
+        load_ulog(path)
+    err = info.value
+    assert (err.file, err.unit, err.line, err.column) == ("dup.ulg", "sensor_combined message",
+                                                          101, "t")
+    assert "expected times to increase" in err.message and "a duplicate time" in err.message
+    f = load_ulog(path, timestamp_policy="drop")
+    assert len(f.imu) == len(sim.imu) - 1
+    assert f.meta["load_report"]["timestamps"]["sensor_combined"]["dropped"] == 1
+
+
+def test_bad_imu_values_name_topic_message_and_field(sim, tmp_path):
+    def damage(topic, columns):
+        if topic == "vehicle_imu":
+            columns["delta_angle_dt"][7] = 0
+        if topic == "sensor_combined":
+            columns["accelerometer_m_s2"][41, 1] = np.nan
+        return columns
+
+    for imu_topic, where, pattern in (
+            ("vehicle_imu", ("vehicle_imu message", 8, "delta_angle_dt"),
+             r"expected a positive dt \[us\], got 0.0"),
+            ("sensor_combined", ("sensor_combined message", 42, "accelerometer_m_s2[1]"),
+             r"expected a finite number, got nan")):
+        path = MU.write_flight_ulog(sim, tmp_path / f"{imu_topic}.ulg", imu_topic=imu_topic,
+                                    estimate=False, truth=False, edit=damage)
+        with pytest.raises(ULogFormatError, match=pattern) as info:
+            load_ulog(path)
+        assert (info.value.unit, info.value.line, info.value.column) == where
 
 
 @pytest.mark.parametrize("name", SHARED_LOGS)
@@ -188,9 +249,10 @@ def test_ulog_flight_filters_like_the_same_flight_written_as_insane(sim, logs, t
         ref = (np.radians(a["lat"][0]), np.radians(a["lon"][0]), a["alt"][0])
         pa = earth.geodetic_to_ned(np.radians(a["lat"]), np.radians(a["lon"]), a["alt"], ref)
         pb = earth.geodetic_to_ned(np.radians(b["lat"]), np.radians(b["lon"]), b["alt"], ref)
-        # float32 IMU samples and 1 cm fixes in the log: millimetres apart, not metres.
-        assert np.abs(pb - pa).max() < 0.05, method
-        np.testing.assert_allclose(b["sigma_n"], a["sigma_n"], rtol=1e-2)
+        # float32 IMU samples and 1 cm fixes in the log: millimetres apart (3.6 mm
+        # measured), where a frame, unit or lever-arm slip would be decimetres or more.
+        assert np.abs(pb - pa).max() < 0.01, method
+        np.testing.assert_allclose(b["sigma_n"], a["sigma_n"], rtol=5e-3)
 
 
 @pytest.mark.slow

@@ -158,7 +158,7 @@ class _Log:
             names.append(name)
             columns.append(np.asarray(data[field], dtype=np.float64))
         table = _Topic(self.name, self.path, tuple(names), np.column_stack(columns),
-                       np.arange(len(columns[0])), 1, unit=f"{topic} message")
+                       np.arange(len(columns[0])), 1, unit=f"{topic} message", part=topic)
         self.report["rows"][topic] = len(table)
         return table
 
@@ -175,12 +175,16 @@ class _Log:
 
 def _checked(log: _Log, table: Table, policy: str, limit: float) -> tuple[Table, np.ndarray]:
     table, t = check_times(table, table.col("t") * 1e-6, policy, log.report)
-    log.report["gaps"][table.unit.split()[0]] = gaps(table, t, limit)
+    log.report["gaps"][table.key] = gaps(table, t, limit)
     return table, t
 
 
 def _xyz(prefix: str) -> dict[str, str]:
-    return {f"{prefix}{k}": f"{prefix}[{k}]" for k in range(3)}
+    return {f"{prefix}[{k}]": f"{prefix}[{k}]" for k in range(3)}
+
+
+def _vectors(table: Table, prefix: str) -> np.ndarray:
+    return np.column_stack([table.col(f"{prefix}[{k}]") for k in range(3)])
 
 
 def _load_imu(log: _Log, policy: str, max_gap_s: float) -> ImuData:
@@ -190,20 +194,19 @@ def _load_imu(log: _Log, policy: str, max_gap_s: float) -> ImuData:
                                   **_xyz("accelerometer_m_s2"),
                                   "rel": "accelerometer_timestamp_relative"})
         table = table.take(table.col("rel") != _RELATIVE_INVALID)
-        gyro = lambda tb: np.column_stack([tb.col(f"gyro_rad{k}") for k in range(3)])  # noqa: E731
-        accel = lambda tb: np.column_stack(  # noqa: E731
-            [tb.col(f"accelerometer_m_s2{k}") for k in range(3)])
+        gyro = lambda tb: _vectors(tb, "gyro_rad")  # noqa: E731
+        accel = lambda tb: _vectors(tb, "accelerometer_m_s2")  # noqa: E731
     elif log.has("vehicle_imu"):
         topic = "vehicle_imu"
         table = log.table(topic, {"t": log.times(topic), **_xyz("delta_angle"),
-                                  **_xyz("delta_velocity"), "dt_a": "delta_angle_dt",
-                                  "dt_v": "delta_velocity_dt"})
-        table.require("delta_angle_dt", table.col("dt_a") > 0, "a positive dt [us]")
-        table.require("delta_velocity_dt", table.col("dt_v") > 0, "a positive dt [us]")
-        gyro = lambda tb: np.column_stack(  # noqa: E731
-            [tb.col(f"delta_angle{k}") for k in range(3)]) / (tb.col("dt_a")[:, None] * 1e-6)
-        accel = lambda tb: np.column_stack(  # noqa: E731
-            [tb.col(f"delta_velocity{k}") for k in range(3)]) / (tb.col("dt_v")[:, None] * 1e-6)
+                                  **_xyz("delta_velocity"), "delta_angle_dt": "delta_angle_dt",
+                                  "delta_velocity_dt": "delta_velocity_dt"})
+        for dt in ("delta_angle_dt", "delta_velocity_dt"):
+            table.require(dt, table.col(dt) > 0, "a positive dt [us]")
+        gyro = lambda tb: _vectors(tb, "delta_angle") / (  # noqa: E731
+            tb.col("delta_angle_dt")[:, None] * 1e-6)
+        accel = lambda tb: _vectors(tb, "delta_velocity") / (  # noqa: E731
+            tb.col("delta_velocity_dt")[:, None] * 1e-6)
     elif log.has("sensor_gyro") and log.has("sensor_accel"):
         topic = "sensor_gyro"
         acc, t_acc = _checked(log, log.table("sensor_accel", {
@@ -274,7 +277,7 @@ def _load_gnss(log: _Log, policy: str, max_fix_gap_s: float
     table, t = table.take(valid), t[valid]
     lat, lon, alt = _geodetic(table, scales)
     degrees = _Topic(table.file, table.path, ("lat", "lon"), np.column_stack([lat, lon]),
-                     table.rows, 1, unit=table.unit)
+                     table.rows, 1, unit=table.unit, part=table.part)
     require_lat_lon(degrees, "lat", "lon")
     log.report["gaps"][topic] = gaps(table, t, max_fix_gap_s)
     var = np.column_stack([table.col("eph") ** 2, table.col("eph") ** 2,
