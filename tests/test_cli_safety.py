@@ -153,3 +153,18 @@ def test_a_second_run_replaces_the_whole_set(tmp_path):
     assert {p.name for p in out.iterdir()} == {"ekf.csv", "summary.json"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     assert oct(os.stat(out).st_mode & 0o777) != oct(0o700)  # not mkdtemp's private mode
+
+
+def test_a_failed_verdict_exits_3_with_outputs_and_force_makes_it_0(tmp_path):
+    cfg = tmp_path / "c.json"  # a receiver believed 100x better than it is
+    cfg.write_text(json.dumps({"filter": {"gnss_reported_scale": 0.01,
+                                          "gnss_sigma_floor_m": 0.0}}))
+    for extra, code in (([], 3), (["--force"], 0)):
+        out = tmp_path / f"out{code}"
+        res = CliRunner().invoke(cli, ["filter", str(RUN), "--out", str(out), "--methods", "ekf",
+                                       "--config", str(cfg), *extra])
+        assert res.exit_code == code, res.output
+        assert "NOT TRUSTWORTHY" in res.output and "rejected" in res.output
+        verdict = json.loads((out / "summary.json").read_text())["quality"]["verdict"]
+        assert verdict != "ok" and any("rejected" in r for r in verdict)
+        assert (out / "ekf.csv").exists()

@@ -378,7 +378,14 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     _print_table(result)
     console.print(f"report: {report_dir}/report.html, {report_dir}/report.md, "
                   f"{report_dir}/metrics.json")
+    from blends.quality import format_quality
+
     reasons = []
+    for flight in flights:
+        quality = result["quality"][flight.name]
+        for line in [f"{flight.name} {x}" if i == 0 else x
+                     for i, x in enumerate(format_quality(quality, flight.t0))]:
+            console.print(line, markup=False)
     for name, quality in result["quality"].items():
         if quality["verdict"] != "ok":
             reasons += [f"{name}: {r}" for r in quality["verdict"]]
