@@ -293,13 +293,18 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate, 
         raise UserError(f"{model_dir}: trained with another filter configuration "
                         f"({'; '.join(differing)}); smooth with the training configuration "
                         "or pass --any-filter-config")
-    for item in differing:
-        console.print(f"warning: model trained with another filter setting: {item}",
-                      markup=False)
     try:
         model = load_model(model_dir)
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
+    if differing is None:
+        if not any_filter_config:
+            raise UserError(f"{model_dir}: no training.json records the filter configuration "
+                            "the model was trained with; pass --any-filter-config to use it")
+        differing = ["filter configuration of the training unknown"]
+    for item in differing:
+        console.print(f"warning: model trained with another filter setting: {item}",
+                      markup=False)
     flight = _load_run(run_dir)
     try:
         intervals = absolute_outages(flight, _parse_outages(outages))

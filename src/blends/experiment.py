@@ -324,15 +324,15 @@ def load_model(model_dir: str | Path) -> BlendsModel:
     return load_checkpoint(model_dir)
 
 
-def filter_config_mismatch(model_dir: str | Path, config: FilterConfig) -> list[str]:
-    """``key: trained value -> value now`` for every filter setting that differs from the
-    one the model in ``model_dir`` was trained with (from its training.json); a model
-    without that record is reported as such."""
+def filter_config_mismatch(model_dir: str | Path, config: FilterConfig) -> list[str] | None:
+    """``filter.key: trained value, now value`` for every filter setting that differs from
+    the one the model in ``model_dir`` was trained with (its training.json); None when
+    the model has no such record."""
     path = Path(model_dir) / "training.json"
     try:
         trained = json.loads(path.read_text())["filter"]
     except (OSError, ValueError, KeyError, TypeError):
-        return [f"{path}: no record of the training's filter configuration"]
+        return None
     now = json.loads(json.dumps(to_dict(config)))
 
     def differences(a, b, prefix):
