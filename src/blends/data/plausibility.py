@@ -56,6 +56,7 @@ SMOOTH_S = 3.0
 PAIR_S = 4.0
 BLOCK_S = 0.1
 MAX_LAG_S = 10.0
+IMU_GAP_FACTOR = 5.0  # an IMU interval this many times the median one is a gap
 
 
 @dataclasses.dataclass(frozen=True)
@@ -274,12 +275,12 @@ GRID_S = 0.5
 MODEL_FLOOR_DEG = 1.0
 
 
-def _pair_residuals(f_imu, sig_imu, f_gnss, sig_gnss) -> dict:
+def _pair_residuals(f_imu, sig_imu, f_gnss, sig_gnss, unbroken) -> dict:
     k = int(round(PAIR_S / GRID_S))
     th_imu, th_gnss = _angles(f_imu, k), _angles(f_gnss, k)
     rel = np.hypot(sig_gnss, sig_imu) / np.linalg.norm(f_gnss, axis=1)
     sigma = np.sqrt(rel[:-k] ** 2 + rel[k:] ** 2 + math.radians(MODEL_FLOOR_DEG) ** 2)
-    sel = np.isfinite(th_gnss) & np.isfinite(th_imu) & np.isfinite(sigma)
+    sel = np.isfinite(th_gnss) & np.isfinite(th_imu) & np.isfinite(sigma) & unbroken
     if not np.any(sel):
         return {"residual_deg": np.empty(0), "sigma_deg": np.empty(0), "chi2": math.nan,
                 "n_independent": 0.0}
@@ -301,14 +302,21 @@ def track_consistency(flight: Flight, lags_s=(0.0,)) -> list[dict]:
     fine = np.arange(lo - MAX_LAG_S, hi + MAX_LAG_S + step, step)
     f_imu, sig_imu = _imu_specific_force(flight, grid) if grid.size else (None, None)
     f_gnss, sig_gnss = _gnss_specific_force(flight, fine)
+    # A pair whose span holds an IMU gap misses the rotation in it: left out.
+    t = flight.imu.t
+    gap_ends = t[1:][np.diff(t) > IMU_GAP_FACTOR * np.median(np.diff(t))]
+    k = int(round(PAIR_S / GRID_S))
+    unbroken = (np.searchsorted(gap_ends, grid[k:] + SMOOTH_S / 2)
+                == np.searchsorted(gap_ends, grid[:-k] - SMOOTH_S / 2)) if grid.size > k else \
+        np.empty(0, dtype=bool)
     out = []
     for lag in lags_s:
         if grid.size * GRID_S < 2 * PAIR_S:
             out.append(_pair_residuals(np.empty((0, 3)), np.empty(0), np.empty((0, 3)),
-                                       np.empty(0)))
+                                       np.empty(0), np.empty(0, dtype=bool)))
             continue
         idx = np.round((grid + lag - fine[0]) / step).astype(np.int64)
-        out.append(_pair_residuals(f_imu, sig_imu, f_gnss[idx], sig_gnss[idx]))
+        out.append(_pair_residuals(f_imu, sig_imu, f_gnss[idx], sig_gnss[idx], unbroken))
     return out
 
 
