@@ -52,3 +52,21 @@ def test_a_segment_without_fixes_is_dropped_and_no_usable_segment_is_refused(fli
     assert result.trajectories["tfs"].t[-1] <= result.segments[0].end
     with pytest.raises(SegmentError, match="no GNSS fixes left"):
         run_classical(flight, CONFIG, outages=[(flight.t0, flight.imu.t[-1] + 1.0)])
+
+
+def test_a_segment_that_cannot_be_aligned_is_dropped_with_its_reason(flight, monkeypatch):
+    from blends import pipeline
+    from blends.navigation.alignment import AlignmentError
+
+    real = pipeline.forward_filter
+
+    def fussy(imu, *args, **kwargs):
+        if imu.t[0] > flight.t0 + 20.0:
+            raise AlignmentError("too short to align")
+        return real(imu, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "forward_filter", fussy)
+    result = run_classical(faults.imu_drop(flight, 3.0, start_s=22.0), CONFIG, methods=("ekf",))
+    assert result.segments[1].dropped == "cannot be aligned: too short to align"
+    assert result.segments[0].forward is not None
+    assert any("too short to align" in w for w in result.warnings)
