@@ -22,8 +22,10 @@ file the data came from, says what looks wrong and what was expected.
   one); the loader's own ENU mismatch figure is shown beside it.
 
 Findings are ``fatal`` where the data cannot be navigated (wrong units, no overlap,
-another place): the caller refuses the flight. The statistical track comparison is not
-fatal; it becomes a reason of the result's verdict.
+another place): the caller refuses the flight. A failed track comparison is fatal only
+when reading the rates as deg/s makes it pass (the cause is then known); otherwise it
+becomes a reason of the result's verdict. Pairs whose span holds an IMU gap are left
+out of it.
 """
 
 from __future__ import annotations
