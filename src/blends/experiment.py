@@ -336,9 +336,10 @@ def filter_config_mismatch(model_dir: str | Path, config: FilterConfig) -> list[
     now = json.loads(json.dumps(to_dict(config)))
 
     def differences(a, b, prefix):
+        # Keys the training did not record came later, with defaults that keep behaviour.
         out = []
-        for key in sorted(set(a) | set(b)):
-            va, vb = a.get(key), b.get(key)
+        for key in sorted(a):
+            va, vb = a[key], b.get(key)
             if isinstance(va, dict) and isinstance(vb, dict):
                 out += differences(va, vb, f"{prefix}{key}.")
             elif va != vb:

@@ -96,7 +96,7 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
                      gating_probability: float = 0.9999) -> dict:
     """The ``quality`` object of summary.json (see the module docstring)."""
     segments, all_windows, reasons = [], [], [str(f) for f in findings]
-    warnings = [str(f) for f in findings] + list(classical.warnings)
+    warnings = list(classical.warnings)  # the findings are reasons, listed once
     fixes = {"used": 0, "rejected": 0, "rejected_after_alignment": 0,
              "offered_after_alignment": 0}
     resets, first = [], None
