@@ -105,9 +105,9 @@ class FilterConfig:
 
     @property
     def gating_threshold(self) -> float:
-        from scipy.stats import chi2
+        from blends.evaluation.metrics import chi2_ppf
 
-        return float(chi2.ppf(self.gating_probability, 3))
+        return float(chi2_ppf(self.gating_probability, 3))
 
 
 def _build(cls, data: dict[str, Any], path: str):

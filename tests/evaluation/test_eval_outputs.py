@@ -112,15 +112,16 @@ def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch):
     target = tmp_path / "ekf.csv"
     target.write_text("previous complete file\n")
     calls = {"n": 0}
-    real = TIO._format_row
+    real = TIO._format_rows
 
     def failing(*args):
         calls["n"] += 1
-        if calls["n"] == 5:
+        if calls["n"] == 3:
             raise RuntimeError("disk full")
         return real(*args)
 
-    monkeypatch.setattr(TIO, "_format_row", failing)
+    monkeypatch.setattr(TIO, "FORMAT_BLOCK", 4)  # several blocks: fail after two are written
+    monkeypatch.setattr(TIO, "_format_rows", failing)
     with pytest.raises(RuntimeError, match="disk full"):
         TIO.write_trajectory_csv(target, trs["ekf"], REF)
     assert target.read_text() == "previous complete file\n"

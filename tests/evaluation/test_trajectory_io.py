@@ -22,3 +22,29 @@ def test_writing_at_given_times_resamples_in_blocks(tmp_path, monkeypatch):
     inside = times[(times >= t[0]) & (times <= t[-1])]
     np.testing.assert_allclose(cols["t"], inside)
     np.testing.assert_allclose(cols["alt"], 100.0 + (inside - 100.0) / 0.2, atol=1e-4)
+
+
+def test_compiled_row_formatting_matches_python_byte_for_byte():
+    import blends.evaluation.trajectory_io as tio
+
+    rng = np.random.default_rng(7)
+    n = 400
+    t = 1.6e9 + np.cumsum(rng.uniform(0.004, 0.006, n))
+    t[:3] = (0.1, 1e-7, 3.0)  # repr switches to exponent form below 1e-4
+    body = rng.normal(size=(n, 15)) * 10.0 ** rng.integers(-9, 5, size=(n, 15))
+    # Short binary fractions, and values within an ulp of half a last decimal of each
+    # column, where a rounding that is not exact picks the wrong digit.
+    for j, d in enumerate(tio.DECIMALS):
+        body[:100, j] = (rng.integers(0, 10**5, 100) + 0.5) / 2.0 ** rng.integers(0, 3, 100)
+        body[100:150, j] = (rng.integers(0, 10**5, 50) * 2 + 1) / 2.0 ** (d + 1) / 5.0 ** d
+    body[150] = -0.0
+    body[151] = -4e-11  # rounds to zero, keeps the sign as Python does
+    body[152] = 1e-320
+    body[153, :3] = (np.nan, np.inf, -np.inf)
+    body[154] = rng.uniform(-180, 180, 15)
+    expected = tio._format_rows_python(t, body)
+    assert tio._format_rows(t, body) == expected
+    assert b"-0.0000000000" in expected and b"nan, inf, -inf" in expected
+    huge = body.copy()
+    huge[5, 4] = 3e13  # beyond exact rounding in the kernel: the block falls back
+    assert tio._format_rows(t, huge) == tio._format_rows_python(t, huge)

@@ -45,7 +45,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from blends.data.flight import Flight, GroundTruth
 from blends.navigation import earth
@@ -234,12 +234,18 @@ def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:
     return out
 
 
+def chi2_ppf(probability, dof) -> np.ndarray:
+    """Quantile of the chi-square distribution (what ``scipy.stats.chi2.ppf`` computes),
+    from scipy.special: importing scipy.stats costs a second of every command's start."""
+    return 2.0 * gammaincinv(np.asarray(dof, dtype=float) / 2.0, probability)
+
+
 def chi2_band(n_epochs: int, dof: int, probability: float = 0.95) -> tuple[float, float]:
     """Two-sided band for the mean of ``n_epochs`` independent chi2(dof) values."""
     if n_epochs <= 0:
         return math.nan, math.nan
     a = (1.0 - probability) / 2.0
-    lo, hi = chi2.ppf([a, 1.0 - a], n_epochs * dof) / n_epochs
+    lo, hi = chi2_ppf([a, 1.0 - a], n_epochs * dof) / n_epochs
     return float(lo), float(hi)
 
 
@@ -250,7 +256,7 @@ def nees_statistics(values: np.ndarray, dof: int, probability: float = 0.95) -> 
     n = int(v.size)
     lo, hi = chi2_band(n, dof, probability)
     a = (1.0 - probability) / 2.0
-    e_lo, e_hi = (float(x) for x in chi2.ppf([a, 1.0 - a], dof))
+    e_lo, e_hi = (float(x) for x in chi2_ppf([a, 1.0 - a], dof))
     if n == 0:
         return {"dof": dof, "n_epochs": 0, "mean": math.nan, "median": math.nan,
                 "band95": [lo, hi], "consistent": None, "epoch_band95": [e_lo, e_hi],

@@ -17,10 +17,15 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
-from scipy.stats import chi2
 
 from blends.data.flight import Flight
-from blends.evaluation.metrics import MethodSeries, method_label, order_methods, position_ned
+from blends.evaluation.metrics import (
+    MethodSeries,
+    chi2_ppf,
+    method_label,
+    order_methods,
+    position_ned,
+)
 from blends.evaluation.trajectory_io import atomic_open
 from blends.navigation.records import Trajectory
 
@@ -316,7 +321,7 @@ def plot_nees(series: Mapping[str, MethodSeries], path: str | os.PathLike, *, t0
     fig = _figure(12, 1.2 + 2.2 * max(len(methods), 1))
     axes = fig.subplots(max(len(methods), 1), 1, sharex=True, squeeze=False)[:, 0]
     a = (1 - probability) / 2
-    lo, hi = chi2.ppf([a, 1 - a], dof)
+    lo, hi = chi2_ppf([a, 1 - a], dof)
     for ax, m in zip(axes, methods, strict=False):
         s = series[m]
         v = getattr(s, attr)
@@ -329,7 +334,7 @@ def plot_nees(series: Mapping[str, MethodSeries], path: str | os.PathLike, *, t0
         head = label(m)
         if f.size:
             mean = float(f.mean())
-            blo, bhi = chi2.ppf([a, 1 - a], f.size * dof) / f.size
+            blo, bhi = chi2_ppf([a, 1 - a], f.size * dof) / f.size
             ok = "inside" if blo <= mean <= bhi else "outside"
             ax.axhline(mean, color=color(m), lw=1.4, ls="--", label="mean NEES")
             head += (f": mean {mean:.2f}, {ok} the {probability:.0%} band for the mean "

@@ -17,12 +17,14 @@ Fields are separated by ", " like the header. Non-finite values are written as `
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from blends.navigation import earth
 from blends.navigation import state as st
@@ -32,10 +34,11 @@ from blends.navigation.rotation import dcm_to_euler, quat_to_dcm
 HEADER = ("t, lat, lon, alt, p_n, p_e, p_d, v_n, v_e, v_d, roll, pitch, yaw, "
           "sigma_n, sigma_e, sigma_d")
 COLUMNS = tuple(HEADER.split(", "))
-# Formats of every column but t (t uses repr for exact round trip).
-_FORMATS = ("%.10f", "%.10f", "%.4f", "%.4f", "%.4f", "%.4f", "%.5f", "%.5f", "%.5f",
-            "%.6f", "%.6f", "%.6f", "%.6f", "%.6f", "%.6f")
-_ROW_FORMAT = ", ".join(_FORMATS)
+# Decimals of every column but t (t uses repr for exact round trip).
+DECIMALS = (10, 10, 4, 4, 4, 4, 5, 5, 5, 6, 6, 6, 6, 6, 6)
+_ROW_FORMAT = ", ".join(f"%.{d}f" for d in DECIMALS)
+# Rows formatted at once: bounds the text buffers (about 200 bytes a row).
+FORMAT_BLOCK = 50_000
 # Read once at import: os.umask can only be read by setting it, which is not thread safe.
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
@@ -92,8 +95,107 @@ def trajectory_columns(trajectory: Trajectory, ref: Sequence[float]) -> dict[str
     return dict(zip(COLUMNS, cols, strict=True))
 
 
-def _format_row(t: float, values: np.ndarray) -> str:
-    return repr(float(t)) + ", " + _ROW_FORMAT % tuple(values)
+def _format_rows_python(t: np.ndarray, body: np.ndarray) -> bytes:
+    """Rows of (t, body) as text by Python's own formatting: the reference the vectorized
+    path reproduces, used for blocks that path cannot hold exactly."""
+    row = "%r, " + _ROW_FORMAT + "\n"
+    values = np.column_stack([t, body]).ravel().tolist()  # Python floats: %r is repr
+    return ((row * t.size) % tuple(values)).encode("ascii")
+
+
+# |x| * 10**decimals below this keeps the fractional bits the exact rounding needs.
+_EXACT_LIMIT = 2.0 ** 52
+_SPLIT = 134217729.0  # 2**27 + 1, Dekker's splitting constant
+_MAX_FIELD = 32  # ", " + sign + 16 integer digits + "." + 10 decimals, rounded up
+
+
+@njit(cache=True)
+def _format_kernel(t_text, body, decimals, out):
+    """Rows "t, v1, ..., v15\n" into ``out``; returns the byte count, or -1 when a value
+    is too large to round exactly here (the caller then formats the block in Python).
+
+    Each value is scaled to an integer count of 10**-decimals and rounded half to even on
+    the exact binary product (Dekker's two-product; what Python's correctly rounded
+    "%.Nf" does), then written digit by digit; the sign comes from the sign bit, so -0.0
+    is "-0.0000" as in Python. ``t_text`` holds repr(t) per row, NUL padded.
+    """
+    n = body.shape[0]
+    pos = 0
+    digits = np.empty(20, dtype=np.uint8)
+    nil, one, ten, zero = np.uint64(0), np.uint64(1), np.uint64(10), np.uint8(48)
+    for i in range(n):
+        for c in range(t_text.shape[1]):
+            if t_text[i, c] == 0:
+                break
+            out[pos] = t_text[i, c]
+            pos += 1
+        for j in range(body.shape[1]):
+            out[pos] = 44  # ","
+            out[pos + 1] = 32
+            pos += 2
+            v = body[i, j]
+            if np.isnan(v):
+                out[pos:pos + 3] = np.array([110, 97, 110], dtype=np.uint8)  # nan
+                pos += 3
+                continue
+            if math.copysign(1.0, v) < 0.0:
+                out[pos] = 45  # "-"
+                pos += 1
+            if np.isinf(v):
+                out[pos:pos + 3] = np.array([105, 110, 102], dtype=np.uint8)  # inf
+                pos += 3
+                continue
+            d = decimals[j]
+            scale = 10.0 ** d
+            mag = abs(v)
+            p = mag * scale
+            if p >= _EXACT_LIMIT:
+                return -1
+            c1 = _SPLIT * mag
+            a_hi = c1 - (c1 - mag)
+            a_lo = mag - a_hi
+            c2 = _SPLIT * scale
+            b_hi = c2 - (c2 - scale)
+            b_lo = scale - b_hi
+            e = ((a_hi * b_hi - p) + a_hi * b_lo + a_lo * b_hi) + a_lo * b_lo
+            k = math.floor(p)
+            excess = (p - k - 0.5) + e  # exact sign: above, at or below the half
+            units = np.uint64(k)  # unsigned with unsigned constants: division by 10 is cheap
+            if excess > 0.0 or (excess == 0.0 and units & one):
+                units += one
+            nd = 0
+            for _ in range(d):
+                quotient = units // ten
+                digits[nd] = np.uint8(units - ten * quotient) + zero
+                units = quotient
+                nd += 1
+            digits[nd] = 46  # "."
+            nd += 1
+            while True:
+                quotient = units // ten
+                digits[nd] = np.uint8(units - ten * quotient) + zero
+                units = quotient
+                nd += 1
+                if units == nil:
+                    break
+            for q in range(nd):
+                out[pos + q] = digits[nd - 1 - q]
+            pos += nd
+        out[pos] = 10  # newline
+        pos += 1
+    return pos
+
+
+def _format_rows(t: np.ndarray, body: np.ndarray) -> bytes:
+    """Rows exactly as :func:`_format_rows_python` writes them, at compiled speed."""
+    t_text = np.array([repr(v) for v in t.tolist()], dtype=bytes)
+    t_bytes = np.frombuffer(t_text.tobytes(), dtype=np.uint8).reshape(t.size, -1)
+    out = np.empty(t.size * (t_bytes.shape[1] + _MAX_FIELD * body.shape[1] + 1), np.uint8)
+    size = _format_kernel(t_bytes, np.ascontiguousarray(body, dtype=np.float64),
+                          np.asarray(DECIMALS, dtype=np.int64), out)
+    if size < 0:
+        return _format_rows_python(t, body)
+    return out[:size].tobytes()
 
 
 # Epochs resampled per block when writing at given times: an hour at IMU rate would
@@ -117,13 +219,13 @@ def write_trajectory_csv(path: str | os.PathLike, trajectory: Trajectory,
         parts = (resample(trajectory, times[i:i + RESAMPLE_BLOCK])
                  for i in range(0, times.size, RESAMPLE_BLOCK))
     path = Path(path)
-    with atomic_open(path, "w", newline="\n") as fh:
-        fh.write(HEADER + "\n")
+    with atomic_open(path, "wb") as fh:
+        fh.write((HEADER + "\n").encode("ascii"))
         for part in parts:
             cols = trajectory_columns(part, ref)
             body = np.column_stack([cols[c] for c in COLUMNS[1:]])
-            for t, row in zip(cols["t"], body, strict=True):
-                fh.write(_format_row(t, row) + "\n")
+            for i in range(0, body.shape[0], FORMAT_BLOCK):
+                fh.write(_format_rows(cols["t"][i:i + FORMAT_BLOCK], body[i:i + FORMAT_BLOCK]))
     return path
 
 
