@@ -107,6 +107,106 @@ def _report_job(console, job):
         console.print(f"[yellow]warning:[/] {warning}")
 
 
+@cli.command("batch")
+@click.argument("root", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for OUT/<run>/ outputs and the batch.csv / batch.json table.")
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Worker processes (default: every core).")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Run on a Dask distributed cluster (tcp://host:8786) instead of a local "
+                   "pool; needs pip install 'blends[cluster]'.")
+@click.option("--methods", default="ekf,tfs,rtss", show_default=True,
+              help="Comma-separated subset of ekf, tfs, rtss (ignored with --model).")
+@click.option("--model", "model_dir", default=None,
+              type=click.Path(exists=True, file_okay=False),
+              help="BLENDS checkpoint: smooth every flight with it, as blends smooth does.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+def batch_command(root, out_dir, jobs, scheduler, methods, model_dir, config_file):
+    """Process every run under ROOT on all cores (or a cluster); resumable."""
+    from rich.console import Console
+
+    from blends.batch import run_batch
+    from blends.data.insane import InsaneFormatError
+    from blends.pipeline import CLASSICAL_METHODS
+
+    console = Console(stderr=True)
+    config = _load_config(config_file)
+    wanted = [m.strip().lower() for m in methods.split(",") if m.strip()]
+    bad = sorted(set(wanted) - set(CLASSICAL_METHODS))
+    if bad or not wanted:
+        raise UserError(f"--methods: unknown {bad or 'empty list'}; choose from "
+                        f"{', '.join(CLASSICAL_METHODS)}")
+    try:
+        with _batch_progress(console) as progress:
+            result = run_batch(root, out_dir, config, wanted, model_dir, jobs=jobs,
+                               scheduler=scheduler, progress=progress)
+    except (InsaneFormatError, FileNotFoundError, NotADirectoryError, ImportError) as exc:
+        raise UserError(str(exc)) from exc
+    for row in result.rows:
+        if row["status"] == "failed":
+            console.print(f"[red]failed:[/] {row['flight']}: {row['error']}")
+    console.print(f"{result.count('done')} processed, {result.count('skipped')} unchanged "
+                  f"(skipped), {result.count('failed')} failed in {result.wall_s:.1f} s "
+                  f"on {result.workers} workers; table: {result.paths['csv']}", soft_wrap=True)
+    if result.count("failed"):
+        sys.exit(1)
+    if any(r.get("verdict") not in (None, "ok") for r in result.rows):
+        sys.exit(3)
+
+
+def _batch_progress(console):
+    """A rich bar with ETA on a terminal; one plain line per flight otherwise (logs)."""
+    import contextlib
+    import time
+
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    start = time.perf_counter()
+    processed = {"n": 0}
+
+    def line(row, done, total):
+        processed["n"] += row["status"] != "skipped"
+        elapsed = time.perf_counter() - start
+        eta = elapsed / processed["n"] * (total - done) if processed["n"] else 0.0
+        extra = f" in {row['wall_s']:.1f} s" if "wall_s" in row else ""
+        extra += f": {row['error']}" if row["status"] == "failed" else ""
+        console.print(f"[{done}/{total}] {row['flight']} {row['status']}{extra} "
+                      f"(elapsed {elapsed:.0f} s, ETA {eta:.0f} s)", highlight=False,
+                      soft_wrap=True)
+
+    if not console.is_terminal:
+        return contextlib.nullcontext(line)
+
+    @contextlib.contextmanager
+    def bar():
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                      console=console) as progress:
+            task = progress.add_task("flights", total=None)
+
+            skipped = {"n": 0}
+
+            def update(row, done, total):
+                # Skipped flights take no time: leave them out of the bar and its ETA.
+                skipped["n"] += row["status"] == "skipped"
+                progress.update(task, total=total - skipped["n"],
+                                completed=done - skipped["n"],
+                                description=f"{row['flight']} {row['status']}")
+                if row["status"] == "failed":
+                    progress.console.print(f"[red]failed:[/] {row['flight']}: {row['error']}")
+            yield update
+
+    return bar()
+
+
 @cli.command("simulate")
 @click.argument("out_dir", type=click.Path(file_okay=False))
 @click.option("--seed", type=int, default=None,
@@ -187,7 +287,11 @@ def _epoch_printer(console):
               help="Comma-separated validation run names (default: campaign.json 'val').")
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
               help="YAML or JSON configuration (human units).")
-def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Build the training samples on this many worker processes.")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Build the training samples on a Dask distributed cluster.")
+def train_command(data_dir, model_dir, train_runs, val_runs, config_file, jobs, scheduler):
     """Train BLENDS on INSANE run folders (outages inserted, filters cached)."""
     from rich.console import Console
 
@@ -201,8 +305,8 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
             result, info = train_campaign(
                 data_dir, model_dir, config, split(train_runs), split(val_runs),
                 progress=lambda msg: status.update(msg),
-                epoch_progress=_epoch_printer(console))
-    except (ValueError, FileNotFoundError) as exc:
+                epoch_progress=_epoch_printer(console), jobs=jobs, scheduler=scheduler)
+    except (ValueError, FileNotFoundError, ImportError) as exc:
         raise UserError(str(exc)) from exc
     console.print(f"best epoch {info['best_epoch']} (val loss {info['best_val_loss']:.4f}); "
                   f"samples {info['timings_s']['samples_s']:.1f} s, training "

@@ -140,9 +140,13 @@ def validation_outages(flight: Flight, config: Config, rng: np.random.Generator)
 def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
                    train_runs: Sequence[str] | None = None, val_runs: Sequence[str] | None = None,
                    progress: Progress = _quiet,
-                   epoch_progress: Callable[[int, float, float], None] | None = None
-                   ) -> tuple[TrainResult, dict]:
-    """Train BLENDS on a campaign's training flights; the best checkpoint goes to out_dir."""
+                   epoch_progress: Callable[[int, float, float], None] | None = None,
+                   jobs: int | None = None, scheduler=None) -> tuple[TrainResult, dict]:
+    """Train BLENDS on a campaign's training flights; the best checkpoint goes to out_dir.
+
+    With ``jobs`` (worker processes) or ``scheduler`` (a Dask address) the samples of the
+    flights are built in parallel, one task per flight; they equal the serial ones.
+    """
     runs = campaign_runs(data_dir)
     train_names = list(train_runs or runs.splits["train"])
     val_names = list(val_runs or runs.splits["val"])
@@ -151,13 +155,23 @@ def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
     rng = np.random.default_rng(config.experiment.seed)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    train_samples, val_samples = [], []
-    for name, flight in zip(train_names, load_flights(runs, train_names), strict=True):
-        progress(f"filters on training flight {name}")
-        train_samples += flight_samples(flight, config, training_outages(flight, config, rng))
-    for name, flight in zip(val_names, load_flights(runs, val_names), strict=True):
-        progress(f"filters on validation flight {name}")
-        val_samples += flight_samples(flight, config, validation_outages(flight, config, rng))
+    train_flights = load_flights(runs, train_names)
+    val_flights = load_flights(runs, val_names)
+    # Outages drawn here, in flight order, so the samples do not depend on the workers.
+    work = ([(f, config, training_outages(f, config, rng)) for f in train_flights]
+            + [(f, config, validation_outages(f, config, rng)) for f in val_flights])
+    if jobs is None and scheduler is None:
+        per_flight = []
+        for args in work:
+            progress(f"filters on flight {args[0].name}")
+            per_flight.append(flight_samples(*args))
+    else:
+        from blends.batch import map_ordered
+
+        progress(f"filters on {len(work)} flights in parallel")
+        per_flight = map_ordered(flight_samples, work, jobs=jobs, scheduler=scheduler)
+    train_samples = [s for samples in per_flight[:len(train_flights)] for s in samples]
+    val_samples = [s for samples in per_flight[len(train_flights):] for s in samples]
     timings["samples_s"] = time.perf_counter() - start
     progress(f"training on {len(train_samples)} samples ({len(val_samples)} validation)")
     result = train(train_samples, val_samples, config, out_dir=out_dir,
