@@ -117,3 +117,25 @@ def test_discovery_finds_runs_at_any_depth(tmp_path):
     names = [n for n, _ in batch.discover_runs(tmp_path)]
     assert names == ["day1/a", "day1/b", "day2/site/c"]
     assert [n for n, _ in batch.discover_runs(tmp_path / "day1" / "a")] == ["a"]
+
+
+def test_training_samples_built_in_parallel_equal_the_serial_ones():
+    from blends.experiment import campaign_samples
+
+    make = load_make_fixture()
+    flights = [dataclasses.replace(make.make_flight(np.random.default_rng(200 + i)),
+                                   name=f"tr_{i}") for i in range(3)]
+    config = Config.from_dict({"experiment": {"train_realizations": 2}})
+    serial = campaign_samples(flights[:2], flights[2:], config, np.random.default_rng(5))
+    parallel = campaign_samples(flights[:2], flights[2:], config, np.random.default_rng(5),
+                                jobs=2)
+    for got, want in zip(parallel, serial, strict=True):
+        assert [s.name for s in got] == [s.name for s in want]
+        assert len(got) == len(want) > 0
+        for a, b in zip(got, want, strict=True):
+            for field in dataclasses.fields(a):
+                va, vb = getattr(a, field.name), getattr(b, field.name)
+                if isinstance(va, np.ndarray):
+                    np.testing.assert_array_equal(va, vb, err_msg=field.name)
+                else:
+                    assert va == vb, field.name

@@ -58,3 +58,22 @@ def test_filter_writes_at_imu_rate_on_request(tmp_path):
     cols = read_trajectory_csv(tmp_path / "ekf.csv")
     dt = np.diff(cols["t"])
     assert 0.004 < np.median(dt) < 0.006  # ~196 Hz IMU, not the 5 Hz record epochs
+
+
+def test_filter_command_imports_neither_torch_nor_scipy_stats(tmp_path):
+    """The whole-process cost: blends filter must not pay for torch or scipy.stats."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from blends.cli import cli\n"
+            f"sys.argv = ['blends', 'filter', {str(INSANE_FIXTURE / 'mars_fx')!r}, '--out', "
+            f"{str(tmp_path)!r}]\n"
+            "try:\n    cli()\nexcept SystemExit as exc:\n    assert not exc.code, exc.code\n"
+            "print(sorted(m for m in ('torch', 'scipy.stats', 'matplotlib') "
+            "if m in sys.modules))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == "[]"
+    assert (tmp_path / "summary.json").exists()  # the metrics (truth) path ran too

@@ -137,6 +137,30 @@ def validation_outages(flight: Flight, config: Config, rng: np.random.Generator)
             if flight.duration_s >= L + 2 * exp.outage_margin_s] or [[]]
 
 
+def campaign_samples(train_flights: Sequence[Flight], val_flights: Sequence[Flight],
+                     config: Config, rng: np.random.Generator, progress: Progress = _quiet,
+                     *, jobs: int | None = None, scheduler=None
+                     ) -> tuple[list[BlendsSample], list[BlendsSample]]:
+    """Training and validation samples, one task per flight with ``jobs`` or ``scheduler``
+    (see :mod:`blends.batch`), else in this process; the same samples either way."""
+    # Outages drawn here, in flight order, so the samples do not depend on the workers.
+    work = ([(f, config, training_outages(f, config, rng)) for f in train_flights]
+            + [(f, config, validation_outages(f, config, rng)) for f in val_flights])
+    if jobs is None and scheduler is None:
+        per_flight = []
+        for args in work:
+            progress(f"filters on flight {args[0].name}")
+            per_flight.append(flight_samples(*args))
+    else:
+        from blends.batch import map_ordered
+
+        progress(f"filters on {len(work)} flights in parallel")
+        per_flight = map_ordered(flight_samples, work, jobs=jobs, scheduler=scheduler)
+    n_train = len(train_flights)
+    return ([s for samples in per_flight[:n_train] for s in samples],
+            [s for samples in per_flight[n_train:] for s in samples])
+
+
 def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
                    train_runs: Sequence[str] | None = None, val_runs: Sequence[str] | None = None,
                    progress: Progress = _quiet,
@@ -155,23 +179,9 @@ def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
     rng = np.random.default_rng(config.experiment.seed)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    train_flights = load_flights(runs, train_names)
-    val_flights = load_flights(runs, val_names)
-    # Outages drawn here, in flight order, so the samples do not depend on the workers.
-    work = ([(f, config, training_outages(f, config, rng)) for f in train_flights]
-            + [(f, config, validation_outages(f, config, rng)) for f in val_flights])
-    if jobs is None and scheduler is None:
-        per_flight = []
-        for args in work:
-            progress(f"filters on flight {args[0].name}")
-            per_flight.append(flight_samples(*args))
-    else:
-        from blends.batch import map_ordered
-
-        progress(f"filters on {len(work)} flights in parallel")
-        per_flight = map_ordered(flight_samples, work, jobs=jobs, scheduler=scheduler)
-    train_samples = [s for samples in per_flight[:len(train_flights)] for s in samples]
-    val_samples = [s for samples in per_flight[len(train_flights):] for s in samples]
+    train_samples, val_samples = campaign_samples(
+        load_flights(runs, train_names), load_flights(runs, val_names), config, rng,
+        progress, jobs=jobs, scheduler=scheduler)
     timings["samples_s"] = time.perf_counter() - start
     progress(f"training on {len(train_samples)} samples ({len(val_samples)} validation)")
     result = train(train_samples, val_samples, config, out_dir=out_dir,

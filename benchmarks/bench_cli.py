@@ -1,0 +1,179 @@
+#!/usr/bin/env python
+"""Whole-process speed of ``blends filter`` and ``blends smooth``, as a user runs them.
+
+    python benchmarks/bench_cli.py                    # 30-minute and one-hour flights
+    python benchmarks/bench_cli.py --durations 1800   # one flight only
+    python benchmarks/bench_cli.py --data DIR         # keep the simulated runs in DIR
+
+The flights are the simulator's ``consistent_flight`` ("mixed" motion, 200 Hz IMU, 5 Hz
+GNSS, truth at every IMU sample) written as INSANE run folders, so each command reads
+CSVs, runs the chain (and BLENDS for smooth: an untrained model of the default
+architecture, which costs what a trained one does), evaluates against the truth and
+writes ekf/tfs/rtss(/blends).csv and summary.json. Every command runs in a fresh
+process on one core (``taskset -c 0`` where available; BLAS, OpenMP and numba threads 1):
+
+* cold: an empty NUMBA_CACHE_DIR, so the kernels compile;
+* warm: the same cache afterwards, ``--repeats`` runs, median (min in brackets);
+* split: one more warm run under cProfile, cumulative seconds of the stages (imports:
+  every import statement; reading: ``load_insane``; chain: ``run_classical`` /
+  ``smooth_flight`` with numba dispatch and cache loading; metrics: ``evaluate_methods``;
+  writing: ``write_trajectory_csvs`` and summary.json). The profiler adds overhead to
+  Python-heavy stages, and an import made lazily inside a stage counts in both.
+
+Real time = flight duration / wall time of the process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+THREADS = {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                            "NUMBA_NUM_THREADS")}
+TARGETS = {("filter", 1800.0): 1000.0, ("filter", 3600.0): 1500.0,
+           ("smooth", 1800.0): 500.0, ("smooth", 3600.0): 500.0}
+
+# Runs the CLI in this process under cProfile and prints the stage split as JSON.
+PROFILED = r"""
+import cProfile, json, pstats, sys, time
+start = time.perf_counter()
+profile = cProfile.Profile()
+profile.enable()
+from blends.cli import main
+sys.argv = ["blends"] + json.loads(sys.argv[1])
+try:
+    main()
+except SystemExit as exc:
+    assert not exc.code, exc.code
+profile.disable()
+total = time.perf_counter() - start
+stats = pstats.Stats(profile).stats
+def cumulative(file_end, name):
+    return sum(v[3] for (f, _, n), v in stats.items() if f.endswith(file_end) and n == name)
+split = {
+    "imports": cumulative("<frozen importlib._bootstrap>", "_find_and_load"),
+    "reading": cumulative("insane.py", "load_insane"),
+    "chain": cumulative("pipeline.py", "run_classical"),
+    "blends": cumulative("training.py", "predict"),
+    "metrics": cumulative("metrics.py", "evaluate_methods"),
+    "writing": cumulative("trajectory_io.py", "write_trajectory_csvs")
+               + cumulative("trajectory_io.py", "atomic_open"),
+    "total (profiled)": total,
+}
+print("SPLIT " + json.dumps(split))
+"""
+
+
+def _env(cache_dir: Path) -> dict:
+    return {**os.environ, **THREADS, "NUMBA_CACHE_DIR": str(cache_dir)}
+
+
+def _one_core() -> list[str]:
+    return ["taskset", "-c", "0"] if shutil.which("taskset") else []
+
+
+def run_command(args: list[str], cache_dir: Path) -> float:
+    start = time.perf_counter()
+    # What the installed ``blends`` script runs, with this interpreter.
+    subprocess.run(_one_core() + [sys.executable, "-c", "from blends.cli import main; main()"]
+                   + args, env=_env(cache_dir), check=True, capture_output=True)
+    return time.perf_counter() - start
+
+
+def profiled_split(args: list[str], cache_dir: Path) -> dict:
+    res = subprocess.run(_one_core() + [sys.executable, "-c", PROFILED, json.dumps(args)],
+                         env=_env(cache_dir), check=True, capture_output=True, text=True)
+    line = next(x for x in res.stdout.splitlines() if x.startswith("SPLIT "))
+    return json.loads(line[len("SPLIT "):])
+
+
+def make_run(duration: float, data: Path) -> Path:
+    """An INSANE run folder of a consistent_flight of ``duration`` seconds (reused)."""
+    import dataclasses
+
+    from blends.data.insane import write_insane
+    from blends.data.simulator import consistent_flight
+
+    name = f"cli_{int(duration)}s"
+    run = data / name
+    if not run.exists():
+        start = time.perf_counter()
+        flight = consistent_flight(duration, seed=1, motion="mixed")
+        write_insane(dataclasses.replace(flight, name=name), run)
+        print(f"simulated {name} in {time.perf_counter() - start:.0f} s", flush=True)
+    return run
+
+
+def make_model(data: Path, run: Path) -> Path:
+    """An untrained checkpoint of the default architecture, normalized on ``run``."""
+    from blends.config import Config
+    from blends.data.insane import load_insane
+    from blends.learning.checkpoint import save_checkpoint
+    from blends.learning.features import FeatureNormalizer, compute_features, feature_names
+    from blends.learning.network import BlendsModel
+    from blends.learning.samples import build_sample
+    from blends.pipeline import run_classical
+
+    model_dir = data / "untrained_model"
+    if not model_dir.exists():
+        config = Config()
+        sample = build_sample(run_classical(load_insane(run), config.filter, (),
+                                            ("ekf", "tfs")))
+        feats = compute_features(sample, config.blends)
+        model = BlendsModel(config.blends, feature_names(config.blends.feature_set),
+                            FeatureNormalizer.fit([feats], config.blends.feature_clip))
+        save_checkpoint(model, model_dir)
+    return model_dir
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--durations", default="1800,3600", help="flight lengths [s]")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--data", type=Path, default=None, help="folder for the simulated runs")
+    p.add_argument("--commands", default="filter,smooth")
+    args = p.parse_args()
+    data = args.data or Path(tempfile.mkdtemp(prefix="bench_cli_"))
+    data.mkdir(parents=True, exist_ok=True)
+    durations = [float(d) for d in args.durations.split(",")]
+    commands = args.commands.split(",")
+    runs = {d: make_run(d, data) for d in durations}
+    model = make_model(data, runs[durations[0]]) if "smooth" in commands else None
+    print(f"load: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} (1, 5 min); "
+          f"cpus {os.cpu_count()}; one core: {'taskset -c 0' if _one_core() else 'no'}")
+    results = []
+    for command in commands:
+        for duration in durations:
+            out = data / f"out_{command}_{int(duration)}"
+            cli_args = [command, str(runs[duration]), "--out", str(out)]
+            if command == "smooth":
+                cli_args += ["--model", str(model)]
+            with tempfile.TemporaryDirectory(prefix="numba_cold_") as cache:
+                cold = run_command(cli_args, Path(cache))
+                warm = [run_command(cli_args, Path(cache)) for _ in range(args.repeats)]
+                split = profiled_split(cli_args, Path(cache))
+            med = statistics.median(warm)
+            target = TARGETS.get((command, duration))
+            row = {"command": command, "duration_s": duration, "cold_s": cold,
+                   "warm_median_s": med, "warm_min_s": min(warm),
+                   "real_time_x": duration / med, "target_x": target, "split_s": split}
+            results.append(row)
+            verdict = "" if target is None else (
+                f" target >= {target:.0f}x: {'met' if duration / med >= target else 'NOT met'}")
+            print(f"blends {command} on {duration / 60:.0f} min: cold {cold:.2f} s, warm "
+                  f"{med:.2f} s [{min(warm):.2f}] = {duration / med:.0f}x real time;{verdict}")
+            print("  split (profiled, s): " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()))
+    print(f"load after: {os.getloadavg()[0]:.2f}")
+    print("JSON " + json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()
