@@ -329,6 +329,29 @@ def demo_command(out_dir, seed, quick, config_file):
         console.print(line)
 
 
+@cli.command("export")
+@click.argument("result_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--format", "fmt", required=True,
+              type=click.Choice(["kml", "gpx", "geojson", "tum", "csv"]),
+              help="gpx/kml: WGS-84 tracks; geojson: LineStrings; tum: one <method>.tum per "
+                   "method (ENU, body FLU, for evo); csv: one combined file.")
+@click.option("--out", "out_dir", default=None, type=click.Path(file_okay=False),
+              help="Folder for the export (default: RESULT_DIR).")
+@click.option("--methods", default=None, metavar="NAMES",
+              help="Comma-separated methods to export (default: every trajectory CSV).")
+def export_command(result_dir, fmt, out_dir, methods):
+    """Export the trajectory CSVs of a result folder for mapping tools and evo."""
+    from blends.evaluation.exports import ExportError, export
+
+    wanted = [m.strip() for m in methods.split(",") if m.strip()] if methods else None
+    try:
+        paths = export(result_dir, fmt, out_dir, wanted)
+    except ExportError as exc:
+        raise UserError(str(exc)) from exc
+    for path in paths:
+        click.echo(str(path))
+
+
 def main() -> None:
     try:
         cli(standalone_mode=True)
