@@ -79,6 +79,7 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
 
     from blends.jobs import process_flight
     from blends.pipeline import CLASSICAL_METHODS, absolute_outages
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -92,9 +93,9 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
         intervals = absolute_outages(flight, _parse_outages(outages))
     except ValueError as exc:
         raise UserError(str(exc)) from exc
-    with console.status("loading") as status:
+    with StageProgress(console, f"{flight.name}: loaded") as progress:
         job = process_flight(flight, config, out_dir, intervals, wanted, imu_rate=imu_rate,
-                             progress=lambda msg: status.update(f"{flight.name}: {msg}"))
+                             progress=lambda msg: progress(f"{flight.name}: {msg}"))
     _report_job(console, job)
 
 
@@ -124,10 +125,10 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
     import time
 
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from blends.data.simulator import campaign_plans, simulate_campaign
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -136,14 +137,11 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
     except ValueError as exc:
         raise UserError(f"--{exc}" if str(exc).startswith("flights:") else str(exc)) from exc
     start = time.perf_counter()
-    with Progress(TextColumn("{task.description}"), BarColumn(),
-                  TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
-                  console=console, transient=True) as bar:
-        task = bar.add_task("simulating", total=n)
+    with StageProgress(console, f"simulating {n} flights") as stage:
 
         def progress(done, total, name):
-            bar.update(task, completed=done,
-                       description=f"simulating {name}" if name else "done")
+            if name:
+                stage(f"simulating {name} ({done + 1}/{total})")
 
         try:
             manifest = simulate_campaign(out_dir, config, seed=seed, flights=flights,
@@ -192,16 +190,16 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
     from rich.console import Console
 
     from blends.experiment import train_campaign
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
     split = lambda v: [r.strip() for r in v.split(",") if r.strip()] if v else None  # noqa: E731
     try:
-        with console.status("preparing") as status:
+        with StageProgress(console, "preparing") as progress:
             result, info = train_campaign(
                 data_dir, model_dir, config, split(train_runs), split(val_runs),
-                progress=lambda msg: status.update(msg),
-                epoch_progress=_epoch_printer(console))
+                progress=progress, epoch_progress=_epoch_printer(console))
     except (ValueError, FileNotFoundError) as exc:
         raise UserError(str(exc)) from exc
     console.print(f"best epoch {info['best_epoch']} (val loss {info['best_val_loss']:.4f}); "
@@ -228,6 +226,7 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
     from blends.jobs import process_flight
     from blends.learning.checkpoint import CheckpointError
     from blends.pipeline import absolute_outages
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -240,9 +239,10 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
         intervals = absolute_outages(flight, _parse_outages(outages))
     except ValueError as exc:
         raise UserError(str(exc)) from exc
-    with console.status(f"{flight.name}: smoothing"):
+    with StageProgress(console, f"{flight.name}: loaded") as progress:
         job = process_flight(flight, config, out_dir, intervals, model=model,
-                             imu_rate=imu_rate)
+                             imu_rate=imu_rate,
+                             progress=lambda msg: progress(f"{flight.name}: {msg}"))
     _report_job(console, job)
 
 
@@ -276,6 +276,7 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
 
     from blends.experiment import campaign_runs, evaluate_flights, load_flights, load_model
     from blends.learning.checkpoint import CheckpointError
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -296,10 +297,10 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     oracle = {}
     if oracle_data:
         oracle = {f.name: f for f in load_flights(campaign_runs(oracle_data), names)}
-    with console.status("evaluating") as status:
+    with StageProgress(console, "evaluating") as progress:
         result = evaluate_flights(flights, model, config, report_dir, oracle_flights=oracle,
                                   monte_carlo=monte_carlo, outage_lengths=lengths, seed=seed,
-                                  progress=lambda msg: status.update(msg))
+                                  progress=progress)
     _print_table(result)
     console.print(f"report: {report_dir}/report.html, {report_dir}/report.md, "
                   f"{report_dir}/metrics.json")
@@ -317,12 +318,12 @@ def demo_command(out_dir, seed, quick, config_file):
     from rich.console import Console
 
     from blends.experiment import run_demo
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
-    with console.status("demo") as status:
-        result = run_demo(out_dir, config, seed=seed, quick=quick,
-                          progress=lambda msg: status.update(msg),
+    with StageProgress(console, "demo") as progress:
+        result = run_demo(out_dir, config, seed=seed, quick=quick, progress=progress,
                           epoch_progress=_epoch_printer(console))
     _print_table(result["metrics"])
     for line in result["summary_lines"]:

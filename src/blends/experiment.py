@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -22,17 +23,23 @@ from blends.config import Config, to_dict
 from blends.data.flight import Flight
 from blends.data.insane import find_runs, load_campaign, load_insane
 from blends.evaluation import plots
+from blends.evaluation.map_page import FlightTracks, truth_columns, write_map_page
 from blends.evaluation.metrics import (
     compute_series,
-    drift_by_length,
     evaluate_methods,
+    outage_error_by_length,
     run_values,
     summarize_outage_lengths,
     summarize_runs,
     to_jsonable,
 )
 from blends.evaluation.report import write_report
-from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
+from blends.evaluation.separation import forward_backward_separation, separation_summary
+from blends.evaluation.trajectory_io import (
+    atomic_open,
+    trajectory_columns,
+    write_trajectory_csvs,
+)
 from blends.learning.checkpoint import load_checkpoint
 from blends.learning.dataset import BlendsSample
 from blends.learning.network import BlendsModel
@@ -189,13 +196,15 @@ class SmoothedFlight:
 
 
 def smooth_flight(flight: Flight, model: BlendsModel | None, config: Config,
-                  outages: Sequence[tuple[float, float]]) -> SmoothedFlight:
+                  outages: Sequence[tuple[float, float]],
+                  progress: Progress = _quiet) -> SmoothedFlight:
     """EKF, TFS, RTSS and (with a model) BLENDS on one flight with the outages applied."""
-    result = run_classical(flight, config.filter, outages)
+    result = run_classical(flight, config.filter, outages, progress=progress)
     sample = build_sample(result)
     trajectories = dict(result.trajectories)
     timings = dict(result.timings)
     if model is not None:
+        progress("BLENDS")
         start = time.perf_counter()
         dx_s, P_s = predict(model, sample)
         trajectories["blends"] = blends_trajectory(sample, dx_s, P_s)
@@ -214,6 +223,21 @@ def _oracle_tfs(oracle_flight: Flight | None, config: Config, outages) -> Trajec
     return dataclasses.replace(tr, method="tfs_oracle")
 
 
+def paper_outage_rng(seed: int, flight: Flight) -> np.random.Generator:
+    """The generator of a flight's single evaluation outage: its own stream, from the seed
+    and the flight's name, so the headline table does not change with the Monte Carlo
+    count or with the other flights evaluated beside it."""
+    return np.random.default_rng([seed, zlib.crc32(flight.name.encode())])
+
+
+def warm_up(flight: Flight, model: BlendsModel | None, config: Config) -> float:
+    """One untimed pass of the whole chain, so the numba kernels' compile (or cache load)
+    and torch's first call are not charged to the first method timed; returns seconds."""
+    start = time.perf_counter()
+    smooth_flight(flight, model, config, ())
+    return time.perf_counter() - start
+
+
 def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, config: Config,
                      report_dir: str | Path, *, oracle_flights: dict[str, Flight] | None = None,
                      monte_carlo: int | None = None,
@@ -224,7 +248,9 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     exp = config.experiment
     n_mc = exp.monte_carlo if monte_carlo is None else monte_carlo
     lengths = tuple(exp.outage_lengths_s if outage_lengths is None else outage_lengths)
-    rng = np.random.default_rng(exp.seed if seed is None else seed)
+    seed = exp.seed if seed is None else seed
+    rng = np.random.default_rng(seed)  # the Monte Carlo placements
+    start_all = time.perf_counter()
     report_dir = Path(report_dir)
     fig_dir = report_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -232,10 +258,15 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     metrics_flights, figures, timings = {}, {}, dict(extra_timings or {})
     mc_runs: dict[str, list] = {}
     runs_by_length: dict[float, list] = {float(L): [] for L in lengths}
+    map_tracks = []
+    if flights:
+        progress("warming up (numba kernels, first BLENDS call)")
+        timings["warm_up_s"] = warm_up(flights[0], model, config)
     for flight in flights:
         # The seed paper's protocol: one outage at a random place.
         progress(f"{flight.name}: paper protocol")
-        outages = random_outages(flight, 1, exp.test_outage_s, rng, exp.outage_margin_s)
+        outages = random_outages(flight, 1, exp.test_outage_s,
+                                 paper_outage_rng(seed, flight), exp.outage_margin_s)
         smoothed = smooth_flight(flight, model, config, outages)
         trajectories = dict(smoothed.trajectories)
         oracle = _oracle_tfs(oracle_flights.get(flight.name), config, outages)
@@ -250,6 +281,10 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
         timings[flight.name] = smoothed.timings
         t0 = flight.t0
         base = fig_dir / flight.name
+        map_tracks.append(FlightTracks(
+            flight.name, t0, {m: trajectory_columns(tr, flight.ref)
+                              for m, tr in trajectories.items()},
+            truth_columns(flight), outages))
         figures[f"{flight.name}: trajectories"] = plots.plot_trajectory(
             flight, trajectories, outages, f"{base}_trajectory.png")
         figures[f"{flight.name}: PRMSE improvement over the EKF"] = \
@@ -264,6 +299,13 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
                                        methods=[m for m in trajectories if m != "tfs_oracle"])
         figures[f"{flight.name}: NEES"] = plots.plot_nees(
             series, f"{base}_nees.png", t0=t0, outages=outages, flight_name=flight.name)
+        if smoothed.classical.backward is not None:
+            separation = forward_backward_separation(
+                smoothed.classical.forward.records, smoothed.classical.backward, flight.ref)
+            metrics_flights[flight.name]["separation"] = separation_summary(separation)
+            figures[f"{flight.name}: forward/backward separation"] = plots.plot_separation(
+                separation, f"{base}_separation.png", t0=t0, outages=outages,
+                flight_name=flight.name)
 
         # Beyond the paper: Monte Carlo placements for each outage length.
         for length in lengths:
@@ -285,12 +327,11 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     monte_carlo_summary = {name: summarize_runs(r) for name, r in mc_runs.items() if r}
     length_summary = summarize_outage_lengths({L: r for L, r in runs_by_length.items() if r})
     if any(runs_by_length.values()):
-        figures["Maximum horizontal drift against outage length"] = \
-            plots.plot_drift_vs_outage_length(
-                drift_by_length({L: r for L, r in runs_by_length.items() if r}),
-                fig_dir / "drift_vs_length.png",
-                ylabel="max horizontal error in outage [m]",
-                title="Drift against outage length (Monte Carlo)")
+        figures["Maximum horizontal error inside the outage against its length"] = \
+            plots.plot_outage_error_vs_length(
+                outage_error_by_length({L: r for L, r in runs_by_length.items() if r}),
+                fig_dir / "outage_error_vs_length.png",
+                title="Maximum horizontal error inside the outage (Monte Carlo)")
     for name, r in mc_runs.items():
         figures[f"{name}: Monte Carlo 3D PRMSE"] = plots.plot_monte_carlo(
             run_values(r, "prmse_3d"), fig_dir / f"{name}_monte_carlo.png",
@@ -298,9 +339,14 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
                                           f"{exp.test_outage_s:g} s outage", flight_name=name)
     metrics = {"flights": metrics_flights}
     feature_set = model.config.feature_set if model is not None else None
+    progress("writing the report and the map page")
+    write_map_page(report_dir / "map.html", map_tracks)
+    # Everything above, this call included (the report itself takes well under a second).
+    timings["evaluation_s"] = time.perf_counter() - start_all
     write_report(report_dir, metrics, figures, to_dict(config), monte_carlo=monte_carlo_summary,
                  outage_lengths=length_summary, timings=timings, feature_set=feature_set,
-                 notes=tuple(notes))
+                 notes=tuple(notes),
+                 links={"Interactive map of the trajectories (map.html)": "map.html"})
     return {"flights": metrics_flights, "monte_carlo": monte_carlo_summary,
             "outage_lengths": length_summary, "timings_s": timings}
 
@@ -364,7 +410,6 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
     test_names = runs.splits["test"]
     flights = load_flights(runs, test_names)
     oracle = {f.name: f for f in load_flights(campaign_runs(oracle_dir), test_names)}
-    start = time.perf_counter()
     notes = (f"Training: {info['n_train_samples']} samples from {len(info['train_runs'])} "
              f"flights, best epoch {info['best_epoch']}, labels: "
              f"{config.experiment.label_source}.",
@@ -374,7 +419,7 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
     metrics = evaluate_flights(flights, result.model, config, out / "report",
                                oracle_flights=oracle, extra_timings=timings, notes=notes,
                                progress=progress)
-    timings["evaluation_s"] = time.perf_counter() - start
+    timings["evaluation_s"] = metrics["timings_s"]["evaluation_s"]
     lines = [f"report: {out / 'report' / 'report.html'} (and report.md, metrics.json)",
              "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())]
     for name, fm in metrics["flights"].items():

@@ -61,7 +61,7 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
     else:
         from blends.experiment import smooth_flight
 
-        smoothed = smooth_flight(flight, model, config, outages)
+        smoothed = smooth_flight(flight, model, config, outages, progress=progress)
         classical, trajectories = smoothed.classical, smoothed.trajectories
         timings = smoothed.timings
     metrics = None

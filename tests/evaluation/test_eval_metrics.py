@@ -180,23 +180,23 @@ def test_outage_prmse_and_drift_on_a_ramp():
     o = m["outage"]["per_outage"][0]
     last = t[inside][-1]
     assert o["n_epochs"] == int(inside.sum()) == 50
-    assert o["max_horizontal_drift_m"] == pytest.approx(0.5 * (last - a), abs=1e-6)
-    assert o["final_horizontal_drift_m"] == pytest.approx(0.5 * (last - a), abs=1e-6)
+    assert o["max_horizontal_error_m"] == pytest.approx(0.5 * (last - a), abs=1e-6)
+    assert o["final_horizontal_error_m"] == pytest.approx(0.5 * (last - a), abs=1e-6)
     assert o["t_final"] == pytest.approx(last)
-    assert o["final_3d_drift_m"] == pytest.approx(math.sqrt(0.26) * (last - a), abs=1e-6)
+    assert o["final_3d_error_m"] == pytest.approx(math.sqrt(0.26) * (last - a), abs=1e-6)
     assert o["horizontal_error_at_start_m"] == pytest.approx(0.0, abs=1e-6)
     want = np.sqrt(np.mean(err[inside] ** 2, axis=0))
     assert o["prmse"]["n"] == pytest.approx(want[0], abs=1e-6)
     assert m["outage"]["prmse"]["3d"] == pytest.approx(np.sqrt(np.sum(want**2)), abs=1e-6)
     assert m["prmse"]["n"] == pytest.approx(np.sqrt(np.mean(err[:, 0] ** 2)), abs=1e-6)
-    assert m["outage"]["max_horizontal_drift_m"] == pytest.approx(o["max_horizontal_drift_m"])
+    assert m["outage"]["max_horizontal_error_m"] == pytest.approx(o["max_horizontal_error_m"])
 
 
 def test_outage_without_epochs_reports_none_in_json():
     flight, t, _, _, _, tr = ramp_case()
     res = M.evaluate_methods(flight, {"ekf": tr}, outages=[(T0 + 500.0, T0 + 510.0)])
     o = res["methods"]["ekf"]["outage"]["per_outage"][0]
-    assert o["n_epochs"] == 0 and o["max_horizontal_drift_m"] is None
+    assert o["n_epochs"] == 0 and o["max_horizontal_error_m"] is None
     json.dumps(res, allow_nan=False)
     with pytest.raises(ValueError, match="end must be after start"):
         M.evaluate_methods(flight, {"ekf": tr}, outages=[(T0 + 5.0, T0 + 5.0)])
@@ -365,7 +365,7 @@ def test_summaries_over_runs():
     assert mc["methods"]["tfs"]["improvement_3d_pct"]["mean"] == pytest.approx(50.0, abs=1e-4)
     by_len = M.summarize_outage_lengths({30.0: runs[:1], 10.0: runs})
     assert list(by_len) == ["10", "30"] and by_len["30"]["n_runs"] == 1
-    drift = M.drift_by_length({10.0: runs})
+    drift = M.outage_error_by_length({10.0: runs})
     assert drift[10.0]["ekf"] == pytest.approx([1.0, 3.0], abs=1e-6)
     json.dumps(M.to_jsonable(mc), allow_nan=False)
     assert M.describe([])["mean"] is None and M.describe([1.0])["std"] is None
@@ -376,8 +376,8 @@ def test_two_outages_rms_of_max_drift_and_mean_final():
     second = (T0 + 70.0, T0 + 75.0)  # no error growth here: drift 0
     res = M.evaluate_methods(flight, {"ekf": tr}, outages=[(a, b), second])
     o = res["methods"]["ekf"]["outage"]
-    d1 = o["per_outage"][0]["max_horizontal_drift_m"]
-    assert o["per_outage"][1]["max_horizontal_drift_m"] == pytest.approx(0.0, abs=1e-6)
-    assert o["rms_max_horizontal_drift_m"] == pytest.approx(d1 / math.sqrt(2), abs=1e-6)
-    assert o["mean_final_horizontal_drift_m"] == pytest.approx(d1 / 2, abs=1e-6)
+    d1 = o["per_outage"][0]["max_horizontal_error_m"]
+    assert o["per_outage"][1]["max_horizontal_error_m"] == pytest.approx(0.0, abs=1e-6)
+    assert o["rms_max_horizontal_error_m"] == pytest.approx(d1 / math.sqrt(2), abs=1e-6)
+    assert o["mean_final_horizontal_error_m"] == pytest.approx(d1 / 2, abs=1e-6)
     assert o["prmse"]["n_epochs"] == 50 + 25

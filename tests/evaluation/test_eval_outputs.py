@@ -189,7 +189,7 @@ def test_every_plot_writes_a_png(tmp_path):
         PL.plot_pci(series, tmp_path / "c.png", **kw),
         PL.plot_position_errors(series, tmp_path / "d.png", **kw),
         PL.plot_position_errors(series, tmp_path / "d2.png", methods=["blends"], **kw),
-        PL.plot_drift_vs_outage_length({10.0: {"ekf": [1.0, 2.0], "blends": [0.5, 0.7]},
+        PL.plot_outage_error_vs_length({10.0: {"ekf": [1.0, 2.0], "blends": [0.5, 0.7]},
                                         30.0: {"ekf": [5.0, 7.0], "blends": [2.0]}},
                                        tmp_path / "e.png"),
         PL.plot_nees(series, tmp_path / "f.png", **kw),

@@ -1,4 +1,4 @@
-"""Metrics against the ground truth: PRMSE, outage drift, NEES and PCI.
+"""Metrics against the ground truth: PRMSE, errors inside outages, NEES and PCI.
 
 Definitions (DESIGN sections 10 and 11, seed paper eqs. for PRMSE and PCI)
 --------------------------------------------------------------------------
@@ -16,8 +16,11 @@ PRMSE
 Outages
     Intervals ``(start, end)`` in absolute seconds on the IMU clock, half-open
     ``start <= t < end``: the epoch of the first fix after the outage is already corrected
-    and would hide the drift. Drift is the horizontal error norm ``|e_NE|``; the maximum
-    over the interval and the final value (last scored epoch before ``end``) are reported.
+    and would hide the error growth. Inside each outage the horizontal error norm
+    ``|e_NE|`` is reported as its maximum (``max_horizontal_error_m``) and its final value
+    at the last scored epoch before ``end`` (``final_horizontal_error_m``). These are
+    errors against the truth, not drift from the outage start: a smoother's error at the
+    start is already the GNSS bias it inherits.
 NEES
     Error state ``dx = boxminus(x_true, x_est)`` (so ``true = boxplus(est, dx)``, the same
     frame as P), ``nees_k = dx_k^T P_k^-1 dx_k`` on the position (3 dof), the attitude
@@ -185,24 +188,24 @@ def outage_mask(t: np.ndarray, outages: Iterable[Interval]) -> np.ndarray:
     return mask
 
 
-def outage_drift(t: np.ndarray, errors: np.ndarray, start: float, end: float) -> dict:
-    """PRMSE and horizontal drift inside one outage ``[start, end)``."""
+def outage_errors(t: np.ndarray, errors: np.ndarray, start: float, end: float) -> dict:
+    """PRMSE and the horizontal error (maximum, final) inside one outage ``[start, end)``."""
     t = np.asarray(t, dtype=float)
     e = np.asarray(errors, dtype=float)
     m = (t >= start) & (t < end) & np.all(np.isfinite(e), axis=1)
     out = {"start": float(start), "end": float(end), "prmse": prmse(e[m])}
     if not np.any(m):
-        out.update(n_epochs=0, max_horizontal_drift_m=math.nan, t_max_drift=math.nan,
-                   horizontal_error_at_start_m=math.nan, final_horizontal_drift_m=math.nan,
-                   final_3d_drift_m=math.nan, t_final=math.nan)
+        out.update(n_epochs=0, max_horizontal_error_m=math.nan, t_max_error=math.nan,
+                   horizontal_error_at_start_m=math.nan, final_horizontal_error_m=math.nan,
+                   final_3d_error_m=math.nan, t_final=math.nan)
         return out
     ti, ei = t[m], e[m]
     horiz = np.hypot(ei[:, 0], ei[:, 1])
     imax = int(np.argmax(horiz))
-    out.update(n_epochs=int(ti.size), max_horizontal_drift_m=float(horiz[imax]),
-               t_max_drift=float(ti[imax]), horizontal_error_at_start_m=float(horiz[0]),
-               final_horizontal_drift_m=float(horiz[-1]),
-               final_3d_drift_m=float(np.linalg.norm(ei[-1])), t_final=float(ti[-1]))
+    out.update(n_epochs=int(ti.size), max_horizontal_error_m=float(horiz[imax]),
+               t_max_error=float(ti[imax]), horizontal_error_at_start_m=float(horiz[0]),
+               final_horizontal_error_m=float(horiz[-1]),
+               final_3d_error_m=float(np.linalg.norm(ei[-1])), t_final=float(ti[-1]))
     return out
 
 
@@ -413,11 +416,11 @@ def compute_series(flight: Flight, trajectories: Mapping[str, Trajectory],
 
 def _summarize_method(s: MethodSeries, outages: Sequence[Interval]) -> dict:
     in_out = outage_mask(s.t, outages)
-    per_outage = [outage_drift(s.t, s.e_ned, a, b) for a, b in outages]
-    drifts = [o["max_horizontal_drift_m"] for o in per_outage
-              if math.isfinite(o["max_horizontal_drift_m"])]
-    finals = [o["final_horizontal_drift_m"] for o in per_outage
-              if math.isfinite(o["final_horizontal_drift_m"])]
+    per_outage = [outage_errors(s.t, s.e_ned, a, b) for a, b in outages]
+    maxima = [o["max_horizontal_error_m"] for o in per_outage
+              if math.isfinite(o["max_horizontal_error_m"])]
+    finals = [o["final_horizontal_error_m"] for o in per_outage
+              if math.isfinite(o["final_horizontal_error_m"])]
     def nees_stats(values, dof, where=s.scored):
         out = nees_statistics(np.where(where, values, np.nan), dof)
         # Scored epochs without a NEES: the covariance block was not positive definite.
@@ -438,11 +441,11 @@ def _summarize_method(s: MethodSeries, outages: Sequence[Interval]) -> dict:
         "prmse": prmse(s.e_ned),
         "outage": {
             "prmse": prmse(s.e_ned[in_out]),
-            "max_horizontal_drift_m": max(drifts) if drifts else math.nan,
-            # RMS over outages of the maximum drift in each (the KF-GINS protocol).
-            "rms_max_horizontal_drift_m": (float(np.sqrt(np.mean(np.square(drifts))))
-                                           if drifts else math.nan),
-            "mean_final_horizontal_drift_m": float(np.mean(finals)) if finals else math.nan,
+            "max_horizontal_error_m": max(maxima) if maxima else math.nan,
+            # RMS over outages of the maximum error in each (the KF-GINS protocol).
+            "rms_max_horizontal_error_m": (float(np.sqrt(np.mean(np.square(maxima))))
+                                           if maxima else math.nan),
+            "mean_final_horizontal_error_m": float(np.mean(finals)) if finals else math.nan,
             "per_outage": per_outage,
         },
         "nees": nees_block,
@@ -513,8 +516,8 @@ RUN_FIGURES = {
     "improvement_3d_pct": ("improvement_pct", "3d"),
     "outage_prmse_3d": ("outage", "prmse", "3d"),
     "outage_improvement_3d_pct": ("outage", "improvement_pct", "3d"),
-    "outage_max_horizontal_drift_m": ("outage", "max_horizontal_drift_m"),
-    "outage_final_horizontal_drift_m": ("outage", "mean_final_horizontal_drift_m"),
+    "outage_max_horizontal_error_m": ("outage", "max_horizontal_error_m"),
+    "outage_final_horizontal_error_m": ("outage", "mean_final_horizontal_error_m"),
     "pci_position_mean": ("pci", "position", "mean"),
     "pci_full_mean": ("pci", "full", "mean"),
     "nees_position_mean": ("nees", "position", "mean"),
@@ -566,9 +569,9 @@ def summarize_outage_lengths(runs_by_length: Mapping[float, Sequence[Mapping]]) 
             for length, runs in sorted(runs_by_length.items(), key=lambda kv: float(kv[0]))}
 
 
-def drift_by_length(runs_by_length: Mapping[float, Sequence[Mapping]],
-                    figure: str = "outage_max_horizontal_drift_m") -> dict[float, dict]:
-    """Input for :func:`blends.evaluation.plots.plot_drift_vs_outage_length`."""
+def outage_error_by_length(runs_by_length: Mapping[float, Sequence[Mapping]],
+                    figure: str = "outage_max_horizontal_error_m") -> dict[float, dict]:
+    """Input for :func:`blends.evaluation.plots.plot_outage_error_vs_length`."""
     return {float(length): run_values(runs, figure) for length, runs in runs_by_length.items()}
 
 

@@ -3,7 +3,9 @@
 Every function takes its data and an output path, writes the PNG atomically and returns the
 path. Figures are built on :class:`matplotlib.figure.Figure` with an Agg canvas, never
 through pyplot, so no global backend or figure state is touched (safe in workers and
-tests). Times are shown in seconds after the flight's first IMU sample; outages are shaded.
+tests). Times are shown in seconds after the flight's first IMU sample; outages are
+hatched grey (never a colour a method or its error band uses). A legend lists only what
+is drawn: a method without a finite value in a panel gets no line and no entry.
 """
 
 from __future__ import annotations
@@ -26,9 +28,11 @@ from blends.navigation.records import Trajectory
 
 DPI = 110
 _COLORS = {"truth": "black", "ekf": "#d62728", "tfs": "#1f77b4", "rtss": "#2ca02c",
-           "blends": "#9467bd"}
+           "blends": "#9467bd", "offset": "#ff7f0e", "px4": "#8c564b",
+           "tfs_oracle": "#7f7f7f"}
 _EXTRA_COLORS = ("#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
-_OUTAGE_COLOR = "#f4a261"
+_OUTAGE_COLOR = "#9a9a9a"
+_OUTAGE_HATCH = "///"
 Interval = tuple[float, float]
 label = method_label
 ordered = order_methods
@@ -41,9 +45,32 @@ def color(method: str) -> str:
     return _EXTRA_COLORS[sum(map(ord, key)) % len(_EXTRA_COLORS)]  # stable across runs
 
 
-def style(method: str) -> str:
-    """Line style: RTSS dashed, so that it stays visible on top of a near-identical TFS."""
-    return "--" if method.lower() == "rtss" else "-"
+# Methods that often coincide get different dash patterns and widths: the TFS is drawn
+# wide and underneath, the RTSS dashed and narrow on top, so both stay visible.
+_LINES = {"truth": ("-", 2.2), "ekf": ("-", 1.1), "tfs": ("-", 2.6), "rtss": ("--", 1.2),
+          "blends": ("-", 1.4), "offset": ("-.", 1.3), "px4": (":", 1.6),
+          "tfs_oracle": ((0, (1, 1.5)), 1.3)}
+_EXTRA_LINES = ("-.", ":", (0, (5, 1, 1, 1)), (0, (3, 1, 1, 1, 1, 1)))
+
+
+def style(method: str):
+    """Matplotlib line style of a method (see :data:`_LINES`)."""
+    key = method.lower()
+    if key in _LINES:
+        return _LINES[key][0]
+    return _EXTRA_LINES[sum(map(ord, key)) % len(_EXTRA_LINES)]
+
+
+def line_kw(method: str, width: float = 1.0) -> dict:
+    """Colour, dash, width (scaled by ``width``) and z-order of a method's line: wider
+    lines lower, so a narrow line on top of a wide one shows both."""
+    lw = _LINES.get(method.lower(), (None, 1.2))[1] * width
+    return {"color": color(method), "ls": style(method), "lw": lw, "zorder": 10 - lw,
+            "label": label(method)}
+
+
+def has_finite(values) -> bool:
+    return bool(np.any(np.isfinite(np.asarray(values, dtype=float))))
 
 
 def _figure(width: float, height: float) -> Figure:
@@ -65,7 +92,8 @@ def _title(what: str, flight_name: str | None) -> str:
 
 def _shade_outages(ax, outages: Sequence[Interval], t0: float, first: bool = True) -> None:
     for i, (a, b) in enumerate(outages):
-        ax.axvspan(a - t0, b - t0, color=_OUTAGE_COLOR, alpha=0.25, lw=0,
+        ax.axvspan(a - t0, b - t0, facecolor="#ededed", edgecolor=_OUTAGE_COLOR,
+                   hatch=_OUTAGE_HATCH, lw=0, zorder=0,
                    label="GNSS outage" if first and i == 0 else None)
 
 
@@ -93,8 +121,7 @@ def plot_trajectory(flight: Flight, trajectories: Mapping[str, Trajectory],
                 ax.plot(truth.p_ned[under, 1], truth.p_ned[under, 0], color=_OUTAGE_COLOR,
                         lw=7, alpha=0.6, zorder=0, label="GNSS outage" if i == 0 else None)
         for m, p in est.items():
-            ax.plot(p[sels[m], 1], p[sels[m], 0], color=color(m), ls=style(m), lw=1.1,
-                    label=label(m), zorder=2)
+            ax.plot(p[sels[m], 1], p[sels[m], 0], **line_kw(m))
         ax.set_xlabel("East [m]")
         ax.set_ylabel("North [m]")
         ax.set_aspect("equal", adjustable="datalim")
@@ -120,8 +147,7 @@ def plot_trajectory(flight: Flight, trajectories: Mapping[str, Trajectory],
     if truth is not None:
         ax_h.plot(truth.t - t0, -truth.p_ned[:, 2], color="black", lw=2.2, label="Truth")
     for m, p in est.items():
-        ax_h.plot(trajectories[m].t - t0, -p[:, 2], color=color(m), ls=style(m), lw=1.1,
-                  label=label(m))
+        ax_h.plot(trajectories[m].t - t0, -p[:, 2], **line_kw(m))
     _shade_outages(ax_h, outages, t0)
     ax_h.set_xlabel(f"Time since first IMU sample [s] (t0 = {t0:.3f})")
     ax_h.set_ylabel("Height above reference [m]")
@@ -191,9 +217,10 @@ def plot_pci(series: Mapping[str, MethodSeries], path: str | os.PathLike, *, t0:
         for m in methods:
             s = series[m]
             v = getattr(s, attr)
-            ax.plot(s.t - t0, v, color=color(m), ls=style(m), lw=1.2, label=label(m))
-            if np.any(np.isfinite(v)):
-                low = min(low, float(np.nanmin(v)))
+            if not has_finite(v):  # e.g. an oracle flight: no epoch shared with the EKF
+                continue
+            ax.plot(s.t - t0, v, **line_kw(m))
+            low = min(low, float(np.nanmin(v)))
         _shade_outages(ax, outages, t0, first=ax is axes[0])
         ax.axhline(0.0, color="black", lw=0.8)
         # Keep the informative 0..100 range legible when one method is far worse.
@@ -231,7 +258,7 @@ def plot_position_errors(series: Mapping[str, MethodSeries], path: str | os.Path
             band = np.where(s.scored, 3.0 * s.sigma_ned[:, c], np.nan)
             ax.fill_between(tt, -band, band, color=color(m), alpha=0.18, lw=0,
                             label="±3σ")
-            ax.plot(tt, e, color=color(m), lw=1.0, label="error")
+            ax.plot(tt, e, color=color(m), lw=1.0, label="error", zorder=3)
             _shade_outages(ax, outages, t0)
             ax.axhline(0.0, color="black", lw=0.6)
             ax.grid(alpha=0.3)
@@ -254,44 +281,55 @@ def plot_position_errors(series: Mapping[str, MethodSeries], path: str | os.Path
 # --------------------------------------------------------------------------- (e)
 
 
-def plot_drift_vs_outage_length(drifts: Mapping[float, Mapping[str, Sequence[float]]],
+def plot_outage_error_vs_length(errors: Mapping[float, Mapping[str, Sequence[float]]],
                                 path: str | os.PathLike, *,
-                                ylabel: str = "Max horizontal drift in the outage [m]",
+                                ylabel: str = "max horizontal error in the outage [m]",
                                 title: str | None = None) -> Path:
-    """Mean drift with sample-std error bars against outage length, per method.
+    """Error inside the outage against outage length, per method, on a log scale.
 
-    ``drifts``: ``{outage length [s]: {method: [drift per run]}}``, e.g. from
-    :func:`blends.evaluation.metrics.drift_by_length`.
+    ``errors``: ``{outage length [s]: {method: [value per placement]}}``, e.g. from
+    :func:`blends.evaluation.metrics.outage_error_by_length`. Each placement is a dot; the
+    marker is the median over placements and the bar spans the 10th to 90th percentile
+    (a spread that stays positive on the log axis, unlike mean ± std).
     """
-    lengths = sorted(float(k) for k in drifts)
-    methods = ordered({m for v in drifts.values() for m in v})
+    lengths = sorted(float(k) for k in errors)
+    methods = ordered({m for v in errors.values() for m in v})
     fig = _figure(8, 5)
     ax = fig.subplots()
     step = min(np.diff(lengths)) if len(lengths) > 1 else max(lengths[0] if lengths else 1, 1)
-    offset = 0.025 * step
+    offset = 0.04 * step
+    n_max = 0
     for i, m in enumerate(methods):
-        xs, means, stds = [], [], []
-        dx = (i - (len(methods) - 1) / 2) * offset  # separate overlapping error bars
+        xs, mid, lo, hi = [], [], [], []
+        dx = (i - (len(methods) - 1) / 2) * offset  # separate overlapping bars
         for L in lengths:
-            vals = np.asarray([v for v in _lookup(drifts, L).get(m, []) if v is not None],
+            vals = np.asarray([v for v in _lookup(errors, L).get(m, []) if v is not None],
                               dtype=float)
-            vals = vals[np.isfinite(vals)]
+            vals = vals[np.isfinite(vals) & (vals > 0)]
             if vals.size == 0:
                 continue
+            n_max = max(n_max, vals.size)
+            q10, q50, q90 = np.percentile(vals, [10, 50, 90])
             xs.append(L + dx)
-            means.append(vals.mean())
-            stds.append(vals.std(ddof=1) if vals.size > 1 else 0.0)
-            ax.plot(np.full(vals.size, L + dx), vals, ".", color=color(m), alpha=0.3, ms=4)
+            mid.append(q50)
+            lo.append(q50 - q10)
+            hi.append(q90 - q50)
+            ax.plot(np.full(vals.size, L + dx), vals, ".", color=color(m), alpha=0.35, ms=4,
+                    zorder=1)
         if xs:
-            ax.errorbar(xs, means, yerr=stds, color=color(m), marker="o", capsize=4, lw=1.4,
-                        label=label(m))
+            kw = line_kw(m)
+            kw["lw"] = 1.4
+            ax.errorbar(xs, mid, yerr=[lo, hi], marker="o", capsize=4, **kw)
+    ax.set_yscale("log")
     ax.set_xticks(lengths, [f"{L:g}" for L in lengths])
     ax.set_xlabel("Outage length [s]")
-    ax.set_ylabel(ylabel)
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=9)
-    ax.set_title(title or "Drift against outage length (mean ± std over placements)")
+    ax.set_ylabel(ylabel + " (log scale)")
+    ax.grid(alpha=0.3, which="both")
+    if methods:
+        ax.legend(loc="upper left", fontsize=9)
+    ax.set_title((title or "Error inside the outage against its length")
+                 + f"\nmarker: median over up to {n_max} placements; bar: 10th-90th "
+                   "percentile; dots: single placements", fontsize=10)
     return _save(fig, path)
 
 
@@ -312,7 +350,8 @@ def plot_nees(series: Mapping[str, MethodSeries], path: str | os.PathLike, *, t0
     line and the method's mean against the band for the mean over its epochs."""
     attr, dof = {"position": ("nees_position", 3), "attitude": ("nees_attitude", 3),
                  "nav9": ("nees_nav", 9)}[block]
-    methods = [m for m in ordered(series) if getattr(series[m], attr) is not None]
+    methods = [m for m in ordered(series)
+               if getattr(series[m], attr) is not None and has_finite(getattr(series[m], attr))]
     fig = _figure(12, 1.2 + 2.2 * max(len(methods), 1))
     axes = fig.subplots(max(len(methods), 1), 1, sharex=True, squeeze=False)[:, 0]
     a = (1 - probability) / 2
@@ -372,4 +411,45 @@ def plot_monte_carlo(values: Mapping[str, Sequence[float]], path: str | os.PathL
     ax.grid(axis="y", alpha=0.3)
     ax.set_title(_title(title or f"Monte Carlo over outage placements ({n} runs)",
                         flight_name))
+    return _save(fig, path)
+
+
+# --------------------------------------------------------------------------- (h)
+
+
+def plot_separation(separation, path: str | os.PathLike, *, t0: float,
+                    outages: Sequence[Interval] = (), flight_name: str | None = None,
+                    n_sigma: float = 3.0) -> Path:
+    """Forward minus backward filter position per axis against its combined ±3σ, epochs
+    outside marked: a check that needs no truth (see
+    :mod:`blends.evaluation.separation`)."""
+    fig = _figure(12, 7.5)
+    axes = fig.subplots(3, 1, sharex=True)
+    tt = separation.t - t0
+    outside = separation.outside(n_sigma)
+    for c, (ax, name) in enumerate(zip(axes, ("North", "East", "Down"), strict=True)):
+        d, band = separation.diff_ned[:, c], n_sigma * separation.sigma_ned[:, c]
+        _shade_outages(ax, outages, t0, first=c == 0)
+        ax.fill_between(tt, -band, band, color="#1f77b4", alpha=0.2, lw=0, zorder=1,
+                        label=f"±{n_sigma:g}σ combined (forward and backward)")
+        ax.plot(tt, d, color="black", lw=0.9, zorder=3, label="forward - backward")
+        out = outside[:, c]
+        if np.any(out):
+            ax.plot(tt[out], d[out], "x", color="#d62728", ms=5, zorder=4,
+                    label=f"outside ±{n_sigma:g}σ")
+        ax.axhline(0.0, color="black", lw=0.6)
+        finite = np.abs(d[np.isfinite(d)])
+        if finite.size:  # the diffuse backward sigma at the end must not flatten the view
+            lim = 1.5 * max(float(np.percentile(finite, 99.5)),
+                            float(np.nanpercentile(band, 50)))
+            ax.set_ylim(-lim, lim)
+        frac = 100.0 * np.count_nonzero(out) / max(int(np.count_nonzero(np.isfinite(d))), 1)
+        ax.set_ylabel(f"{name} [m]")
+        ax.set_title(f"{name}: {np.count_nonzero(out)} epochs ({frac:.1f} %) outside "
+                     f"±{n_sigma:g}σ", fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=8)
+    axes[-1].set_xlabel("Time since first IMU sample [s]")
+    fig.suptitle(_title("forward/backward filter separation (no truth needed; about 0.3 % "
+                        "of epochs outside 3σ if both are consistent)", flight_name))
     return _save(fig, path)

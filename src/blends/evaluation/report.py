@@ -1,7 +1,9 @@
 """The report: ``metrics.json``, ``report.md`` and a self-contained ``report.html``.
 
-All three come from one list of blocks (headings, paragraphs, tables, figures), so the
-Markdown and the HTML always say the same. Tables mark the best value per column and
+All three come from one list of blocks (headings, paragraphs, links, tables, figures and
+folded sections), so the Markdown and the HTML always say the same. The order is what a
+reader wants first: the headline tables, the figures, the detailed tables, the timings,
+the definitions, and last the configuration, folded. Tables mark the best value per column and
 flight in bold (lowest PRMSE or drift); methods whose key contains ``oracle`` are shown
 but never marked best: the oracle is a bound, not a competitor. The HTML embeds figures
 as base64 PNG and uses inline CSS only.
@@ -39,6 +41,9 @@ from blends.evaluation.metrics import method_label, order_methods, to_jsonable
 from blends.evaluation.trajectory_io import atomic_open
 
 _DASH = "–"
+# The outage figures: errors against the truth, not drift from the outage start.
+_MAX_ERR = "max horiz. error in outage [m]"
+_FINAL_ERR = "horiz. error at outage end [m]"
 
 
 # --------------------------------------------------------------------------- blocks
@@ -67,6 +72,20 @@ class Paragraph:
 class FigureRef:
     name: str
     path: Path | None  # None: the file is missing
+
+
+@dataclasses.dataclass
+class Link:
+    text: str
+    href: str  # relative to the report folder
+
+
+@dataclasses.dataclass
+class Details:
+    """A folded section (HTML and GitHub Markdown ``<details>``)."""
+
+    summary: str
+    blocks: list
 
 
 def _f(v, nd: int = 3, signed: bool = False) -> str:
@@ -180,15 +199,14 @@ def outage_table(metrics: Mapping) -> Table:
             o = fm["methods"][m]["outage"]
             p, imp = o["prmse"], o.get("improvement_pct") or {}
             row = [p.get("n"), p.get("e"), p.get("d"), p.get("3d"),
-                   o.get("max_horizontal_drift_m"), o.get("mean_final_horizontal_drift_m")]
+                   o.get("max_horizontal_error_m"), o.get("mean_final_horizontal_error_m")]
             t.rows.append([method_label(m), *(_f(v) for v in row),
                            _f(imp.get("3d"), 1, signed=True), str(p.get("n_epochs", 0))])
             vals.append(row)
         _mark_best(t, methods, [1, 2, 3, 4, 5, 6], vals)
         parts.append((flight, t))
     return _merge(parts, ["Method", "N [m]", "E [m]", "D [m]", "3D [m]",
-                          "max horiz. drift [m]", "final horiz. drift [m]", "Δ3D [%]",
-                          "epochs"])
+                          _MAX_ERR, _FINAL_ERR, "Δ3D [%]", "epochs"])
 
 
 def per_outage_table(metrics: Mapping) -> Table | None:
@@ -204,8 +222,8 @@ def per_outage_table(metrics: Mapping) -> Table | None:
             vals = []
             for m in methods:
                 po = fm["methods"][m]["outage"]["per_outage"][i]
-                row = [po["prmse"].get("3d"), po.get("max_horizontal_drift_m"),
-                       po.get("final_horizontal_drift_m")]
+                row = [po["prmse"].get("3d"), po.get("max_horizontal_error_m"),
+                       po.get("final_horizontal_error_m")]
                 t.rows.append([method_label(m), *(_f(v) for v in row)])
                 vals.append(row)
             _mark_best(t, methods, [1, 2, 3], vals)
@@ -217,7 +235,7 @@ def per_outage_table(metrics: Mapping) -> Table | None:
     if not rows:
         return None
     return Table(["Flight", "Outage (start after t0 + length)", "Method", "3D PRMSE [m]",
-                  "max horiz. drift [m]", "final horiz. drift [m]"], rows, bold)
+                  _MAX_ERR, _FINAL_ERR], rows, bold)
 
 
 def pci_table(metrics: Mapping) -> Table:
@@ -264,7 +282,7 @@ def nees_table(metrics: Mapping) -> Table:
 
 def monte_carlo_table(monte_carlo: Mapping) -> Table:
     parts = []
-    figures = ("prmse_3d", "outage_prmse_3d", "outage_max_horizontal_drift_m",
+    figures = ("prmse_3d", "outage_prmse_3d", "outage_max_horizontal_error_m",
                "improvement_3d_pct", "pci_position_mean")
     for group, summary in _monte_carlo_groups(monte_carlo).items():
         methods = order_methods(summary["methods"])
@@ -279,7 +297,7 @@ def monte_carlo_table(monte_carlo: Mapping) -> Table:
         _mark_best(t, methods, [2, 3, 4], vals)
         parts.append((group, t))
     return _merge(parts, ["Method", "runs", "3D PRMSE [m]", "3D PRMSE in outage [m]",
-                          "max horiz. drift [m]", "Δ3D vs EKF [%]", "PCI position [%]"])
+                          _MAX_ERR, "Δ3D vs EKF [%]", "PCI position [%]"])
 
 
 def outage_length_table(outage_lengths: Mapping) -> Table:
@@ -293,11 +311,11 @@ def outage_length_table(outage_lengths: Mapping) -> Table:
             for m in methods:
                 d = summary["methods"][m]
                 t.rows.append([method_label(m), str(summary["n_runs"]),
-                               _pm(d.get("outage_max_horizontal_drift_m")),
-                               _pm(d.get("outage_final_horizontal_drift_m")),
+                               _pm(d.get("outage_max_horizontal_error_m")),
+                               _pm(d.get("outage_final_horizontal_error_m")),
                                _pm(d.get("outage_prmse_3d"))])
                 vals.append([(d.get(k) or {}).get("mean") for k in (
-                    "outage_max_horizontal_drift_m", "outage_final_horizontal_drift_m",
+                    "outage_max_horizontal_error_m", "outage_final_horizontal_error_m",
                     "outage_prmse_3d")])
             _mark_best(t, methods, [2, 3, 4], vals)
             base = len(rows)
@@ -306,8 +324,8 @@ def outage_length_table(outage_lengths: Mapping) -> Table:
                              f"{float(length):g}" if r == 0 else "", *row])
                 first_group_row = False
             bold |= {(base + r, c + 2) for r, c in t.bold}
-    return Table(["Flights", "Outage [s]", "Method", "runs", "max horiz. drift [m]",
-                  "final horiz. drift [m]", "3D PRMSE in outage [m]"], rows, bold)
+    return Table(["Flights", "Outage [s]", "Method", "runs", _MAX_ERR, _FINAL_ERR,
+                  "3D PRMSE in outage [m]"], rows, bold)
 
 
 def _flatten(d, prefix: str = "") -> list[tuple[str, object]]:
@@ -326,24 +344,37 @@ def timing_table(timings: Mapping) -> Table:
     return Table(["Stage", "Wall time [s]"], rows)
 
 
-# Key suffix -> unit shown in the configuration echo (longest suffixes first).
-_UNITS = (
-    ("_deg_rt_h", "deg/√h"), ("_m_s_rt_h", "m/s/√h"), ("_deg_h", "deg/h"),
-    ("_deg_s", "deg/s"), ("_m_s2", "m/s²"), ("_m_s", "m/s"), ("_deg", "deg"), ("_mg", "mg"),
-    ("_hz", "Hz"), ("_pct", "%"), ("_km", "km"), ("_m", "m"), ("_s", "s"),
-)
+# Key suffix -> unit shown in the configuration echo. The longest matching suffix wins,
+# so "_rad_s" (rad/s) is never read as "_s" (s).
+_UNITS = {
+    "_deg_rt_h": "deg/√h", "_m_s_rt_h": "m/s/√h", "_deg_h": "deg/h", "_deg_s": "deg/s",
+    "_rad_s": "rad/s", "_rad_s2": "rad/s²", "_m_s2": "m/s²", "_m_s": "m/s", "_deg": "deg",
+    "_rad": "rad", "_mg": "mg", "_hz": "Hz", "_pct": "%", "_km": "km", "_m": "m",
+    "_ms": "ms", "_s": "s",
+}
+
+
+def config_unit(key: str) -> str:
+    """The unit a configuration key's suffix names ('' for a plain number)."""
+    leaf = key.rsplit(".", 1)[-1]
+    hits = [suffix for suffix in _UNITS if leaf.endswith(suffix)]
+    return _UNITS[max(hits, key=len)] if hits else ""
+
+
+def _config_value(v) -> str:
+    # str(float) is the shortest text that reads back as the same number: every digit
+    # the user gave, none invented (30.599929, 0.0008, 1633500000.0).
+    return str(v)
 
 
 def config_table(config_echo: Mapping) -> Table:
     rows = []
     for key, value in _flatten(config_echo):
-        leaf = key.rsplit(".", 1)[-1]
-        unit = next((u for suffix, u in _UNITS if leaf.endswith(suffix)), "")
+        unit = config_unit(key)
         if isinstance(value, float):
-            text = f"{value:g}"
+            text = _config_value(value)
         elif isinstance(value, (list, tuple)):
-            text = "(" + ", ".join(f"{v:g}" if isinstance(v, float) else str(v)
-                                   for v in value) + ")"
+            text = "(" + ", ".join(_config_value(v) for v in value) + ")"
         elif value is None:
             text = "none"
         else:
@@ -359,8 +390,12 @@ _DEFINITIONS = (
     "NED metres about the run's reference point; 3D is sqrt(mean(|e|^2)) (seed paper eq. 1), "
     "so 3D^2 = N^2 + E^2 + D^2. Only epochs inside the truth span are scored. "
     "Improvement is 100 (PRMSE_EKF - PRMSE) / PRMSE_EKF: positive is better. "
-    "Outages are half-open [start, end); drift is the horizontal error norm, its maximum "
-    "in the outage and its value at the last epoch before GNSS returns. "
+    "Outages are half-open [start, end); inside them the horizontal error norm |e_NE| is "
+    "reported as its maximum and its value at the last epoch before GNSS returns (errors "
+    "against the truth, not growth from the outage start). "
+    "The forward/backward separation is the forward minus the backward filter position "
+    "(each from its own data) against the sum of their covariances; about 0.3 % of "
+    "epochs fall outside 3 sigma when both filters are consistent; it needs no truth. "
     "PCI is 100 (Tr P_EKF - Tr P) / Tr P_EKF per epoch, on the position block (unit "
     "consistent) and on the full 15-state trace (the paper's formula, mixing units). "
     "NEES uses the error state boxminus(truth, estimate) against P; the band for the mean "
@@ -370,11 +405,33 @@ _DEFINITIONS = (
 )
 
 
+def separation_table(metrics: Mapping) -> Table | None:
+    """Forward/backward separation per flight and axis (from ``separation_summary``)."""
+    rows = []
+    for flight, fm in _flights(metrics).items():
+        sep = fm.get("separation")
+        if not sep:
+            continue
+        for i, axis in enumerate("ned"):
+            a = sep.get(axis) or {}
+            frac = a.get("fraction_outside")
+            rows.append([flight if i == 0 else "", axis.upper(), str(a.get("n_epochs", 0)),
+                         _f(None if frac is None else 100 * frac, 2),
+                         _f(a.get("max_normalized"), 1), _f(a.get("rms_m"), 3)])
+    if not rows:
+        return None
+    return Table(["Flight", "Axis", "epochs", "outside ±3σ [%]", "max |d|/σ", "RMS d [m]"],
+                 rows, caption="d = forward - backward filter position")
+
+
 def build_blocks(metrics: Mapping, figures: Mapping[str, os.PathLike | str],
                  config_echo: Mapping, *, monte_carlo: Mapping | None = None,
                  outage_lengths: Mapping | None = None, timings: Mapping | None = None,
                  feature_set: str | None = None, title: str = "BLENDS evaluation report",
-                 notes: Sequence[str] = ()) -> list:
+                 notes: Sequence[str] = (), links: Mapping[str, str] | None = None) -> list:
+    """The report's blocks; ``links`` maps a text to a path relative to the report (the
+    map page). Figures named ``"<flight>: ..."`` go under their flight, the others after
+    the Monte Carlo tables."""
     flights = _flights(metrics)
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     methods = order_methods({m for fm in flights.values() for m in fm["methods"]})
@@ -382,6 +439,7 @@ def build_blocks(metrics: Mapping, figures: Mapping[str, os.PathLike | str],
         f"Generated {now}. Flights: {', '.join(flights) or 'none'}. Methods: "
         f"{', '.join(method_label(m) for m in methods) or 'none'}. BLENDS input features: "
         f"{feature_set or 'not reported'}.")]
+    blocks += [Link(text, href) for text, href in (links or {}).items()]
     outs = []
     for name, fm in flights.items():
         for o in fm.get("outages") or []:
@@ -395,25 +453,38 @@ def build_blocks(metrics: Mapping, figures: Mapping[str, os.PathLike | str],
     po = per_outage_table(metrics)
     if po is not None:
         blocks.append(po)
-    blocks += [Heading("Percent covariance improvement over the EKF"), pci_table(metrics)]
-    blocks += [Heading("Consistency (NEES)"), nees_table(metrics)]
+
+    def figure_blocks(names):
+        return [FigureRef(n, Path(figures[n]) if Path(figures[n]).is_file() else None)
+                for n in names]
+
+    by_flight = {f: [n for n in figures if n.startswith(f"{f}:")] for f in flights}
+    placed = {n for names in by_flight.values() for n in names}
+    for flight, names in by_flight.items():
+        if names:
+            blocks += [Heading(f"Figures: {flight}"), *figure_blocks(names)]
     if monte_carlo:
         blocks += [Heading("Monte Carlo over outage placements (mean ± std)"),
                    monte_carlo_table(monte_carlo)]
     if outage_lengths:
         blocks += [Heading("Outage length (mean ± std over placements)"),
                    outage_length_table(outage_lengths)]
+    rest = [n for n in figures if n not in placed]
+    if rest:
+        blocks += [Heading("Figures over outage placements"), *figure_blocks(rest)]
+    sep = separation_table(metrics)
+    if sep is not None:
+        blocks += [Heading("Forward/backward separation (no truth needed)"), sep]
+    blocks += [Heading("Percent covariance improvement over the EKF"), pci_table(metrics)]
+    blocks += [Heading("Consistency (NEES)"), nees_table(metrics)]
     timings = timings or {n: fm["timings_s"] for n, fm in flights.items()
                           if fm.get("timings_s")}
     if timings:
         blocks += [Heading("Stage timings"), timing_table(timings)]
-    blocks += [Heading("Configuration"), config_table(config_echo)]
-    if figures:
-        blocks.append(Heading("Figures"))
-        for name, path in figures.items():
-            p = Path(path)
-            blocks.append(FigureRef(name, p if p.is_file() else None))
     blocks += [Heading("Definitions"), Paragraph(_DEFINITIONS)]
+    blocks += [Heading("Configuration"),
+               Details("The configuration of this run (human units; click to show)",
+                       [config_table(config_echo)])]
     return blocks
 
 
@@ -424,7 +495,12 @@ def _md_cell(text: str) -> str:
 def render_markdown(blocks: list, out_dir: Path) -> str:
     lines: list[str] = []
     for b in blocks:
-        if isinstance(b, Heading):
+        if isinstance(b, Details):
+            lines += ["<details>", f"<summary>{html.escape(b.summary)}</summary>", "",
+                      render_markdown(b.blocks, out_dir), "</details>", ""]
+        elif isinstance(b, Link):
+            lines += [f"[{b.text}]({b.href})", ""]
+        elif isinstance(b, Heading):
             lines += ["#" * b.level + " " + b.text, ""]
         elif isinstance(b, Paragraph):
             lines += [b.text, ""]
@@ -455,6 +531,8 @@ th{background:#f0f0f0}td:first-child,td:nth-child(2),th:first-child{text-align:l
 tr:nth-child(even){background:#fafafa}
 figure{margin:1em 0}figure img{max-width:100%;border:1px solid #ddd}
 figcaption{font-size:0.9em;color:#555}
+details{margin:0.6em 0 1.2em}summary{cursor:pointer;color:#245;font-weight:600}
+p.link a{font-size:1.1em;font-weight:600}
 """
 
 
@@ -465,10 +543,23 @@ _MIME = {".png": "image/png", ".svg": "image/svg+xml", ".jpg": "image/jpeg",
 def render_html(blocks: list) -> str:
     esc = html.escape
     title = next((b.text for b in blocks if isinstance(b, Heading)), "report")
-    out = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-           f"<title>{esc(title)}</title><style>{_CSS}</style></head><body>"]
+    return "\n".join(["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+                      f"<title>{esc(title)}</title><style>{_CSS}</style></head><body>",
+                      *_html_blocks(blocks), "</body></html>"])
+
+
+def _html_blocks(blocks: list) -> list[str]:
+    esc = html.escape
+    out = []
     for b in blocks:
-        if isinstance(b, Heading):
+        if isinstance(b, Details):
+            out.append(f"<details><summary>{esc(b.summary)}</summary>")
+            out += _html_blocks(b.blocks)
+            out.append("</details>")
+        elif isinstance(b, Link):
+            out.append(f'<p class="link"><a href="{esc(b.href, quote=True)}">{esc(b.text)}'
+                       "</a></p>")
+        elif isinstance(b, Heading):
             out.append(f"<h{b.level}>{esc(b.text)}</h{b.level}>")
         elif isinstance(b, Paragraph):
             out.append(f"<p>{esc(b.text)}</p>")
@@ -488,8 +579,7 @@ def render_html(blocks: list) -> str:
                 mime = _MIME.get(b.path.suffix.lower(), "image/png")
                 out.append(f'<figure><img alt="{esc(b.name)}" src="data:{mime};base64,'
                            f'{data}"><figcaption>{esc(b.name)}</figcaption></figure>')
-    out.append("</body></html>")
-    return "\n".join(out)
+    return out
 
 
 def write_report(out_dir: str | os.PathLike, metrics: Mapping,
@@ -497,14 +587,15 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping,
                  monte_carlo: Mapping | None = None, outage_lengths: Mapping | None = None,
                  timings: Mapping | None = None, feature_set: str | None = None,
                  title: str = "BLENDS evaluation report",
-                 notes: Sequence[str] = ()) -> dict[str, Path]:
+                 notes: Sequence[str] = (), links: Mapping[str, str] | None = None
+                 ) -> dict[str, Path]:
     """Write ``metrics.json``, ``report.md`` and ``report.html`` into ``out_dir``
     (each atomically); returns their paths. See the module docstring for the inputs."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     blocks = build_blocks(metrics, figures, config_echo, monte_carlo=monte_carlo,
                           outage_lengths=outage_lengths, timings=timings,
-                          feature_set=feature_set, title=title, notes=notes)
+                          feature_set=feature_set, title=title, notes=notes, links=links)
     doc = {k: v for k, v in metrics.items() if k != "flights"} if "flights" in metrics else {}
     doc.update({
         "generated_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
@@ -548,10 +639,14 @@ def paper_table_text(metrics: Mapping) -> str:
 
 def paper_table_rich(metrics: Mapping, title: str = "PRMSE [m] and improvement over the EKF"):
     """The paper-style table as a :class:`rich.table.Table` (best values in bold)."""
+    return table_rich(paper_table(metrics), title)
+
+
+def table_rich(t: Table, title: str):
+    """Any report table as a :class:`rich.table.Table` (best values in bold)."""
     from rich.markup import escape
     from rich.table import Table as RichTable
 
-    t = paper_table(metrics)
     rt = RichTable(title=escape(title))  # "[m]" would otherwise be read as markup
     for j, h in enumerate(t.header):
         rt.add_column(escape(h), justify="left" if j < 2 else "right")
