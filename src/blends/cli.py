@@ -58,6 +58,15 @@ def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
     Console(width=max(120, Console().width)).print(paper_table_rich(metrics, title=title))
 
 
+def _print_outage_table(metrics):
+    from rich.console import Console
+
+    from blends.evaluation.report import outage_table, table_rich
+
+    Console(width=max(120, Console().width)).print(
+        table_rich(outage_table(metrics), "Inside the outages: PRMSE and horizontal error [m]"))
+
+
 @cli.command("filter")
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -102,6 +111,8 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
 def _report_job(console, job):
     if job.metrics is not None:
         _print_table({"flights": {job.flight.name: job.metrics}})
+        if job.metrics.get("outages"):
+            _print_outage_table({"flights": {job.flight.name: job.metrics}})
     for name, path in job.paths.items():
         console.print(f"{name:>6}: {path}  ({job.timings.get(name, 0.0):.2f} s)")
     for warning in job.classical.forward.alignment.warnings:
@@ -210,12 +221,15 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
 @cli.command("smooth")
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--model", "model_dir", required=True, type=click.Path(exists=True,
-                                                                     file_okay=False))
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+                                                                     file_okay=False),
+              help="BLENDS checkpoint folder (from blends train).")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for ekf.csv, tfs.csv, rtss.csv, blends.csv and summary.json.")
 @click.option("--outage", "outages", multiple=True, metavar="START:DURATION",
               help="Withhold GNSS from START for DURATION seconds after the first IMU "
                    "sample; repeatable.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units).")
 @click.option("--imu-rate", is_flag=True,
               help="Write the trajectories at the IMU sample times (default: record epochs).")
 def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
@@ -258,7 +272,9 @@ def _csv_floats(text, what):
 @click.option("--model", "model_dir", default=None, type=click.Path(exists=True,
                                                                     file_okay=False),
               help="BLENDS checkpoint; without it only EKF, TFS and RTSS are evaluated.")
-@click.option("--out", "report_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--out", "report_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for report.html, report.md, map.html, metrics.json, figures and "
+                   "the trajectories.")
 @click.option("--runs", default=None, metavar="RUNS",
               help="Comma-separated run names (default: the campaign's test split, or all).")
 @click.option("--monte-carlo", "monte_carlo", type=int, default=None,
@@ -268,7 +284,8 @@ def _csv_floats(text, what):
 @click.option("--oracle-data", default=None, type=click.Path(exists=True, file_okay=False),
               help="The oracle variant of the same campaign, shown as the accuracy bound.")
 @click.option("--seed", type=int, default=None, help="Seed of the outage placements.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units).")
 def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_lengths,
                      oracle_data, seed, config_file):
     """Evaluate on flights with ground truth: paper protocol, Monte Carlo, report."""
@@ -308,11 +325,14 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
 
 @cli.command("demo")
 @click.option("--out", "out_dir", default="runs/demo", show_default=True,
-              type=click.Path(file_okay=False))
+              type=click.Path(file_okay=False),
+              help="Folder for the campaign, its oracle twin, the model and the report.")
 @click.option("--seed", type=int, default=None, help="Simulator seed (default from config).")
 @click.option("--quick", is_flag=True,
-              help="Small campaign, few epochs and placements: about two minutes.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+              help="Small campaign, 8 epochs, 2 placements of 10 s outages: about 3 minutes "
+                   "on a 2-core machine.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units).")
 def demo_command(out_dir, seed, quick, config_file):
     """The whole experiment on the built-in simulated campaign, with the report."""
     from rich.console import Console

@@ -63,8 +63,12 @@ def _stride(n: int) -> int:
 
 def _style(method: str) -> dict:
     kw = line_kw(method)
-    dash = _DASH.get(kw["ls"], "longdashdot") if isinstance(kw["ls"], str) else "dot"
-    return {"color": kw["color"], "dash": dash, "width": 1.6 * kw["lw"]}
+    width = 1.6 * kw["lw"]
+    if isinstance(kw["ls"], str):
+        dash = _DASH.get(kw["ls"], "longdashdot")
+    else:  # matplotlib's (offset, (on, off, ...)) in line widths -> plotly's pixel list
+        dash = ",".join(f"{v * width:g}px" for v in kw["ls"][1])
+    return {"color": kw["color"], "dash": dash, "width": width}
 
 
 def _hover(cols: Mapping[str, np.ndarray], t0: float, sel, with_sigma: bool) -> list[str]:

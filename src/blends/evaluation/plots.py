@@ -47,7 +47,7 @@ def color(method: str) -> str:
 
 # Methods that often coincide get different dash patterns and widths: the TFS is drawn
 # wide and underneath, the RTSS dashed and narrow on top, so both stay visible.
-_LINES = {"truth": ("-", 2.2), "ekf": ("-", 1.1), "tfs": ("-", 2.6), "rtss": ("--", 1.2),
+_LINES = {"truth": ("-", 2.2), "ekf": ("-", 1.1), "tfs": ("-", 2.6), "rtss": ((0, (4, 2)), 1.5),
           "blends": ("-", 1.4), "offset": ("-.", 1.3), "px4": (":", 1.6),
           "tfs_oracle": ((0, (1, 1.5)), 1.3)}
 _EXTRA_LINES = ("-.", ":", (0, (5, 1, 1, 1)), (0, (3, 1, 1, 1, 1, 1)))
@@ -294,10 +294,10 @@ def plot_outage_error_vs_length(errors: Mapping[float, Mapping[str, Sequence[flo
     """
     lengths = sorted(float(k) for k in errors)
     methods = ordered({m for v in errors.values() for m in v})
-    fig = _figure(8, 5)
+    fig = _figure(9, 5)
     ax = fig.subplots()
-    step = min(np.diff(lengths)) if len(lengths) > 1 else max(lengths[0] if lengths else 1, 1)
-    offset = 0.04 * step
+    span = max(lengths) if lengths else 1.0
+    offset = 0.012 * span  # methods side by side at each length
     n_max = 0
     for i, m in enumerate(methods):
         xs, mid, lo, hi = [], [], [], []
@@ -322,11 +322,14 @@ def plot_outage_error_vs_length(errors: Mapping[float, Mapping[str, Sequence[flo
             ax.errorbar(xs, mid, yerr=[lo, hi], marker="o", capsize=4, **kw)
     ax.set_yscale("log")
     ax.set_xticks(lengths, [f"{L:g}" for L in lengths])
+    if lengths:
+        pad = 0.08 * span + offset * len(methods)
+        ax.set_xlim(min(lengths) - pad, max(lengths) + pad)
     ax.set_xlabel("Outage length [s]")
     ax.set_ylabel(ylabel + " (log scale)")
     ax.grid(alpha=0.3, which="both")
     if methods:
-        ax.legend(loc="upper left", fontsize=9)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=9)
     ax.set_title((title or "Error inside the outage against its length")
                  + f"\nmarker: median over up to {n_max} placements; bar: 10th-90th "
                    "percentile; dots: single placements", fontsize=10)
