@@ -113,6 +113,11 @@ def _report_job(console, job):
         _print_table({"flights": {job.flight.name: job.metrics}})
         if job.metrics.get("outages"):
             _print_outage_table({"flights": {job.flight.name: job.metrics}})
+    sep = job.summary.get("separation")
+    if sep:
+        console.print("forward/backward separation outside ±3σ: " + ", ".join(
+            f"{a.upper()} {100 * sep[a]['fraction_outside']:.1f} %" for a in "ned"
+            if sep[a]["fraction_outside"] is not None) + " of epochs (consistent: ~0.3 %)")
     for name, path in job.paths.items():
         console.print(f"{name:>6}: {path}  ({job.timings.get(name, 0.0):.2f} s)")
     for warning in job.classical.forward.alignment.warnings:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from blends.config import Config, to_dict
 from blends.data.flight import Flight
+from blends.evaluation.separation import forward_backward_separation, separation_summary
 from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
 from blends.navigation.records import Trajectory
 from blends.pipeline import ClassicalResult, run_classical
@@ -72,6 +73,9 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
     paths = write_trajectory_csvs(out, trajectories, flight.ref,
                                   flight.imu.t if imu_rate else None)
     summary = flight_summary(flight, classical, timings, config, metrics)
+    if classical.backward is not None:  # the truth-free check of the two filters
+        summary["separation"] = separation_summary(forward_backward_separation(
+            classical.forward.records, classical.backward, flight.ref))
     with atomic_open(out / "summary.json", "w") as fh:
         json.dump(summary, fh, indent=2, default=float)
     return JobResult(flight, classical, trajectories, timings, metrics, summary, paths)

@@ -1,0 +1,104 @@
+"""What a first-time user meets on the command line: help, progress in logs, the
+headline outage placement, and the README's library example."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import re
+from pathlib import Path
+
+import click
+import pytest
+from click.testing import CliRunner
+from conftest import INSANE_FIXTURE
+from rich.console import Console
+
+from blends import experiment
+from blends.cli import cli
+from blends.config import Config
+from blends.data.insane import load_insane
+from blends.progress import StageProgress
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_every_option_of_every_command_has_help():
+    missing = [f"{name} {opt.opts[0]}" for name, cmd in cli.commands.items()
+               for opt in cmd.params
+               if isinstance(opt, click.Option) and not (opt.help or "").strip()]
+    assert not missing
+
+
+def test_progress_is_one_line_per_stage_when_not_a_terminal():
+    buf = io.StringIO()
+    console = Console(file=buf, force_terminal=False, width=100)
+    with StageProgress(console, "loading") as progress:
+        progress("forward filter")
+        progress("forward filter")  # repeated: not printed twice
+        progress("backward filter")
+    lines = buf.getvalue().splitlines()
+    assert [re.sub(r"^\[\s*[\d.]+ s\] ", "", x) for x in lines] == [
+        "loading", "forward filter", "backward filter"]
+
+
+def test_filter_logs_its_stages_and_the_in_outage_figures(tmp_path):
+    res = CliRunner().invoke(cli, ["filter", str(INSANE_FIXTURE / "mars_fx"), "--out",
+                                   str(tmp_path), "--outage", "2:1.5"])
+    assert res.exit_code == 0, res.output
+    for stage in ("forward filter", "backward filter", "two-filter smoother", "RTS smoother"):
+        assert re.search(rf"\[\s*[\d.]+ s\] mars_fx: {stage}", res.output), stage
+    assert "Inside the outages" in res.output and "outage end [m]" in res.output
+    assert "forward/backward separation outside ±3σ: N" in res.output
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert 0.0 <= summary["separation"]["e"]["fraction_outside"] <= 1.0
+
+
+class _NoFigures:
+    """Stands in for the plots module: the placement, not the pictures, is under test."""
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: Path("missing.png")
+
+
+def test_the_evaluation_outage_does_not_depend_on_the_monte_carlo_count(tmp_path,
+                                                                        monkeypatch):
+    monkeypatch.setattr(experiment, "plots", _NoFigures())
+    monkeypatch.setattr(experiment, "write_map_page", lambda *args, **kwargs: None)
+    base = load_insane(INSANE_FIXTURE / "mars_fx")
+    flights = [base, dataclasses.replace(base, name="mars_fy")]
+    config = Config()
+    config = dataclasses.replace(config, experiment=dataclasses.replace(
+        config.experiment, test_outage_s=1.0, outage_margin_s=1.0, outage_lengths_s=(1.0,)))
+    placed = {}
+    for n_mc in (0, 3):
+        result = experiment.evaluate_flights(flights, None, config, tmp_path / f"mc{n_mc}",
+                                             monte_carlo=n_mc)
+        placed[n_mc] = {name: fm["outages"] for name, fm in result["flights"].items()}
+        assert "evaluation_s" in result["timings_s"] and "warm_up_s" in result["timings_s"]
+    assert placed[0] == placed[3]
+    assert placed[0]["mars_fx"] != placed[0]["mars_fy"]  # each flight has its own stream
+
+
+def readme_library_example() -> str:
+    text = README.read_text()
+    section = text[text.index("## Library"):]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_readme_library_example_runs_verbatim(tmp_path, monkeypatch, capsys):
+    from blends.data.simulator import simulate_campaign
+
+    code = readme_library_example()
+    assert "runs/sim/mars_12" in code and "radians" in code.lower()
+    simulate_campaign(tmp_path / "runs" / "sim", Config(), quick=True, flights="mars_12")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert re.search(r"TFS: \d+ epochs", out) and re.search(r"EKF: \d+ records", out)
+
+
+@pytest.mark.parametrize("needle", ["disk", "blends demo --quick"])
+def test_readme_says_how_long_the_quick_demo_takes_and_how_much_disk(needle):
+    assert needle in README.read_text()
