@@ -108,6 +108,15 @@ def _print_table(metrics, title="PRMSE [m] and improvement over the EKF"):
     Console(width=max(120, Console().width)).print(paper_table_rich(metrics, title=title))
 
 
+def _print_outage_table(metrics):
+    from rich.console import Console
+
+    from blends.evaluation.report import outage_table, table_rich
+
+    Console(width=max(120, Console().width)).print(
+        table_rich(outage_table(metrics), "Inside the outages: PRMSE and horizontal error [m]"))
+
+
 @cli.command("filter")
 @click.argument("run_dir", type=click.Path(exists=True))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -130,6 +139,7 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
     from rich.console import Console
 
     from blends.pipeline import CLASSICAL_METHODS, absolute_outages
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -144,9 +154,9 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
         intervals = absolute_outages(flight, _parse_outages(outages))
     except ValueError as exc:
         raise UserError(str(exc)) from exc
-    with console.status("loading") as status:
+    with StageProgress(console, f"{flight.name}: loaded") as progress:
         job = _run_job(flight, config, out_dir, intervals, wanted, imu_rate=imu_rate,
-                       progress=lambda msg: status.update(f"{flight.name}: {msg}"))
+                       progress=lambda msg: progress(f"{flight.name}: {msg}"))
     _report_job(console, job, force)
 
 
@@ -155,6 +165,13 @@ def _report_job(console, job, force):
 
     if job.metrics is not None:
         _print_table({"flights": {job.flight.name: job.metrics}})
+        if job.metrics.get("outages"):
+            _print_outage_table({"flights": {job.flight.name: job.metrics}})
+    sep = job.summary.get("separation")
+    if sep:
+        console.print("forward/backward separation outside ±3σ: " + ", ".join(
+            f"{a.upper()} {100 * sep[a]['fraction_outside']:.1f} %" for a in "ned"
+            if sep[a]["fraction_outside"] is not None) + " of epochs (consistent: ~0.3 %)")
     for name, path in job.paths.items():
         console.print(f"{name:>6}: {path}  ({job.timings.get(name, 0.0):.2f} s)")
     quality = job.summary["quality"]
@@ -282,10 +299,10 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
     import time
 
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from blends.data.simulator import campaign_plans, simulate_campaign
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -294,14 +311,11 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
     except ValueError as exc:
         raise UserError(f"--{exc}" if str(exc).startswith("flights:") else str(exc)) from exc
     start = time.perf_counter()
-    with Progress(TextColumn("{task.description}"), BarColumn(),
-                  TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
-                  console=console, transient=True) as bar:
-        task = bar.add_task("simulating", total=n)
+    with StageProgress(console, f"simulating {n} flights") as stage:
 
         def progress(done, total, name):
-            bar.update(task, completed=done,
-                       description=f"simulating {name}" if name else "done")
+            if name:
+                stage(f"simulating {name} ({done + 1}/{total})")
 
         try:
             manifest = simulate_campaign(out_dir, config, seed=seed, flights=flights,
@@ -355,6 +369,8 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
     """Train BLENDS on INSANE run folders (outages inserted, filters cached)."""
     from rich.console import Console
 
+    from blends.progress import StageProgress
+
     console = Console(stderr=True)
     config = _load_config(config_file)
     _check_out(model_dir, data_dir, overwrite=overwrite)
@@ -362,11 +378,11 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
 
     split = lambda v: [r.strip() for r in v.split(",") if r.strip()] if v else None  # noqa: E731
     try:
-        with console.status("preparing") as status:
+        with StageProgress(console, "preparing") as progress:
             result, info = train_campaign(
                 data_dir, model_dir, config, split(train_runs), split(val_runs),
-                progress=lambda msg: status.update(msg),
-                epoch_progress=_epoch_printer(console), jobs=jobs, scheduler=scheduler)
+                progress=progress, epoch_progress=_epoch_printer(console), jobs=jobs,
+                scheduler=scheduler)
     except (ValueError, FileNotFoundError, ImportError, *_user_errors()) as exc:
         raise UserError(str(exc)) from exc
     console.print(f"best epoch {info['best_epoch']} (val loss {info['best_val_loss']:.4f}); "
@@ -377,12 +393,15 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
 @cli.command("smooth")
 @click.argument("run_dir", type=click.Path(exists=True))
 @click.option("--model", "model_dir", required=True, type=click.Path(exists=True,
-                                                                     file_okay=False))
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+                                                                     file_okay=False),
+              help="BLENDS checkpoint folder (from blends train).")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for ekf.csv, tfs.csv, rtss.csv, blends.csv and summary.json.")
 @click.option("--outage", "outages", multiple=True, metavar="START:DURATION",
               help="Withhold GNSS from START for DURATION seconds after the first IMU "
                    "sample; repeatable.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units).")
 @click.option("--imu-rate", is_flag=True,
               help="Write the trajectories at the IMU sample times (default: record epochs).")
 @click.option("--force", is_flag=True, help="Exit 0 even when the quality verdict fails.")
@@ -396,6 +415,7 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate, 
     from blends.experiment import filter_config_mismatch, load_model
     from blends.learning.checkpoint import CheckpointError
     from blends.pipeline import absolute_outages
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -417,8 +437,9 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate, 
         intervals = absolute_outages(flight, _parse_outages(outages))
     except ValueError as exc:
         raise UserError(str(exc)) from exc
-    with console.status(f"{flight.name}: smoothing"):
-        job = _run_job(flight, config, out_dir, intervals, model=model, imu_rate=imu_rate)
+    with StageProgress(console, f"{flight.name}: loaded") as progress:
+        job = _run_job(flight, config, out_dir, intervals, model=model, imu_rate=imu_rate,
+                       progress=lambda msg: progress(f"{flight.name}: {msg}"))
     _report_job(console, job, force)
 
 
@@ -434,7 +455,9 @@ def _csv_floats(text, what):
 @click.option("--model", "model_dir", default=None, type=click.Path(exists=True,
                                                                     file_okay=False),
               help="BLENDS checkpoint; without it only EKF, TFS and RTSS are evaluated.")
-@click.option("--out", "report_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--out", "report_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for report.html, report.md, map.html, metrics.json, figures and "
+                   "the trajectories.")
 @click.option("--runs", default=None, metavar="RUNS",
               help="Comma-separated run names (default: the campaign's test split, or all).")
 @click.option("--monte-carlo", "monte_carlo", type=int, default=None,
@@ -444,7 +467,8 @@ def _csv_floats(text, what):
 @click.option("--oracle-data", default=None, type=click.Path(exists=True, file_okay=False),
               help="The oracle variant of the same campaign, shown as the accuracy bound.")
 @click.option("--seed", type=int, default=None, help="Seed of the outage placements.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units).")
 @click.option("--force", is_flag=True, help="Exit 0 even when a flight's verdict fails.")
 def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_lengths,
                      oracle_data, seed, config_file, force):
@@ -455,6 +479,7 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     from blends.experiment import campaign_runs, evaluate_flights, load_flights, load_model
     from blends.learning.checkpoint import CheckpointError
     from blends.outputs import output_set
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -480,11 +505,11 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     oracle = {}
     if oracle_data:
         oracle = {f.name: f for f in load_flights(campaign_runs(oracle_data), names)}
-    with console.status("evaluating") as status, output_set(report_dir) as stage:
+    with StageProgress(console, "evaluating") as progress, output_set(report_dir) as stage:
         try:
             result = evaluate_flights(flights, model, config, stage, oracle_flights=oracle,
                                       monte_carlo=monte_carlo, outage_lengths=lengths,
-                                      seed=seed, progress=lambda msg: status.update(msg))
+                                      seed=seed, progress=progress)
         except _user_errors() as exc:
             raise UserError(str(exc)) from exc
     _print_table(result)
@@ -499,26 +524,52 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
 
 @cli.command("demo")
 @click.option("--out", "out_dir", default="runs/demo", show_default=True,
-              type=click.Path(file_okay=False))
+              type=click.Path(file_okay=False),
+              help="Folder for the campaign, its oracle twin, the model and the report.")
 @click.option("--seed", type=int, default=None, help="Simulator seed (default from config).")
 @click.option("--quick", is_flag=True,
-              help="Small campaign, few epochs and placements: about two minutes.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+              help="Small campaign, 8 epochs, 2 placements of 10 s outages: about 3 minutes "
+                   "on a 2-core machine.")
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units).")
 def demo_command(out_dir, seed, quick, config_file):
     """The whole experiment on the built-in simulated campaign, with the report."""
     from rich.console import Console
 
     from blends.experiment import run_demo
+    from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
-    with console.status("demo") as status:
-        result = run_demo(out_dir, config, seed=seed, quick=quick,
-                          progress=lambda msg: status.update(msg),
+    with StageProgress(console, "demo") as progress:
+        result = run_demo(out_dir, config, seed=seed, quick=quick, progress=progress,
                           epoch_progress=_epoch_printer(console))
     _print_table(result["metrics"])
     for line in result["summary_lines"]:
         console.print(line)
+
+
+@cli.command("export")
+@click.argument("result_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--format", "fmt", required=True,
+              type=click.Choice(["kml", "gpx", "geojson", "tum", "csv"]),
+              help="gpx/kml: WGS-84 tracks; geojson: LineStrings; tum: one <method>.tum per "
+                   "method (ENU, body FLU, for evo); csv: one combined file.")
+@click.option("--out", "out_dir", default=None, type=click.Path(file_okay=False),
+              help="Folder for the export (default: RESULT_DIR).")
+@click.option("--methods", default=None, metavar="NAMES",
+              help="Comma-separated methods to export (default: every trajectory CSV).")
+def export_command(result_dir, fmt, out_dir, methods):
+    """Export the trajectory CSVs of a result folder for mapping tools and evo."""
+    from blends.evaluation.exports import ExportError, export
+
+    wanted = [m.strip() for m in methods.split(",") if m.strip()] if methods else None
+    try:
+        paths = export(result_dir, fmt, out_dir, wanted)
+    except ExportError as exc:
+        raise UserError(str(exc)) from exc
+    for path in paths:
+        click.echo(str(path))
 
 
 def main() -> None:
