@@ -69,3 +69,22 @@ def test_filter_shows_the_dropped_truncated_line_on_the_console(insane_run, tmp_
                                    "--methods", "ekf"])
     assert res.exit_code == 0, res.output
     assert f"warning: px4_imu.csv, line {lines}: the last line was cut off" in res.output
+
+
+def test_filter_command_imports_neither_torch_nor_scipy_stats(tmp_path):
+    """The whole-process cost: blends filter must not pay for torch or scipy.stats."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from blends.cli import cli\n"
+            f"sys.argv = ['blends', 'filter', {str(INSANE_FIXTURE / 'mars_fx')!r}, '--out', "
+            f"{str(tmp_path)!r}]\n"
+            "try:\n    cli()\nexcept SystemExit as exc:\n    assert not exc.code, exc.code\n"
+            "print(sorted(m for m in ('torch', 'scipy.stats', 'matplotlib') "
+            "if m in sys.modules))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == "[]"
+    assert (tmp_path / "summary.json").exists()  # the metrics (truth) path ran too

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -24,17 +25,23 @@ from blends.data.insane import find_runs, load_campaign
 from blends.data.plausibility import require_plausible
 from blends.data.runs import load_run
 from blends.evaluation import plots
+from blends.evaluation.map_page import FlightTracks, truth_columns, write_map_page
 from blends.evaluation.metrics import (
     compute_series,
-    drift_by_length,
     evaluate_methods,
+    outage_error_by_length,
     run_values,
     summarize_outage_lengths,
     summarize_runs,
     to_jsonable,
 )
 from blends.evaluation.report import write_report
-from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
+from blends.evaluation.separation import forward_backward_separation, separation_summary
+from blends.evaluation.trajectory_io import (
+    atomic_open,
+    trajectory_columns,
+    write_trajectory_csvs,
+)
 from blends.learning.checkpoint import load_checkpoint
 from blends.learning.dataset import BlendsSample
 from blends.learning.network import BlendsModel
@@ -142,14 +149,42 @@ def validation_outages(flight: Flight, config: Config, rng: np.random.Generator)
             if flight.duration_s >= L + 2 * exp.outage_margin_s] or [[]]
 
 
+def campaign_samples(train_flights: Sequence[Flight], val_flights: Sequence[Flight],
+                     config: Config, rng: np.random.Generator, progress: Progress = _quiet,
+                     *, jobs: int | None = None, scheduler=None
+                     ) -> tuple[list[BlendsSample], list[BlendsSample]]:
+    """Training and validation samples, one task per flight with ``jobs`` or ``scheduler``
+    (see :mod:`blends.batch`), else in this process; the same samples either way."""
+    # Outages drawn here, in flight order, so the samples do not depend on the workers.
+    work = ([(f, config, training_outages(f, config, rng)) for f in train_flights]
+            + [(f, config, validation_outages(f, config, rng)) for f in val_flights])
+    if jobs is None and scheduler is None:
+        per_flight = []
+        for args in work:
+            progress(f"filters on flight {args[0].name}")
+            per_flight.append(flight_samples(*args))
+    else:
+        from blends.batch import map_ordered
+
+        progress(f"filters on {len(work)} flights in parallel")
+        per_flight = map_ordered(flight_samples, work, jobs=jobs, scheduler=scheduler)
+    n_train = len(train_flights)
+    return ([s for samples in per_flight[:n_train] for s in samples],
+            [s for samples in per_flight[n_train:] for s in samples])
+
+
 def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
                    train_runs: Sequence[str] | None = None, val_runs: Sequence[str] | None = None,
                    progress: Progress = _quiet,
-                   epoch_progress: Callable[[int, float, float], None] | None = None
-                   ) -> tuple[TrainResult, dict]:
+                   epoch_progress: Callable[[int, float, float], None] | None = None,
+                   jobs: int | None = None, scheduler=None) -> tuple[TrainResult, dict]:
     """Train BLENDS on a campaign's training flights; the best checkpoint and
     training.json go to out_dir as one set (replacing what was there: the caller decides
-    whether that is allowed)."""
+    whether that is allowed).
+
+    With ``jobs`` (worker processes) or ``scheduler`` (a Dask address) the samples of the
+    flights are built in parallel, one task per flight; they equal the serial ones.
+    """
     runs = campaign_runs(data_dir)
     train_names = list(train_runs or runs.splits["train"])
     val_names = list(val_runs or runs.splits["val"])
@@ -158,20 +193,17 @@ def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
     rng = np.random.default_rng(config.experiment.seed)
     with output_set(out_dir) as stage:
         result, info = _train_into(stage, runs, train_names, val_names, config, rng, progress,
-                                   epoch_progress)
+                                   epoch_progress, jobs, scheduler)
     return dataclasses.replace(result, checkpoint=Path(out_dir)), info
 
 
-def _train_into(out_dir, runs, train_names, val_names, config, rng, progress, epoch_progress):
+def _train_into(out_dir, runs, train_names, val_names, config, rng, progress, epoch_progress,
+                jobs, scheduler):
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    train_samples, val_samples = [], []
-    for name, flight in zip(train_names, load_flights(runs, train_names), strict=True):
-        progress(f"filters on training flight {name}")
-        train_samples += flight_samples(flight, config, training_outages(flight, config, rng))
-    for name, flight in zip(val_names, load_flights(runs, val_names), strict=True):
-        progress(f"filters on validation flight {name}")
-        val_samples += flight_samples(flight, config, validation_outages(flight, config, rng))
+    train_samples, val_samples = campaign_samples(
+        load_flights(runs, train_names), load_flights(runs, val_names), config, rng,
+        progress, jobs=jobs, scheduler=scheduler)
     timings["samples_s"] = time.perf_counter() - start
     progress(f"training on {len(train_samples)} samples ({len(val_samples)} validation)")
     result = train(train_samples, val_samples, config, out_dir=out_dir,
@@ -203,13 +235,15 @@ class SmoothedFlight:
 
 
 def smooth_flight(flight: Flight, model: BlendsModel | None, config: Config,
-                  outages: Sequence[tuple[float, float]]) -> SmoothedFlight:
+                  outages: Sequence[tuple[float, float]],
+                  progress: Progress = _quiet) -> SmoothedFlight:
     """EKF, TFS, RTSS and (with a model) BLENDS on one flight with the outages applied."""
-    result = run_classical(flight, config.filter, outages)
+    result = run_classical(flight, config.filter, outages, progress=progress)
     sample = build_sample(result)
     trajectories = dict(result.trajectories)
     timings = dict(result.timings)
     if model is not None:
+        progress("BLENDS")
         start = time.perf_counter()
         dx_s, P_s = predict(model, sample)
         trajectories["blends"] = blends_trajectory(sample, dx_s, P_s)
@@ -228,6 +262,21 @@ def _oracle_tfs(oracle_flight: Flight | None, config: Config, outages) -> Trajec
     return dataclasses.replace(tr, method="tfs_oracle")
 
 
+def paper_outage_rng(seed: int, flight: Flight) -> np.random.Generator:
+    """The generator of a flight's single evaluation outage: its own stream, from the seed
+    and the flight's name, so the headline table does not change with the Monte Carlo
+    count or with the other flights evaluated beside it."""
+    return np.random.default_rng([seed, zlib.crc32(flight.name.encode())])
+
+
+def warm_up(flight: Flight, model: BlendsModel | None, config: Config) -> float:
+    """One untimed pass of the whole chain, so the numba kernels' compile (or cache load)
+    and torch's first call are not charged to the first method timed; returns seconds."""
+    start = time.perf_counter()
+    smooth_flight(flight, model, config, ())
+    return time.perf_counter() - start
+
+
 def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, config: Config,
                      report_dir: str | Path, *, oracle_flights: dict[str, Flight] | None = None,
                      monte_carlo: int | None = None,
@@ -238,7 +287,9 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     exp = config.experiment
     n_mc = exp.monte_carlo if monte_carlo is None else monte_carlo
     lengths = tuple(exp.outage_lengths_s if outage_lengths is None else outage_lengths)
-    rng = np.random.default_rng(exp.seed if seed is None else seed)
+    seed = exp.seed if seed is None else seed
+    rng = np.random.default_rng(seed)  # the Monte Carlo placements
+    start_all = time.perf_counter()
     report_dir = Path(report_dir)
     fig_dir = report_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -247,10 +298,15 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     mc_runs: dict[str, list] = {}
     quality: dict[str, dict] = {}
     runs_by_length: dict[float, list] = {float(L): [] for L in lengths}
+    map_tracks = []
+    if flights:
+        progress("warming up (numba kernels, first BLENDS call)")
+        timings["warm_up_s"] = warm_up(flights[0], model, config)
     for flight in flights:
         # The seed paper's protocol: one outage at a random place.
         progress(f"{flight.name}: paper protocol")
-        outages = random_outages(flight, 1, exp.test_outage_s, rng, exp.outage_margin_s)
+        outages = random_outages(flight, 1, exp.test_outage_s,
+                                 paper_outage_rng(seed, flight), exp.outage_margin_s)
         smoothed = smooth_flight(flight, model, config, outages)
         quality[flight.name] = assemble_quality(smoothed.classical, require_plausible(flight),
                                                 config.filter.gating_probability)
@@ -267,6 +323,10 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
         timings[flight.name] = smoothed.timings
         t0 = flight.t0
         base = fig_dir / flight.name
+        map_tracks.append(FlightTracks(
+            flight.name, t0, {m: trajectory_columns(tr, flight.ref)
+                              for m, tr in trajectories.items()},
+            truth_columns(flight), outages))
         figures[f"{flight.name}: trajectories"] = plots.plot_trajectory(
             flight, trajectories, outages, f"{base}_trajectory.png")
         figures[f"{flight.name}: PRMSE improvement over the EKF"] = \
@@ -281,6 +341,13 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
                                        methods=[m for m in trajectories if m != "tfs_oracle"])
         figures[f"{flight.name}: NEES"] = plots.plot_nees(
             series, f"{base}_nees.png", t0=t0, outages=outages, flight_name=flight.name)
+        if smoothed.classical.backward is not None:
+            separation = forward_backward_separation(
+                smoothed.classical.forward.records, smoothed.classical.backward, flight.ref)
+            metrics_flights[flight.name]["separation"] = separation_summary(separation)
+            figures[f"{flight.name}: forward/backward separation"] = plots.plot_separation(
+                separation, f"{base}_separation.png", t0=t0, outages=outages,
+                flight_name=flight.name)
 
         # Beyond the paper: Monte Carlo placements for each outage length.
         for length in lengths:
@@ -302,12 +369,11 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     monte_carlo_summary = {name: summarize_runs(r) for name, r in mc_runs.items() if r}
     length_summary = summarize_outage_lengths({L: r for L, r in runs_by_length.items() if r})
     if any(runs_by_length.values()):
-        figures["Maximum horizontal drift against outage length"] = \
-            plots.plot_drift_vs_outage_length(
-                drift_by_length({L: r for L, r in runs_by_length.items() if r}),
-                fig_dir / "drift_vs_length.png",
-                ylabel="max horizontal error in outage [m]",
-                title="Drift against outage length (Monte Carlo)")
+        figures["Maximum horizontal error inside the outage against its length"] = \
+            plots.plot_outage_error_vs_length(
+                outage_error_by_length({L: r for L, r in runs_by_length.items() if r}),
+                fig_dir / "outage_error_vs_length.png",
+                title="Maximum horizontal error inside the outage (Monte Carlo)")
     for name, r in mc_runs.items():
         figures[f"{name}: Monte Carlo 3D PRMSE"] = plots.plot_monte_carlo(
             run_values(r, "prmse_3d"), fig_dir / f"{name}_monte_carlo.png",
@@ -315,9 +381,14 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
                                           f"{exp.test_outage_s:g} s outage", flight_name=name)
     metrics = {"flights": metrics_flights}
     feature_set = model.config.feature_set if model is not None else None
+    progress("writing the report and the map page")
+    write_map_page(report_dir / "map.html", map_tracks)
+    # Everything above, this call included (the report itself takes well under a second).
+    timings["evaluation_s"] = time.perf_counter() - start_all
     write_report(report_dir, metrics, figures, to_dict(config), monte_carlo=monte_carlo_summary,
                  outage_lengths=length_summary, timings=timings, feature_set=feature_set,
-                 notes=tuple(notes))
+                 notes=tuple(notes),
+                 links={"Interactive map of the trajectories (map.html)": "map.html"})
     return {"flights": metrics_flights, "monte_carlo": monte_carlo_summary,
             "outage_lengths": length_summary, "timings_s": timings, "quality": quality}
 
@@ -406,7 +477,6 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
     test_names = runs.splits["test"]
     flights = load_flights(runs, test_names)
     oracle = {f.name: f for f in load_flights(campaign_runs(oracle_dir), test_names)}
-    start = time.perf_counter()
     notes = (f"Training: {info['n_train_samples']} samples from {len(info['train_runs'])} "
              f"flights, best epoch {info['best_epoch']}, labels: "
              f"{config.experiment.label_source}.",
@@ -416,7 +486,7 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
     metrics = evaluate_flights(flights, result.model, config, out / "report",
                                oracle_flights=oracle, extra_timings=timings, notes=notes,
                                progress=progress)
-    timings["evaluation_s"] = time.perf_counter() - start
+    timings["evaluation_s"] = metrics["timings_s"]["evaluation_s"]
     lines = [f"report: {out / 'report' / 'report.html'} (and report.md, metrics.json)",
              "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())]
     for name, fm in metrics["flights"].items():

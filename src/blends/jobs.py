@@ -16,6 +16,7 @@ from pathlib import Path
 from blends.config import Config, to_dict
 from blends.data.flight import Flight
 from blends.data.plausibility import Finding, require_plausible
+from blends.evaluation.separation import forward_backward_separation, separation_summary
 from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
 from blends.navigation.records import Trajectory
 from blends.outputs import output_set
@@ -78,7 +79,7 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
         else:
             from blends.experiment import smooth_flight
 
-            smoothed = smooth_flight(flight, model, config, outages)
+            smoothed = smooth_flight(flight, model, config, outages, progress=progress)
             classical, trajectories = smoothed.classical, smoothed.trajectories
             timings = smoothed.timings
         trajectories.update(flight.peers)  # the source's own estimate (ULog: px4), beside ours
@@ -86,6 +87,9 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
         if flight.truth is not None:
             metrics = evaluate_methods(flight, trajectories, list(outages), timings=timings)
         summary = flight_summary(flight, classical, timings, config, metrics, findings)
+        if classical.backward is not None:  # the truth-free check of the two filters
+            summary["separation"] = separation_summary(forward_backward_separation(
+                classical.forward.records, classical.backward, flight.ref))
         staged = write_trajectory_csvs(stage, trajectories, flight.ref,
                                        flight.imu.t if imu_rate else None)
         with atomic_open(stage / "summary.json", "w") as fh:

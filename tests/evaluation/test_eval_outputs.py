@@ -112,15 +112,16 @@ def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch):
     target = tmp_path / "ekf.csv"
     target.write_text("previous complete file\n")
     calls = {"n": 0}
-    real = TIO._format_row
+    real = TIO._format_rows
 
     def failing(*args):
         calls["n"] += 1
-        if calls["n"] == 5:
+        if calls["n"] == 3:
             raise RuntimeError("disk full")
         return real(*args)
 
-    monkeypatch.setattr(TIO, "_format_row", failing)
+    monkeypatch.setattr(TIO, "FORMAT_BLOCK", 4)  # several blocks: fail after two are written
+    monkeypatch.setattr(TIO, "_format_rows", failing)
     with pytest.raises(RuntimeError, match="disk full"):
         TIO.write_trajectory_csv(target, trs["ekf"], REF)
     assert target.read_text() == "previous complete file\n"
@@ -189,7 +190,7 @@ def test_every_plot_writes_a_png(tmp_path):
         PL.plot_pci(series, tmp_path / "c.png", **kw),
         PL.plot_position_errors(series, tmp_path / "d.png", **kw),
         PL.plot_position_errors(series, tmp_path / "d2.png", methods=["blends"], **kw),
-        PL.plot_drift_vs_outage_length({10.0: {"ekf": [1.0, 2.0], "blends": [0.5, 0.7]},
+        PL.plot_outage_error_vs_length({10.0: {"ekf": [1.0, 2.0], "blends": [0.5, 0.7]},
                                         30.0: {"ekf": [5.0, 7.0], "blends": [2.0]}},
                                        tmp_path / "e.png"),
         PL.plot_nees(series, tmp_path / "f.png", **kw),
