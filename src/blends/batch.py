@@ -154,6 +154,24 @@ def warm_worker() -> None:
     _format_rows(np.array([0.0]), np.zeros((1, 15)))
 
 
+def _exit_with_parent(parent: int, period_s: float = 1.0) -> None:
+    """End this worker when the process that started it is gone (killed batch): orphaned
+    workers would otherwise keep processing, even beside a resumed batch."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _local_worker_init(parent: int) -> None:
+    _exit_with_parent(parent)
+    warm_worker()
+
+
 def _model(model_dir: str | None):
     if model_dir is None:
         return None
@@ -226,7 +244,8 @@ class LocalExecutor:
         for var in _THREAD_VARIABLES:
             os.environ.setdefault(var, "1")
         # spawn: a clean interpreter per worker, whatever threads the parent runs.
-        self._pool = ProcessPoolExecutor(max_workers=jobs, initializer=warm_worker,
+        self._pool = ProcessPoolExecutor(max_workers=jobs, initializer=_local_worker_init,
+                                         initargs=(os.getpid(),),
                                          mp_context=multiprocessing.get_context("spawn"))
         self.workers = jobs
 
