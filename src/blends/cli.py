@@ -148,7 +148,7 @@ def batch_command(root, out_dir, jobs, scheduler, methods, model_dir, config_fil
             console.print(f"[red]failed:[/] {row['flight']}: {row['error']}")
     console.print(f"{result.count('done')} processed, {result.count('skipped')} unchanged "
                   f"(skipped), {result.count('failed')} failed in {result.wall_s:.1f} s "
-                  f"on {result.workers} workers; table: {result.paths['csv']}", soft_wrap=True)
+                  f"on {result.workers} worker(s); table: {result.paths['csv']}", soft_wrap=True)
     if result.count("failed"):
         sys.exit(1)
     if any(r.get("verdict") not in (None, "ok") for r in result.rows):
