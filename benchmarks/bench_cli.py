@@ -72,15 +72,18 @@ print("SPLIT " + json.dumps(split))
 """
 
 
-def _env(cache_dir: Path) -> dict:
-    return {**os.environ, **THREADS, "NUMBA_CACHE_DIR": str(cache_dir)}
+def _env(cache_dir: Path | None) -> dict:
+    """One thread; the given numba cache, or (None) the package's own kernel cache."""
+    env = {**os.environ, **THREADS}
+    env.pop("NUMBA_CACHE_DIR", None)
+    return env if cache_dir is None else {**env, "NUMBA_CACHE_DIR": str(cache_dir)}
 
 
 def _one_core() -> list[str]:
     return ["taskset", "-c", "0"] if shutil.which("taskset") else []
 
 
-def run_command(args: list[str], cache_dir: Path) -> float:
+def run_command(args: list[str], cache_dir: Path | None) -> float:
     start = time.perf_counter()
     # What the installed ``blends`` script runs, with this interpreter.
     subprocess.run(_one_core() + [sys.executable, "-c", "from blends.cli import main; main()"]
@@ -88,7 +91,7 @@ def run_command(args: list[str], cache_dir: Path) -> float:
     return time.perf_counter() - start
 
 
-def profiled_split(args: list[str], cache_dir: Path) -> dict:
+def profiled_split(args: list[str], cache_dir: Path | None) -> dict:
     res = subprocess.run(_one_core() + [sys.executable, "-c", PROFILED, json.dumps(args)],
                          env=_env(cache_dir), check=True, capture_output=True, text=True)
     line = next(x for x in res.stdout.splitlines() if x.startswith("SPLIT "))
@@ -140,6 +143,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--data", type=Path, default=None, help="folder for the simulated runs")
     p.add_argument("--commands", default="filter,smooth")
+    p.add_argument("--no-cold", action="store_true",
+                   help="skip the cold-cache figure (a compile takes minutes on a busy box)")
     args = p.parse_args()
     data = args.data or Path(tempfile.mkdtemp(prefix="bench_cli_"))
     data.mkdir(parents=True, exist_ok=True)
@@ -157,9 +162,13 @@ def main() -> None:
             if command == "smooth":
                 cli_args += ["--model", str(model)]
             with tempfile.TemporaryDirectory(prefix="numba_cold_") as cache:
-                cold = run_command(cli_args, Path(cache))
-                warm = [run_command(cli_args, Path(cache)) for _ in range(args.repeats)]
-                split = profiled_split(cli_args, Path(cache))
+                # --no-cold: the package's own cache (warm after any earlier run); the
+                # first run only makes sure of that and is not shown.
+                cache = None if args.no_cold else Path(cache)
+                first = run_command(cli_args, cache)
+                cold = None if args.no_cold else first
+                warm = [run_command(cli_args, cache) for _ in range(args.repeats)]
+                split = profiled_split(cli_args, cache)
             med = statistics.median(warm)
             target = TARGETS.get((command, duration))
             row = {"command": command, "duration_s": duration, "cold_s": cold,
@@ -168,7 +177,8 @@ def main() -> None:
             results.append(row)
             verdict = "" if target is None else (
                 f" target >= {target:.0f}x: {'met' if duration / med >= target else 'NOT met'}")
-            print(f"blends {command} on {duration / 60:.0f} min: cold {cold:.2f} s, warm "
+            cold_text = "not run" if cold is None else f"{cold:.2f} s"
+            print(f"blends {command} on {duration / 60:.0f} min: cold {cold_text}, warm "
                   f"{med:.2f} s [{min(warm):.2f}] = {duration / med:.0f}x real time;{verdict}")
             print("  split (profiled, s): " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()))
     print(f"load after: {os.getloadavg()[0]:.2f}")
