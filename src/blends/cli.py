@@ -120,6 +120,9 @@ def _report_job(console, job):
             if sep[a]["fraction_outside"] is not None) + " of epochs (consistent: ~0.3 %)")
     for name, path in job.paths.items():
         console.print(f"{name:>6}: {path}  ({job.timings.get(name, 0.0):.2f} s)")
+    if "warm_up_s" in job.timings:
+        console.print(f"(numba kernels compiled or loaded first: {job.timings['warm_up_s']:.1f} "
+                      "s, charged to no method)")
     for warning in job.classical.forward.alignment.warnings:
         console.print(f"[yellow]warning:[/] {warning}")
 

@@ -52,7 +52,7 @@ from blends.learning.samples import (
 )
 from blends.learning.training import TrainResult, predict, train
 from blends.navigation.records import Trajectory
-from blends.pipeline import ClassicalResult, run_classical
+from blends.pipeline import ClassicalResult, run_classical, warm_up_flight
 
 Progress = Callable[[str], None]
 
@@ -230,11 +230,12 @@ def paper_outage_rng(seed: int, flight: Flight) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(flight.name.encode())])
 
 
-def warm_up(flight: Flight, model: BlendsModel | None, config: Config) -> float:
-    """One untimed pass of the whole chain, so the numba kernels' compile (or cache load)
-    and torch's first call are not charged to the first method timed; returns seconds."""
+def warm_up(model: BlendsModel | None, config: Config) -> float:
+    """One pass of the whole chain on a tiny flight, so the numba kernels' compile (or cache
+    load) and torch's first call are not charged to the first method timed; returns the
+    seconds it took."""
     start = time.perf_counter()
-    smooth_flight(flight, model, config, ())
+    smooth_flight(warm_up_flight(), model, config, ())
     return time.perf_counter() - start
 
 
@@ -261,7 +262,7 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     map_tracks = []
     if flights:
         progress("warming up (numba kernels, first BLENDS call)")
-        timings["warm_up_s"] = warm_up(flights[0], model, config)
+        timings["warm_up_s"] = warm_up(model, config)
     for flight in flights:
         # The seed paper's protocol: one outage at a random place.
         progress(f"{flight.name}: paper protocol")

@@ -18,7 +18,7 @@ from blends.data.flight import Flight
 from blends.evaluation.separation import forward_backward_separation, separation_summary
 from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
 from blends.navigation.records import Trajectory
-from blends.pipeline import ClassicalResult, run_classical
+from blends.pipeline import ClassicalResult, run_classical, warm_up_kernels
 
 
 @dataclasses.dataclass
@@ -56,15 +56,20 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
     summary.json into ``out_dir``; ``outages`` are absolute (start, end) times."""
     from blends.evaluation.metrics import evaluate_methods
 
+    report = progress or (lambda _msg: None)
+    report("warming up (numba kernels)")
     if model is None:
+        warm_up_s = warm_up_kernels(config.filter)
         classical = run_classical(flight, config.filter, outages, methods, progress=progress)
         trajectories, timings = dict(classical.trajectories), dict(classical.timings)
     else:
-        from blends.experiment import smooth_flight
+        from blends.experiment import smooth_flight, warm_up
 
+        warm_up_s = warm_up(model, config)
         smoothed = smooth_flight(flight, model, config, outages, progress=progress)
         classical, trajectories = smoothed.classical, smoothed.trajectories
         timings = smoothed.timings
+    timings["warm_up_s"] = warm_up_s  # compile or cache load, charged to no method
     metrics = None
     if flight.truth is not None:
         metrics = evaluate_methods(flight, trajectories, list(outages), timings=timings)

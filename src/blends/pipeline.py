@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from blends.config import FilterConfig
-from blends.data.flight import Flight, PositionFixes
+from blends.data.flight import Flight, ImuData, PositionFixes
 from blends.navigation.filters import ForwardResult, backward_filter, forward_filter
 from blends.navigation.records import FilterRecords, Trajectory
 from blends.navigation.smoothers import rtss, tfs
@@ -98,3 +98,24 @@ def run_classical(flight: Flight, config: FilterConfig, outages: Sequence[Interv
         timings["rtss"] = time.perf_counter() - start
     trajectories = {m: trajectories[m] for m in CLASSICAL_METHODS if m in methods}
     return ClassicalResult(flight, list(outages), forward, backward, trajectories, timings)
+
+
+def warm_up_flight() -> Flight:
+    """Four seconds at rest with a fix every 0.2 s: the smallest flight the whole chain
+    runs on, to compile (or load from the cache) the numba kernels before timing."""
+    t = np.arange(0.0, 4.0, 0.005)
+    imu = ImuData(t, np.zeros((t.size, 3)), np.tile([0.0, 0.0, -9.80665], (t.size, 1)))
+    tf = np.arange(0.1, 4.0, 0.2)
+    n = tf.size
+    ref = (0.5, 0.6, 100.0)
+    fixes = PositionFixes(tf, np.full(n, ref[0]), np.full(n, ref[1]), np.full(n, ref[2]),
+                          np.ones((n, 3)))
+    return Flight("warm-up", imu, fixes, ref)
+
+
+def warm_up_kernels(config: FilterConfig) -> float:
+    """Run the classical chain once on :func:`warm_up_flight`; returns the seconds it took
+    (the kernels' compile or cache load, reported apart from every method's time)."""
+    start = time.perf_counter()
+    run_classical(warm_up_flight(), config)
+    return time.perf_counter() - start

@@ -17,6 +17,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from matplotlib.colors import to_rgb
 
 from blends.evaluation.metrics import method_label, order_methods
 from blends.evaluation.plots import line_kw
@@ -68,7 +69,8 @@ def _style(method: str) -> dict:
         dash = _DASH.get(kw["ls"], "longdashdot")
     else:  # matplotlib's (offset, (on, off, ...)) in line widths -> plotly's pixel list
         dash = ",".join(f"{v * width:g}px" for v in kw["ls"][1])
-    return {"color": kw["color"], "dash": dash, "width": width}
+    r, g, b = (round(255 * c) for c in to_rgb(kw["color"]))
+    return {"color": f"rgba({r},{g},{b},{kw['alpha']})", "dash": dash, "width": width}
 
 
 def _hover(cols: Mapping[str, np.ndarray], t0: float, sel, with_sigma: bool) -> list[str]:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import FuncFormatter, MaxNLocator
 from scipy.stats import chi2
 
 from blends.data.flight import Flight
@@ -65,8 +65,10 @@ def line_kw(method: str, width: float = 1.0) -> dict:
     """Colour, dash, width (scaled by ``width``) and z-order of a method's line: wider
     lines lower, so a narrow line on top of a wide one shows both."""
     lw = _LINES.get(method.lower(), (None, 1.2))[1] * width
+    # The wide TFS line is lighter, so the RTSS dashes drawn over it stand out.
+    alpha = 0.55 if method.lower() == "tfs" else 1.0
     return {"color": color(method), "ls": style(method), "lw": lw, "zorder": 10 - lw,
-            "label": label(method)}
+            "alpha": alpha, "label": label(method)}
 
 
 def has_finite(values) -> bool:
@@ -321,6 +323,11 @@ def plot_outage_error_vs_length(errors: Mapping[float, Mapping[str, Sequence[flo
             kw["lw"] = 1.4
             ax.errorbar(xs, mid, yerr=[lo, hi], marker="o", capsize=4, **kw)
     ax.set_yscale("log")
+    # 0.5, 2, 60 rather than 5x10^-1; minor labels at 2 and 5 only, or they crowd.
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(FuncFormatter(
+        lambda v, _pos: f"{v:g}" if v > 0 and round(v / 10 ** math.floor(math.log10(v)))
+        in (2, 5) else ""))
     ax.set_xticks(lengths, [f"{L:g}" for L in lengths])
     if lengths:
         pad = 0.08 * span + offset * len(methods)
