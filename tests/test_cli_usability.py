@@ -88,16 +88,58 @@ def readme_library_example() -> str:
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
-def test_readme_library_example_runs_verbatim(tmp_path, monkeypatch, capsys):
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory):
+    """A folder holding runs/sim/mars_12, the simulated flight the README names."""
     from blends.data.simulator import simulate_campaign
 
+    root = tmp_path_factory.mktemp("readme")
+    simulate_campaign(root / "runs" / "sim", Config(), quick=True, flights="mars_12")
+    return root
+
+
+def test_readme_library_example_runs_verbatim(sim_root, monkeypatch, capsys):
     code = readme_library_example()
     assert "runs/sim/mars_12" in code and "radians" in code.lower()
-    simulate_campaign(tmp_path / "runs" / "sim", Config(), quick=True, flights="mars_12")
-    monkeypatch.chdir(tmp_path)
+    monkeypatch.chdir(sim_root)
     exec(compile(code, "README.md", "exec"), {})
     out = capsys.readouterr().out
     assert re.search(r"TFS: \d+ epochs", out) and re.search(r"EKF: \d+ records", out)
+
+
+def test_tum_export_matches_the_insane_ground_truth_convention(sim_root, tmp_path):
+    """Our TUM file against the run's own ground truth (ENU, q body FLU -> ENU): a wrong
+    frame or quaternion order would show as tens of degrees."""
+    import numpy as np
+    from evo.core import metrics as evo_metrics
+    from evo.core import sync
+    from evo.core.trajectory import PoseTrajectory3D
+    from evo.tools.file_interface import read_tum_trajectory_file
+
+    from blends.evaluation.exports import export
+    from blends.evaluation.trajectory_io import write_trajectory_csvs
+    from blends.pipeline import run_classical
+
+    run = sim_root / "runs" / "sim" / "mars_12"
+    flight = load_insane(run)
+    result = run_classical(flight, Config().filter, methods=("ekf", "tfs"))
+    write_trajectory_csvs(tmp_path, result.trajectories, flight.ref)
+    export(tmp_path, "tum")
+    gt = np.genfromtxt(run / "mars_12_sensors" / "ground_truth" / "ground_truth_8hz.csv",
+                       delimiter=",", names=True)
+    truth = PoseTrajectory3D(np.column_stack([gt["p_x"], gt["p_y"], gt["p_z"]]),
+                             np.column_stack([gt["q_w"], gt["q_x"], gt["q_y"], gt["q_z"]]),
+                             gt["t"])
+    ref, est = sync.associate_trajectories(truth, read_tum_trajectory_file(
+        str(tmp_path / "tfs.tum")), max_diff=0.01)
+    rmse = {}
+    for rel in (evo_metrics.PoseRelation.translation_part,
+                evo_metrics.PoseRelation.rotation_angle_deg):
+        ape = evo_metrics.APE(rel)
+        ape.process_data((ref, est))
+        rmse[rel] = ape.get_statistic(evo_metrics.StatisticsType.rmse)
+    assert rmse[evo_metrics.PoseRelation.rotation_angle_deg] < 5.0
+    assert rmse[evo_metrics.PoseRelation.translation_part] < 10.0  # the GNSS offset, metres
 
 
 @pytest.mark.parametrize("needle", ["disk", "blends demo --quick"])

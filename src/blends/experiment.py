@@ -363,7 +363,7 @@ PAPER_3D_IMPROVEMENT_PCT = (16.7, 25.6)
 
 
 def quick_config(config: Config) -> Config:
-    """Fewer epochs, realizations and placements: the demo in about two minutes."""
+    """Fewer epochs, realizations and placements: the demo in about 3 minutes."""
     return dataclasses.replace(
         config,
         blends=dataclasses.replace(config.blends, epochs=min(config.blends.epochs, 8)),
