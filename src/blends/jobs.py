@@ -20,7 +20,7 @@ from blends.evaluation.separation import forward_backward_separation, separation
 from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
 from blends.navigation.records import Trajectory
 from blends.outputs import output_set
-from blends.pipeline import ClassicalResult, run_classical
+from blends.pipeline import ClassicalResult, run_classical, warm_up_kernels
 from blends.quality import assemble_quality
 
 
@@ -68,6 +68,14 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
     from blends.evaluation.metrics import evaluate_methods
 
     findings = require_plausible(flight)
+    report = progress or (lambda _msg: None)
+    report("warming up (numba kernels)")
+    if model is None:
+        warm_up_s = warm_up_kernels(config.filter)
+    else:
+        from blends.experiment import warm_up
+
+        warm_up_s = warm_up(model, config)
     out = Path(out_dir)
     # The set is staged from the start, so an interruption at any point leaves the
     # previous set as it was and nothing else behind.
@@ -82,6 +90,7 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
             smoothed = smooth_flight(flight, model, config, outages, progress=progress)
             classical, trajectories = smoothed.classical, smoothed.trajectories
             timings = smoothed.timings
+        timings["warm_up_s"] = warm_up_s  # compile or cache load, charged to no method
         trajectories.update(flight.peers)  # the source's own estimate (ULog: px4), beside ours
         metrics = None
         if flight.truth is not None:
