@@ -82,7 +82,9 @@ def discover_runs(root: str | os.PathLike) -> list[tuple[str, Path]]:
 
 
 def _files_fingerprint(digest, folder: Path) -> None:
-    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+    """Sizes and modification times of a run folder's files (or of one .ulg log)."""
+    files = [folder] if folder.is_file() else (p for p in folder.rglob("*") if p.is_file())
+    for path in sorted(files):
         stat = path.stat()
         digest.update(f"{path.relative_to(folder).as_posix()}\0{stat.st_size}\0"
                       f"{stat.st_mtime_ns}\n".encode())
@@ -184,7 +186,7 @@ def _model(model_dir: str | None):
 
 def run_task(task: BatchTask) -> dict:
     """Process one flight; never raises: a failure comes back as the row's error."""
-    from blends.data.insane import load_insane
+    from blends.data.runs import load_run
     from blends.evaluation.trajectory_io import atomic_open
     from blends.jobs import process_flight
 
@@ -193,7 +195,7 @@ def run_task(task: BatchTask) -> dict:
            "worker": f"{os.uname().nodename}:{os.getpid()}"}
     try:
         load_start = time.perf_counter()
-        flight = load_insane(task.run_dir)
+        flight = load_run(task.run_dir)
         read_s = time.perf_counter() - load_start
         job = process_flight(flight, task.config, task.out_dir, (), task.methods,
                              model=_model(task.model_dir))
