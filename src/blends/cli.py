@@ -188,8 +188,9 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
 
 
 def _epoch_printer(console):
-    def show(epoch, train_loss, val_loss):
-        console.print(f"  epoch {epoch:3d}  train loss {train_loss:.4f}  val loss {val_loss:.4f}")
+    def show(member, epoch, train_loss, val_loss):
+        console.print(f"  member {member}  epoch {epoch:3d}  train loss {train_loss:.4f}  "
+                      f"val loss {val_loss:.4f}")
     return show
 
 
@@ -207,7 +208,7 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
     """Train BLENDS on INSANE run folders (outages inserted, filters cached)."""
     from rich.console import Console
 
-    from blends.experiment import train_campaign
+    from blends.experiment import train_campaign, training_lines
 
     console = Console(stderr=True)
     config = _load_config(config_file)
@@ -220,8 +221,9 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
                 epoch_progress=_epoch_printer(console))
     except (ValueError, FileNotFoundError) as exc:
         raise UserError(str(exc)) from exc
-    console.print(f"best epoch {info['best_epoch']} (val loss {info['best_val_loss']:.4f}); "
-                  f"samples {info['timings_s']['samples_s']:.1f} s, training "
+    for line in training_lines(info):
+        console.print(line)
+    console.print(f"samples {info['timings_s']['samples_s']:.1f} s, training "
                   f"{info['timings_s']['training_s']:.1f} s; model in {model_dir}")
 
 
@@ -237,7 +239,8 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file):
 @click.option("--imu-rate", is_flag=True,
               help="Write the trajectories at the IMU sample times (default: record epochs).")
 def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate):
-    """Smooth one run with BLENDS; writes blends.csv beside ekf/tfs/rtss.csv."""
+    """Smooth one run with BLENDS; writes blends.csv and offset.csv (tfs+offset) beside
+    ekf/tfs/rtss.csv."""
     from pathlib import Path
 
     from rich.console import Console
@@ -299,8 +302,11 @@ def _csv_floats(text, what):
 def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_lengths,
                      oracle_data, seed, config_file):
     """Evaluate on flights with ground truth: paper protocol, Monte Carlo, report."""
+    import dataclasses
+
     from rich.console import Console
 
+    from blends.evaluation.learning_report import zone_kind_lines
     from blends.experiment import campaign_runs, evaluate_flights, load_flights, load_model
     from blends.learning.checkpoint import CheckpointError
 
@@ -317,6 +323,8 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
         raise UserError(f"{data_dir}: no test runs; name them with --runs")
     lengths = _csv_floats(outage_lengths, "--outage-lengths") if outage_lengths else None
     flights = [_load_run(campaign.root / n) for n in names]
+    flights = [dataclasses.replace(f, zone=campaign.zones.get(f.name)) if f.zone is None else f
+               for f in flights]
     for f in flights:
         if f.truth is None:
             raise UserError(f"{f.name}: no ground truth to evaluate against")
@@ -328,6 +336,8 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
                                   monte_carlo=monte_carlo, outage_lengths=lengths, seed=seed,
                                   progress=lambda msg: status.update(msg))
     _print_table(result)
+    for line in zone_kind_lines(result["zone_kinds"]):
+        console.print(line)
     console.print(f"report: {report_dir}/report.html, {report_dir}/report.md, "
                   f"{report_dir}/metrics.json")
 

@@ -179,7 +179,9 @@ class BlendsConfig:
     (they also serve as the units in which the dx and sigma features are expressed).
     """
 
-    feature_set: str = "paper"  # "paper": [dx_f, dx_b, P_f, P_b]; "context": plus context
+    feature_set: str = "paper"  # "paper": [dx_f, dx_b, P_f, P_b]; "context": plus context;
+    # "flight": plus the per-flight context groups below
+    context_groups: tuple[str, ...] = ("innovation", "residual", "accuracy", "disagreement")
     # |ln(sigma / block scale)| cap: ~1000x the block unit; a diffuse P_b saturates here
     feature_log_sigma_max: float = 6.9
     feature_clip: float = 10.0  # normalized features clipped to +-this
@@ -215,20 +217,38 @@ class BlendsConfig:
     patience_epochs: int = 10  # stop after this many epochs without a better val loss; 0 off
     num_threads: int = 1  # torch threads (<= 2); 2 measured up to 4x slower on a busy 2-core box
     seed: int = 0
+    # Ensemble and shrinkage (learning/ensemble.py): members differ in their seed only.
+    ensemble_members: int = 3
+    offset_base: bool = True  # the network learns the residual of tfs+offset
+    # Network output used fully up to this quantile of the training features' mean squared
+    # z-score, fading to none at twice it; the offset itself fades between 2x and 4x.
+    shrink_feature_quantile: float = 0.99
+    # ... and up to this quantile of the members' position spread on validation flights,
+    # fading to none at twice it.
+    shrink_spread_quantile: float = 0.95
+    shrink_smoothing_s: float = 5.0  # half width of the moving mean of the weights
 
     def __post_init__(self):
-        if self.feature_set not in ("paper", "context"):
-            raise ConfigError(
-                f"blends.feature_set: {self.feature_set!r}; expected 'paper' or 'context'"
-            )
+        if self.feature_set not in ("paper", "context", "flight"):
+            raise ConfigError(f"blends.feature_set: {self.feature_set!r}; expected 'paper', "
+                              "'context' or 'flight'")
+        object.__setattr__(self, "context_groups", tuple(str(g) for g in self.context_groups))
+        known = ("innovation", "residual", "accuracy", "disagreement")
+        bad = [g for g in self.context_groups if g not in known]
+        if bad:
+            raise ConfigError(f"blends.context_groups: {bad[0]!r}; expected among "
+                              f"{', '.join(known)}")
         if self.d_model % self.num_heads or self.d_model % 2:
             raise ConfigError("blends.d_model must be even and divisible by num_heads")
         if not 0 <= self.window_overlap < self.window_len // 2 + 1:
             raise ConfigError("blends.window_overlap must be in [0, window_len / 2]")
         if min(self.num_layers, self.num_heads, self.window_len, self.epochs) < 1:
             raise ConfigError("blends: num_layers, num_heads, window_len, epochs must be >= 1")
-        if self.batch_size < 1 or self.num_threads < 1:
-            raise ConfigError("blends: batch_size and num_threads must be >= 1")
+        if self.batch_size < 1 or self.num_threads < 1 or self.ensemble_members < 1:
+            raise ConfigError("blends: batch_size, num_threads, ensemble_members must be >= 1")
+        for name in ("shrink_feature_quantile", "shrink_spread_quantile"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ConfigError(f"blends.{name}: expected a quantile in (0, 1]")
         if not 0.0 < self.pe_min_period_s < self.pe_max_period_s:
             raise ConfigError("blends: need 0 < pe_min_period_s < pe_max_period_s")
         if self.log_scale_max <= 0.0 or self.feature_log_sigma_max <= 0.0:
@@ -409,11 +429,31 @@ class SimGnssConfig:
     reported_v_ratio: float = 1.7  # v_acc / h_acc
     reported_wander: float = 0.1  # log-sigma of the slow wander of the reported accuracy
     reported_wander_tau_s: float = 60.0
+    # Errors a flight reveals (default off: the seed paper's protocol). Satellite geometry:
+    # a dilution factor exp(GM) scales a per-flight range-bias vector and the reported
+    # accuracy alike; multipath: near terrain features (sites per zone), an error pushing
+    # the fix away from the site plus a burst process, both fading with distance, and the
+    # reported accuracy rising with them, as real receivers' do.
+    revealing_errors: bool = False
+    geometry_log_sigma: float = 0.4  # log-sigma of the dilution factor
+    geometry_tau_s: float = 40.0
+    geometry_bias_sigma_m: tuple[float, float, float] = (0.8, 0.8, 1.2)  # per flight
+    multipath_sites_per_zone: int = 3
+    multipath_radius_m: float = 20.0  # Gaussian fade of the multipath with distance
+    multipath_push_m: float = 2.0  # horizontal push away from the site at the site
+    multipath_sigma_m: tuple[float, float, float] = (1.0, 1.0, 1.5)  # burst process
+    multipath_tau_s: float = 5.0
 
     def __post_init__(self):
         for name in ("lever_arm_m", "campaign_offset_sigma_m", "zone_offset_sigma_m",
-                     "gm_sigma_m", "white_sigma_m"):
+                     "gm_sigma_m", "white_sigma_m", "geometry_bias_sigma_m",
+                     "multipath_sigma_m"):
             _floats(self, name, 3)
+        if min(self.geometry_tau_s, self.multipath_tau_s, self.multipath_radius_m) <= 0.0:
+            raise ConfigError("simulator.gnss: geometry_tau_s, multipath_tau_s and "
+                              "multipath_radius_m must be > 0")
+        if self.multipath_sites_per_zone < 0:
+            raise ConfigError("simulator.gnss.multipath_sites_per_zone: expected >= 0")
         _floats(self, "campaign_offset_m", 3, optional=True)
         _floats(self, "zone_offsets_m", None, optional=True)
         if self.zone_offsets_m is not None and len(self.zone_offsets_m) % 3:
@@ -450,7 +490,7 @@ class SimRtkConfig:
             raise ConfigError("simulator.rtk: rates and dwell times must be > 0")
 
 
-_DEFAULT_FLIGHTS = tuple(f"mars_{i}" for i in range(1, 14))
+_DEFAULT_FLIGHTS = tuple(f"mars_{i}" for i in range(1, 18))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -459,11 +499,13 @@ class SimCampaignConfig:
 
     Reference: the dataset's "negev" ENU origin (fmt 4.3). Flights are ~1 km from it
     (mars_1 starts near ENU (-865, -463, 16), fmt 2.6); zones are a few hundred metres
-    apart. Flight table (seed paper, dataset section): 13 flights, training 23.7 min from
-    zones 1 and 2 (one of them the validation flight), two test flights of 4.8 min, one
-    from the unseen zone 3. Patterns are "+"-joined primitive names (circle, figure8,
-    lawnmower, waypoints, hover). Absolute times are Unix seconds around 2021-10-06
-    (the AMADEE-20 campaign, fmt 2).
+    apart. Flight table: the seed paper's 23.7 min of training flights from zones 1 and 2
+    (dataset section), with one validation flight per training zone so that the
+    checkpoint is picked on both; and six test flights instead of the paper's two, three
+    from the trained zones and three from the unseen zone 3, so that each zone kind has a
+    mean and a spread. Patterns are "+"-joined primitive names (circle, figure8,
+    lawnmower, waypoints, hover). Absolute times are Unix seconds around 2021-10-06 (the
+    AMADEE-20 campaign, fmt 2).
     """
 
     ref_lat_deg: float = 30.599929
@@ -473,14 +515,17 @@ class SimCampaignConfig:
     zone_north_m: tuple[float, ...] = (-463.0, -720.0, -250.0)
     zone_ground_up_m: tuple[float, ...] = (16.0, 12.0, 21.0)  # IMU height at rest, ENU up
     flight_names: tuple[str, ...] = _DEFAULT_FLIGHTS
-    flight_zones: tuple[int, ...] = (1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 3)
-    flight_splits: tuple[str, ...] = ("train",) * 5 + ("val",) + ("train",) * 5 + ("test",) * 2
+    flight_zones: tuple[int, ...] = (1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 3, 1, 2, 3, 3)
+    flight_splits: tuple[str, ...] = (("train",) * 5 + ("val",) + ("train",) * 4 + ("val",)
+                                      + ("test",) * 6)
     flight_durations_s: tuple[float, ...] = (142.0, 118.0, 156.0, 104.0, 131.0, 127.0, 138.0,
-                                             112.0, 149.0, 121.0, 124.0, 137.0, 151.0)
+                                             112.0, 149.0, 121.0, 124.0, 137.0, 151.0, 128.0,
+                                             133.0, 146.0, 124.0)
     flight_patterns: tuple[str, ...] = (
         "circle", "figure8+hover", "lawnmower", "waypoints", "circle+figure8",
         "lawnmower+circle", "figure8", "waypoints+hover", "lawnmower+figure8",
-        "circle+waypoints", "hover+circle", "figure8+waypoints", "lawnmower+circle")
+        "circle+waypoints", "hover+circle", "figure8+waypoints", "lawnmower+circle",
+        "waypoints+figure8", "circle+lawnmower", "figure8+circle", "waypoints+lawnmower")
     # quick campaign: 4 train + 1 val + 2 test flights of 45-65 s, same zones and patterns
     quick_flights: tuple[str, ...] = ("mars_1", "mars_2", "mars_6", "mars_7", "mars_8",
                                       "mars_12", "mars_13")

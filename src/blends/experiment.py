@@ -22,6 +22,14 @@ from blends.config import Config, to_dict
 from blends.data.flight import Flight
 from blends.data.insane import find_runs, load_campaign, load_insane
 from blends.evaluation import plots
+from blends.evaluation.learning_report import (
+    accuracy_honesty_table,
+    plot_training_curves,
+    zone_kind,
+    zone_kind_lines,
+    zone_kind_summary,
+    zone_kind_table,
+)
 from blends.evaluation.metrics import (
     compute_series,
     drift_by_length,
@@ -33,8 +41,8 @@ from blends.evaluation.metrics import (
 )
 from blends.evaluation.report import write_report
 from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
-from blends.learning.checkpoint import load_checkpoint
 from blends.learning.dataset import BlendsSample
+from blends.learning.ensemble import BlendsEnsemble, EnsembleResult, fit_offset, train_ensemble
 from blends.learning.network import BlendsModel
 from blends.learning.samples import (
     blends_trajectory,
@@ -43,7 +51,6 @@ from blends.learning.samples import (
     random_outages,
     rtk_label_trajectory,
 )
-from blends.learning.training import TrainResult, predict, train
 from blends.navigation.records import Trajectory
 from blends.pipeline import run_classical
 
@@ -140,9 +147,10 @@ def validation_outages(flight: Flight, config: Config, rng: np.random.Generator)
 def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
                    train_runs: Sequence[str] | None = None, val_runs: Sequence[str] | None = None,
                    progress: Progress = _quiet,
-                   epoch_progress: Callable[[int, float, float], None] | None = None
-                   ) -> tuple[TrainResult, dict]:
-    """Train BLENDS on a campaign's training flights; the best checkpoint goes to out_dir."""
+                   epoch_progress: Callable[[int, int, float, float], None] | None = None
+                   ) -> tuple[EnsembleResult, dict]:
+    """Fit ``tfs+offset`` and train the BLENDS ensemble on a campaign's training flights;
+    the model folder goes to out_dir. ``epoch_progress(member, epoch, train, val)``."""
     runs = campaign_runs(data_dir)
     train_names = list(train_runs or runs.splits["train"])
     val_names = list(val_runs or runs.splits["val"])
@@ -151,28 +159,66 @@ def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
     rng = np.random.default_rng(config.experiment.seed)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    train_samples, val_samples = [], []
+    train_samples, val_samples, by_flight = [], [], {}
+    train_zones, val_zones = set(), set()
     for name, flight in zip(train_names, load_flights(runs, train_names), strict=True):
         progress(f"filters on training flight {name}")
-        train_samples += flight_samples(flight, config, training_outages(flight, config, rng))
+        samples = flight_samples(flight, config, training_outages(flight, config, rng))
+        by_flight[name] = (flight.zone, samples)
+        train_samples += samples
+        train_zones.add(flight.zone)
     for name, flight in zip(val_names, load_flights(runs, val_names), strict=True):
         progress(f"filters on validation flight {name}")
         val_samples += flight_samples(flight, config, validation_outages(flight, config, rng))
+        val_zones.add(flight.zone)
     timings["samples_s"] = time.perf_counter() - start
-    progress(f"training on {len(train_samples)} samples ({len(val_samples)} validation)")
-    result = train(train_samples, val_samples, config, out_dir=out_dir,
-                   progress=epoch_progress, seed=config.blends.seed)
+    offset = fit_offset(by_flight)
+    missing = sorted(z for z in train_zones - val_zones if z is not None)
+    if val_names and missing:
+        progress(f"warning: no validation flight from training zone(s) {missing}")
+    progress(f"training {config.blends.ensemble_members} member(s) on {len(train_samples)} "
+             f"samples ({len(val_samples)} validation)")
+    result = train_ensemble(train_samples, val_samples, config, offset, out_dir=out_dir,
+                            progress=epoch_progress)
     timings["training_s"] = result.train_seconds
     info = {"train_runs": train_names, "val_runs": val_names,
+            "train_zones": sorted(z for z in train_zones if z is not None),
+            "val_zones": sorted(z for z in val_zones if z is not None),
+            "val_zones_missing": missing,
             "n_train_samples": len(train_samples), "n_val_samples": len(val_samples),
             "train_epochs_total": int(sum(len(s) for s in train_samples)),
-            "best_epoch": result.best_epoch, "best_val_loss": result.best_val_loss,
+            "members": result.members,
+            "loss_scales": result.ensemble.training.get("loss_scales"),
+            "offset": offset.to_dict(), "calibration": result.ensemble.calibration,
             "label_source": config.experiment.label_source,
             "experiment": to_dict(config.experiment), "filter": to_dict(config.filter),
-            "timings_s": timings, "history": result.history}
+            "timings_s": timings}
     with atomic_open(Path(out_dir) / "training.json", "w") as fh:
         json.dump(to_jsonable(info), fh, indent=2)
     return result, info
+
+
+def training_lines(info: dict) -> list[str]:
+    """What the console says about a training run: per member the epoch kept and why."""
+    lines = []
+    for m in info["members"]:
+        hist = m["history"]
+        best = hist[m["best_epoch"]]
+        base = hist[0]
+        how = (f"stopped early at epoch {m['epochs_run']} (no better validation loss for "
+               f"{m['epochs_run'] - m['best_epoch']} epochs)" if m["stopped_early"]
+               else f"ran all {m['epochs_run']} epochs")
+        lines.append(f"member {m['member']} (seed {m['seed']}): {how}; kept epoch "
+                     f"{m['best_epoch']}, validation loss {best['val_criterion']:.3f} "
+                     f"(start {base['val_criterion']:.3f})")
+    lines.append("losses are in units of each label's mean square (1 per term = the forward "
+                 "filter's own error; epoch 0 = tfs+offset, the network's start). Training "
+                 "loss: mean over the "
+                 "epoch's steps in training mode (dropout on, weights changing); validation: "
+                 "after the epoch, eval mode, on validation outages of every length, mean over "
+                 "zones. The two sets differ in flights and outage lengths, so compare each "
+                 "with its own epoch 0.")
+    return lines
 
 
 # ----------------------------------------------------------------------------- smoothing
@@ -187,17 +233,23 @@ class SmoothedFlight:
     sample: BlendsSample
 
 
-def smooth_flight(flight: Flight, model: BlendsModel | None, config: Config,
+def smooth_flight(flight: Flight, model: BlendsEnsemble | BlendsModel | None, config: Config,
                   outages: Sequence[tuple[float, float]]) -> SmoothedFlight:
-    """EKF, TFS, RTSS and (with a model) BLENDS on one flight with the outages applied."""
+    """EKF, TFS, RTSS and, with a model, tfs+offset (when the model has one) and BLENDS on
+    one flight with the outages applied."""
     result = run_classical(flight, config.filter, outages)
     sample = build_sample(result)
     trajectories = dict(result.trajectories)
     timings = dict(result.timings)
     if model is not None:
+        if isinstance(model, BlendsModel):
+            model = BlendsEnsemble([model])
         start = time.perf_counter()
-        dx_s, P_s = predict(model, sample)
-        trajectories["blends"] = blends_trajectory(sample, dx_s, P_s)
+        pred = model.predict(sample)
+        if pred.offset is not None:
+            trajectories["tfs+offset"] = blends_trajectory(sample, *pred.offset, "tfs+offset")
+        trajectories["blends"] = blends_trajectory(sample, *pred.blends)
+        trajectories["blends"].meta["shrink_weight_mean"] = float(np.mean(pred.weight))
         timings["blends"] = time.perf_counter() - start
     return SmoothedFlight(flight, list(outages), trajectories, timings, sample)
 
@@ -231,6 +283,9 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     metrics_flights, figures, timings = {}, {}, dict(extra_timings or {})
     mc_runs: dict[str, list] = {}
     runs_by_length: dict[float, list] = {float(L): [] for L in lengths}
+    trained_zones = (model.offset.zones if isinstance(model, BlendsEnsemble)
+                     and model.offset is not None else None)
+    runs_by_kind: dict[str, list] = {}
     for flight in flights:
         # The seed paper's protocol: one outage at a random place.
         progress(f"{flight.name}: paper protocol")
@@ -246,6 +301,9 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
         series = compute_series(flight, trajectories)
         metrics_flights[flight.name] = evaluate_methods(flight, trajectories, outages,
                                                         timings=smoothed.timings, series=series)
+        kind = zone_kind(flight.zone, trained_zones)
+        metrics_flights[flight.name]["zone_kind"] = kind
+        runs_by_kind.setdefault(kind, []).append(metrics_flights[flight.name])
         timings[flight.name] = smoothed.timings
         t0 = flight.t0
         base = fig_dir / flight.name
@@ -281,6 +339,7 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
                 runs_by_length[float(length)].append(run)
                 if float(length) == float(exp.test_outage_s):
                     mc_runs.setdefault(flight.name, []).append(run)
+                    runs_by_kind[kind].append(run)
     monte_carlo_summary = {name: summarize_runs(r) for name, r in mc_runs.items() if r}
     length_summary = summarize_outage_lengths({L: r for L, r in runs_by_length.items() if r})
     if any(runs_by_length.values()):
@@ -295,17 +354,27 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
             run_values(r, "prmse_3d"), fig_dir / f"{name}_monte_carlo.png",
             ylabel="3D PRMSE [m]", title=f"{len(r)} placements of a "
                                           f"{exp.test_outage_s:g} s outage", flight_name=name)
-    metrics = {"flights": metrics_flights}
+    kinds = zone_kind_summary(runs_by_kind)
+    metrics = {"flights": metrics_flights, "zone_kinds": kinds}
+    sections = [("Per zone kind (mean ± std over flights and placements)",
+                 zone_kind_table(kinds)),
+                ("Accuracy and covariance honesty (position NEES beside PCI)",
+                 accuracy_honesty_table(metrics))]
+    members = (model.training.get("members") if isinstance(model, BlendsEnsemble) else None)
+    if members:
+        figures["BLENDS training curves"] = plot_training_curves(
+            members, fig_dir / "training_curves.png")
     feature_set = model.config.feature_set if model is not None else None
     write_report(report_dir, metrics, figures, to_dict(config), monte_carlo=monte_carlo_summary,
                  outage_lengths=length_summary, timings=timings, feature_set=feature_set,
-                 notes=tuple(notes))
-    return {"flights": metrics_flights, "monte_carlo": monte_carlo_summary,
+                 notes=tuple(notes), sections=sections)
+    return {"flights": metrics_flights, "zone_kinds": kinds, "monte_carlo": monte_carlo_summary,
             "outage_lengths": length_summary, "timings_s": timings}
 
 
-def load_model(model_dir: str | Path) -> BlendsModel:
-    return load_checkpoint(model_dir)
+def load_model(model_dir: str | Path) -> BlendsEnsemble:
+    """The BLENDS ensemble (with tfs+offset) of a model folder, or a bare checkpoint."""
+    return BlendsEnsemble.load(model_dir)
 
 
 # ----------------------------------------------------------------------------- the demo
@@ -341,7 +410,7 @@ def _campaign(out: Path, config: Config, seed, quick: bool, oracle: bool) -> Pat
 
 def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
              quick: bool = False, progress: Progress = _quiet,
-             epoch_progress: Callable[[int, float, float], None] | None = None) -> dict:
+             epoch_progress: Callable[[int, int, float, float], None] | None = None) -> dict:
     """Simulate (or reuse) the campaign and its oracle twin, train, evaluate, report."""
     out = Path(out_dir)
     if quick:
@@ -364,22 +433,30 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
     flights = load_flights(runs, test_names)
     oracle = {f.name: f for f in load_flights(campaign_runs(oracle_dir), test_names)}
     start = time.perf_counter()
+    kept = ", ".join(str(m["best_epoch"]) for m in info["members"])
     notes = (f"Training: {info['n_train_samples']} samples from {len(info['train_runs'])} "
-             f"flights, best epoch {info['best_epoch']}, labels: "
-             f"{config.experiment.label_source}.",
+             f"flights (zones {info['train_zones']}), {len(info['members'])} ensemble "
+             f"member(s), epochs kept {kept}, labels: {config.experiment.label_source}.",
+             "TFS+offset: the TFS minus the mean GNSS-minus-RTK offset of the training "
+             "flights (per zone where the zone was trained on, else over all), its spread "
+             "added to the position covariance. BLENDS learns the residual of it.",
              "tfs_oracle: the TFS on the oracle twin of each test flight (same IMU, GNSS "
              "without campaign/zone offsets, Gauss-Markov error and latency): the accuracy "
              "a perfect GNSS bias model could reach.")
-    metrics = evaluate_flights(flights, result.model, config, out / "report",
+    metrics = evaluate_flights(flights, result.ensemble, config, out / "report",
                                oracle_flights=oracle, extra_timings=timings, notes=notes,
                                progress=progress)
     timings["evaluation_s"] = time.perf_counter() - start
     lines = [f"report: {out / 'report' / 'report.html'} (and report.md, metrics.json)",
              "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())]
-    for name, fm in metrics["flights"].items():
-        imp = (fm["methods"].get("blends", {}).get("improvement_pct") or {}).get("3d")
-        if imp is not None:
-            lines.append(f"{name}: BLENDS 3D PRMSE improvement over the EKF {imp:+.1f} % "
-                         f"(seed paper: {PAPER_3D_IMPROVEMENT_PCT[0]} % and "
-                         f"{PAPER_3D_IMPROVEMENT_PCT[1]} % on its two flights)")
+    lines += training_lines(info)
+    lines += zone_kind_lines(metrics["zone_kinds"])
+    imps = [(fm["methods"].get("blends", {}).get("improvement_pct") or {}).get("3d")
+            for fm in metrics["flights"].values()]
+    imps = [v for v in imps if v is not None]
+    if imps:
+        lines.append(f"BLENDS 3D PRMSE improvement over the EKF, paper protocol: "
+                     f"{np.mean(imps):+.1f} ± {np.std(imps):.1f} % over {len(imps)} test "
+                     f"flights (seed paper: {PAPER_3D_IMPROVEMENT_PCT[0]} % and "
+                     f"{PAPER_3D_IMPROVEMENT_PCT[1]} % on its two flights)")
     return {"metrics": metrics, "timings": timings, "training": info, "summary_lines": lines}

@@ -346,15 +346,14 @@ def test_consistent_flight_biases_match_the_model_over_many_seeds():
 
 def test_default_campaign_plan_matches_the_seed_paper():
     plans = campaign_plans()
-    assert [p.name for p in plans] == [f"mars_{i}" for i in range(1, 14)]
+    assert [p.name for p in plans] == [f"mars_{i}" for i in range(1, 18)]
     train = [p for p in plans if p.split in ("train", "val")]
     test = [p for p in plans if p.split == "test"]
     assert sum(p.duration_s for p in train) / 60 == pytest.approx(23.7, abs=0.5)
-    assert sum(p.duration_s for p in test) / 60 == pytest.approx(4.8, abs=0.3)
-    assert len(test) == 2 and sorted(p.zone for p in test)[-1] == 3
-    assert min(p.zone for p in test) in (1, 2)
+    # Three test flights from the trained zones and three from the unseen zone.
+    assert sorted(p.zone == 3 for p in test) == [False] * 3 + [True] * 3
     assert {p.zone for p in train} == {1, 2}
-    assert sum(p.split == "val" for p in plans) == 1
+    assert sorted(p.zone for p in plans if p.split == "val") == [1, 2]
     starts = [p.t_start for p in plans]
     assert np.all(np.diff(starts) > 0) and 1.633e9 < starts[0] < 1.634e9
     quick = campaign_plans(quick=True)

@@ -11,6 +11,7 @@ import torch
 from blends.config import BlendsConfig, Config
 from blends.learning.checkpoint import load_checkpoint
 from blends.learning.dataset import synthetic_sample
+from blends.learning.loss import LossScales
 from blends.learning.training import evaluate, predict, tfs_fusion, train
 
 TINY = BlendsConfig(d_model=32, num_layers=1, num_heads=4, dim_feedforward=64, window_len=128,
@@ -50,7 +51,7 @@ def trained(data, tmp_path_factory):
 def test_learns_systematic_offset(data, trained):
     res, _, _ = trained
     val = data[1]
-    ev = evaluate(res.model, val)
+    ev = evaluate(res.model, val, LossScales(**res.summary["loss_scales"]))
     tfs_rmse = ev["tfs"]["pos_rmse_m"]
     assert tfs_rmse == pytest.approx(np.linalg.norm(BIAS), rel=1e-6)
     print(f"\n[blends] val pos RMSE TFS {tfs_rmse:.3f} m -> BLENDS {ev['blends']['pos_rmse_m']:.3f}"

@@ -94,7 +94,50 @@ def draw_gnss_offsets(config: SimulatorConfig, rng) -> dict[str, np.ndarray]:
             raise ValueError(f"simulator.gnss.zone_offsets_m: {given.shape[0]} zones given, "
                              f"the campaign has {nz}")
         zones = given
-    return {"campaign": camp, "zones": zones}
+    out = {"campaign": camp, "zones": zones}
+    if g.revealing_errors:  # drawn last: the default campaign's draws stay as they were
+        out["multipath_sites"] = multipath_sites(config, rng)
+    return out
+
+
+def multipath_sites(config: SimulatorConfig, rng) -> np.ndarray:
+    """(n_zones, n_sites, 2) terrain features (north, east about the reference, m) near
+    which fixes suffer multipath: uniform within the zone radius of each zone centre."""
+    rng = _rng(rng)
+    c = config.campaign
+    n = config.gnss.multipath_sites_per_zone
+    r = config.trajectory.zone_radius_m * np.sqrt(rng.uniform(size=(len(c.zone_east_m), n)))
+    phi = rng.uniform(0.0, 2.0 * np.pi, size=r.shape)
+    centre = np.column_stack([c.zone_north_m, c.zone_east_m])[:, None, :]
+    return centre + np.stack([r * np.cos(phi), r * np.sin(phi)], axis=-1)
+
+
+def revealed_errors(ne: np.ndarray, t: np.ndarray, sites: np.ndarray, config: SimulatorConfig,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Errors a flight reveals at antenna positions ``ne`` (N, 2, north/east m about the
+    reference): (error (N, 3) NED m, factor (N,) by which the reported accuracy rises,
+    parts). See :class:`~blends.config.SimGnssConfig`."""
+    g = config.gnss
+    dilution = np.exp(sensors.gauss_markov(t, g.geometry_log_sigma, g.geometry_tau_s, rng, 1))
+    bias = sensors.random_constant(g.geometry_bias_sigma_m, rng)
+    geometry = dilution * bias[None, :]
+    mp = np.zeros((t.size, 3))
+    fade = np.zeros(t.size)
+    if sites.size:
+        d = ne[:, None, :] - sites[None, :, :]
+        dist = np.linalg.norm(d, axis=-1)
+        nearest = np.argmin(dist, axis=1)
+        dn = d[np.arange(t.size), nearest]
+        r = dist[np.arange(t.size), nearest]
+        fade = np.exp(-0.5 * (r / g.multipath_radius_m) ** 2)
+        away = dn / np.maximum(r, 1e-6)[:, None]
+        burst = sensors.gauss_markov(t, g.multipath_sigma_m, g.multipath_tau_s, rng)
+        mp[:, :2] = fade[:, None] * g.multipath_push_m * away
+        mp += fade[:, None] * burst
+    h_level = max(float(np.hypot(*g.multipath_sigma_m[:2])), g.multipath_push_m)
+    factor = dilution[:, 0] * np.sqrt(1.0 + (fade * h_level / g.reported_h_min_m) ** 2)
+    return geometry + mp, factor, {"geometry_ned": geometry, "multipath_ned": mp,
+                                   "dilution": dilution[:, 0], "multipath_fade": fade}
 
 
 # ----------------------------------------------------------------------------- IMU
@@ -180,7 +223,8 @@ def _epochs_on_gnss_clock(t_start: float, shift: float, rate_hz: float, first: f
 
 
 def _gnss(traj: Trajectory, t_start: float, shift: float, duration: float, offset: np.ndarray,
-          config: SimulatorConfig, rng: np.random.Generator, oracle: bool, ref):
+          config: SimulatorConfig, rng: np.random.Generator, oracle: bool, ref,
+          sites: np.ndarray | None = None):
     g = config.gnss
     latency = 0.0 if oracle else g.latency_s
     tau_m = _epochs_on_gnss_clock(t_start, shift, g.rate_hz, 0.05, duration - latency - 0.01)
@@ -191,14 +235,22 @@ def _gnss(traj: Trajectory, t_start: float, shift: float, duration: float, offse
     gm = sensors.gauss_markov(tau_m, g.gm_sigma_m, g.gm_tau_s, rng)
     wn = sensors.white(tau_m.size, g.white_sigma_m, rng)
     err = wn if oracle else offset[None, :] + gm + wn
+    factor, extra = np.ones(tau_m.size), {}
+    if g.revealing_errors and not oracle:
+        st = traj.evaluate(tau_m)
+        ned = earth.geodetic_to_ned(*st.point(g.lever_arm_m), ref)
+        rev, factor, extra = revealed_errors(ned[:, :2], tau_m, np.zeros((0, 2)) if sites is None
+                                             else sites, config, rng)
+        err = err + rev
     lat, lon, h = _geodetic_with_error(traj, tau_m, g.lever_arm_m, err, ref)
     level = rng.uniform(g.reported_h_min_m, g.reported_h_max_m)
     wander = sensors.gauss_markov(stamp, g.reported_wander, g.reported_wander_tau_s, rng, 1)
-    h_acc = np.round(level * np.exp(wander[:, 0]), 3)  # MAVLink h_acc/v_acc are in mm
+    # MAVLink h_acc/v_acc are in mm
+    h_acc = np.round(level * np.exp(wander[:, 0]) * factor, 3)
     v_acc = np.round(h_acc * g.reported_v_ratio, 3)
     var = np.column_stack([h_acc**2, h_acc**2, v_acc**2])
     return (PositionFixes(t_start + stamp, lat, lon, h, var),
-            {"tau_measured": tau_m, "error_ned": err, "gm_ned": gm, "white_ned": wn})
+            {"tau_measured": tau_m, "error_ned": err, "gm_ned": gm, "white_ned": wn, **extra})
 
 
 def _rtk(traj: Trajectory, t_start: float, shift: float, duration: float,
@@ -242,7 +294,7 @@ def _start_point(config: SimulatorConfig, zone: int, rng: np.random.Generator):
 
 def simulate_flight(plan: FlightPlan, config: SimulatorConfig | None, rng, *,
                     oracle: bool = False, gnss_offset_ned_m=None,
-                    t_pximu_imugt: float | None = None) -> Flight:
+                    t_pximu_imugt: float | None = None, multipath_sites_ne=None) -> Flight:
     """One campaign flight in memory.
 
     ``rng``: a Generator or a seed. ``gnss_offset_ned_m``: the flight's constant GNSS
@@ -250,6 +302,8 @@ def simulate_flight(plan: FlightPlan, config: SimulatorConfig | None, rng, *,
     :func:`draw_gnss_offsets` from ``rng``. ``oracle``: no systematic GNSS terms (offsets,
     Gauss-Markov) and no latency or stamp jitter; white noise and lever arm stay.
     ``t_pximu_imugt``: the GNSS-minus-IMU clock offset (drawn when None).
+    ``multipath_sites_ne``: (n, 2) terrain features of the flight's zone (north, east m
+    about the reference) for ``gnss.revealing_errors``; drawn when None.
 
     The Flight's meta holds what the files cannot: the simulator settings that matter
     for the filter (``gnss_latency_s``, ``gnss_lever_arm_m``), the drawn offsets, the
@@ -261,6 +315,8 @@ def simulate_flight(plan: FlightPlan, config: SimulatorConfig | None, rng, *,
     if gnss_offset_ned_m is None:
         offs = draw_gnss_offsets(config, rng)
         offset = offs["campaign"] + offs["zones"][plan.zone - 1]
+        if multipath_sites_ne is None and "multipath_sites" in offs:
+            multipath_sites_ne = offs["multipath_sites"][plan.zone - 1]
     else:
         offset = np.asarray(gnss_offset_ned_m, dtype=float).reshape(3)
     cc = config.campaign
@@ -282,8 +338,11 @@ def simulate_flight(plan: FlightPlan, config: SimulatorConfig | None, rng, *,
     vib_a, vib_g, f_rotor = _vibration(tau, traj, config, rng)
     imu = ImuData(plan.t_start + tau, gyro + gyr_err + vib_g, accel + acc_err + vib_a)
 
+    if config.gnss.revealing_errors and multipath_sites_ne is None:
+        multipath_sites_ne = multipath_sites(config, rng)[plan.zone - 1]
     gnss, parts = _gnss(traj, plan.t_start, shift, plan.duration_s, offset, config, rng,
-                        oracle, ref)
+                        oracle, ref, None if multipath_sites_ne is None
+                        else np.asarray(multipath_sites_ne, dtype=float).reshape(-1, 2))
     rtk = _rtk(traj, plan.t_start, shift, plan.duration_s, config, rng, ref)
     period = 1.0 / config.rtk.truth_rate_hz
     first = rtk.t[0] - plan.t_start
@@ -515,7 +574,9 @@ def simulate_campaign(out_dir, config=None, seed: int | None = None, flights=Non
             progress(k, len(plans), plan.name)
         rng = np.random.default_rng(_seed_sequence(seed, 1, table[plan.name]))
         offset = offsets["campaign"] + offsets["zones"][plan.zone - 1]
-        flight = simulate_flight(plan, cfg, rng, oracle=oracle, gnss_offset_ned_m=offset)
+        sites = offsets["multipath_sites"][plan.zone - 1] if "multipath_sites" in offsets else None
+        flight = simulate_flight(plan, cfg, rng, oracle=oracle, gnss_offset_ned_m=offset,
+                                 multipath_sites_ne=sites)
         write_insane(_file_truth(flight), out / plan.name, overwrite=overwrite)
         entries.append({"name": plan.name, "zone": plan.zone, "split": plan.split,
                         "duration_s": round(flight.duration_s, 6)})
@@ -535,6 +596,9 @@ def simulate_campaign(out_dir, config=None, seed: int | None = None, flights=Non
             "total_ned_m": {str(z): [round(float(v), 6) for v in
                                      offsets["campaign"] + offsets["zones"][z - 1]]
                             for z in zones},
+            **({"multipath_sites_ne_m": {str(z): np.round(offsets["multipath_sites"][z - 1],
+                                                          3).tolist() for z in zones}}
+               if "multipath_sites" in offsets else {}),
         },
     }
     text = json.dumps(manifest, indent=2) + "\n"
@@ -548,4 +612,5 @@ def simulate_campaign(out_dir, config=None, seed: int | None = None, flights=Non
 
 __all__ = ["FlightPlan", "simulate_flight", "consistent_flight", "simulate_campaign",
            "campaign_plans", "draw_gnss_offsets", "imu_errors", "imu_times", "reference",
+           "multipath_sites", "revealed_errors",
            "CAMPAIGN_FILE"]

@@ -54,8 +54,9 @@ from blends.navigation.records import Trajectory
 from blends.navigation.rotation import quat_from_rotvec, quat_multiply, quat_to_rotvec
 
 AXES = ("n", "e", "d", "h", "3d")
-METHOD_ORDER = ("ekf", "tfs", "rtss", "blends")
-_METHOD_LABELS = {"ekf": "EKF", "tfs": "TFS", "rtss": "RTSS", "blends": "BLENDS",
+METHOD_ORDER = ("ekf", "tfs", "rtss", "tfs+offset", "blends")
+_METHOD_LABELS = {"ekf": "EKF", "tfs": "TFS", "rtss": "RTSS", "tfs+offset": "TFS+offset",
+                  "blends": "BLENDS",
                   "truth": "Truth"}
 DEFAULT_MAX_TRUTH_GAP_S = 0.5
 NAV = slice(0, 9)  # dp, dv, psi: the navigation block of the error state

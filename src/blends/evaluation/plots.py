@@ -26,7 +26,7 @@ from blends.navigation.records import Trajectory
 
 DPI = 110
 _COLORS = {"truth": "black", "ekf": "#d62728", "tfs": "#1f77b4", "rtss": "#2ca02c",
-           "blends": "#9467bd"}
+           "blends": "#9467bd", "tfs+offset": "#ff7f0e"}
 _EXTRA_COLORS = ("#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
 _OUTAGE_COLOR = "#f4a261"
 Interval = tuple[float, float]
@@ -43,7 +43,7 @@ def color(method: str) -> str:
 
 def style(method: str) -> str:
     """Line style: RTSS dashed, so that it stays visible on top of a near-identical TFS."""
-    return "--" if method.lower() == "rtss" else "-"
+    return {"rtss": "--", "tfs+offset": "-."}.get(method.lower(), "-")
 
 
 def _figure(width: float, height: float) -> Figure:

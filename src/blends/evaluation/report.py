@@ -374,7 +374,8 @@ def build_blocks(metrics: Mapping, figures: Mapping[str, os.PathLike | str],
                  config_echo: Mapping, *, monte_carlo: Mapping | None = None,
                  outage_lengths: Mapping | None = None, timings: Mapping | None = None,
                  feature_set: str | None = None, title: str = "BLENDS evaluation report",
-                 notes: Sequence[str] = ()) -> list:
+                 notes: Sequence[str] = (), sections: Sequence[tuple[str, object]] = ()
+                 ) -> list:
     flights = _flights(metrics)
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     methods = order_methods({m for fm in flights.values() for m in fm["methods"]})
@@ -391,6 +392,8 @@ def build_blocks(metrics: Mapping, figures: Mapping[str, os.PathLike | str],
         blocks.append(Paragraph("GNSS outages: " + "; ".join(outs) + "."))
     blocks += [Paragraph(n) for n in notes]
     blocks += [Heading("PRMSE over the whole flight"), paper_table(metrics)]
+    for heading, block in sections:  # the caller's extra sections (learned methods)
+        blocks += [Heading(heading), block]
     blocks += [Heading("Inside the outages"), outage_table(metrics)]
     po = per_outage_table(metrics)
     if po is not None:
@@ -497,14 +500,16 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping,
                  monte_carlo: Mapping | None = None, outage_lengths: Mapping | None = None,
                  timings: Mapping | None = None, feature_set: str | None = None,
                  title: str = "BLENDS evaluation report",
-                 notes: Sequence[str] = ()) -> dict[str, Path]:
+                 notes: Sequence[str] = (),
+                 sections: Sequence[tuple[str, object]] = ()) -> dict[str, Path]:
     """Write ``metrics.json``, ``report.md`` and ``report.html`` into ``out_dir``
     (each atomically); returns their paths. See the module docstring for the inputs."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     blocks = build_blocks(metrics, figures, config_echo, monte_carlo=monte_carlo,
                           outage_lengths=outage_lengths, timings=timings,
-                          feature_set=feature_set, title=title, notes=notes)
+                          feature_set=feature_set, title=title, notes=notes,
+                          sections=sections)
     doc = {k: v for k, v in metrics.items() if k != "flights"} if "flights" in metrics else {}
     doc.update({
         "generated_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

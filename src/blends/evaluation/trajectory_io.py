@@ -130,10 +130,18 @@ def write_trajectory_csv(path: str | os.PathLike, trajectory: Trajectory,
 def write_trajectory_csvs(out_dir: str | os.PathLike, trajectories: Mapping[str, Trajectory],
                           ref: Sequence[float], times: np.ndarray | None = None
                           ) -> dict[str, Path]:
-    """``<method>.csv`` (lower case) for each trajectory in ``out_dir``."""
+    """``<method>.csv`` (lower case; ``tfs+offset`` -> ``offset.csv``) for each trajectory
+    in ``out_dir``."""
     out_dir = Path(out_dir)
-    return {name: write_trajectory_csv(out_dir / f"{name.lower()}.csv", tr, ref, times)
+    return {name: write_trajectory_csv(out_dir / f"{csv_stem(name)}.csv", tr, ref, times)
             for name, tr in trajectories.items()}
+
+
+CSV_STEMS = {"tfs+offset": "offset"}  # DESIGN section 11
+
+
+def csv_stem(method: str) -> str:
+    return CSV_STEMS.get(method.lower(), method.lower())
 
 
 def read_trajectory_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:

@@ -153,7 +153,7 @@ def load_checkpoint(directory: str | Path, expected_feature_set: str | None = No
         raise CheckpointError(
             f"{where}: trained on feature set {fset!r}, {expected_feature_set!r} requested"
         )
-    names = feature_names(fset)
+    names = feature_names(fset, config.context_groups)
     if meta.get("feature_names") != names or meta.get("n_features") != len(names):
         raise CheckpointError(
             f"{where}: feature names/count differ from what this code computes for {fset!r}"

@@ -44,6 +44,9 @@ class BlendsSample:
     d_label         (K, 15) | None  boxminus(x_label, x_ref); only dp, dv, psi are used
     name            flight name
     outages         [(start, end)] outage intervals [s, same clock as t]
+    zone            flight zone (None if unknown); selects the ``tfs+offset`` correction
+    innovation      (K, 3) | None  forward GNSS innovation [m, NED], NaN without a used fix
+    innovation_sigma (K, 3) | None sqrt of the innovation covariance's diagonal [m], NaN alike
     """
 
     t: np.ndarray
@@ -58,6 +61,9 @@ class BlendsSample:
     d_label: np.ndarray | None = None
     name: str = ""
     outages: list[tuple[float, float]] = dataclasses.field(default_factory=list)
+    zone: int | None = None
+    innovation: np.ndarray | None = None
+    innovation_sigma: np.ndarray | None = None
 
     def __post_init__(self):
         t = np.asarray(self.t, dtype=np.float64)
@@ -95,6 +101,9 @@ class BlendsSample:
             if not np.all(np.isfinite(self.d_label)):
                 raise SampleError("d_label: non-finite values")
         self.outages = [(float(a), float(b)) for a, b in self.outages]
+        for name in ("innovation", "innovation_sigma"):
+            if getattr(self, name) is not None:
+                setattr(self, name, _f64(name, getattr(self, name), (k, 3)))
 
     def __len__(self) -> int:
         return self.t.size

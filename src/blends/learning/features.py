@@ -19,6 +19,14 @@ roll, pitch [rad], sin and cos of yaw, gnss_available (0/1), ln(1 + time since t
 fix [s], capped), and ln of the reported GNSS NED sigma [m] (capped; the cap where no
 fix was reported, i.e. "no fix" reads as "a useless fix").
 
+``feature_set = "flight"`` appends, after those, per-flight context that tells this
+flight's GNSS behaviour from the campaign's average (groups in :data:`CONTEXT_GROUPS`,
+``BlendsConfig.context_groups`` selects them for ablations): windowed statistics of the
+forward filter's whitened innovations, the GNSS-minus-inertial residual (the raw
+innovation, m) averaged over 10 s, 60 s and the whole flight, the reported accuracy
+against the flight's own median, and the forward/backward position disagreement in units
+of its sigma.
+
 Normalization (per-feature mean and std) is fitted on training samples only and saved
 with the model; normalized features are clipped to +-``feature_clip`` so that a feature
 that was constant in training cannot blow up on new data.
@@ -33,13 +41,28 @@ from blends.learning.dataset import BlendsSample
 from blends.navigation.rotation import dcm_to_euler
 from blends.navigation.state import ERROR_STATE_NAMES, NE, VEL, dcm_nb
 
-FEATURE_SETS = ("paper", "context")
+FEATURE_SETS = ("paper", "context", "flight")
 _IU = np.triu_indices(NE, 1)
 N_CONTEXT = 12
+_AX = ("n", "e", "d")
+# Per-flight context groups of the "flight" feature set (each can be ablated).
+CONTEXT_GROUPS = {
+    # whitened forward innovation: windowed mean and RMS (filter consistency here and now)
+    "innovation": [f"inno.{w}.{a}" for w in ("mean30", "rms30") for a in _AX],
+    # GNSS-minus-inertial residual in metres: 10 s and 60 s windows and the whole flight
+    "residual": [f"resid.{w}.{a}" for w in ("mean10", "mean60", "flight") for a in _AX],
+    # reported accuracy against this flight's own median, and that median
+    "accuracy": ["acc.rel_h", "acc.rel_v", "acc.flight_h", "acc.flight_v"],
+    # forward/backward position disagreement in units of its sigma, and its 30 s RMS
+    "disagreement": [f"fb.{a}" for a in _AX] + ["fb.rms30"],
+}
+INNOVATION_WINDOW_S = 30.0
+RESIDUAL_WINDOWS_S = (10.0, 60.0)
+WHITENED_CAP = 10.0  # |innovation / sigma| and |disagreement / sigma| capped here
 
 
-def feature_names(feature_set: str) -> list[str]:
-    """Names of the feature columns, in order."""
+def feature_names(feature_set: str, context_groups=tuple(CONTEXT_GROUPS)) -> list[str]:
+    """Names of the feature columns, in order (``context_groups``: "flight" set only)."""
     if feature_set not in FEATURE_SETS:
         raise ValueError(f"feature_set {feature_set!r}; expected one of {FEATURE_SETS}")
     names = [f"dx_f.{n}" for n in ERROR_STATE_NAMES] + [f"dx_b.{n}" for n in ERROR_STATE_NAMES]
@@ -55,11 +78,72 @@ def feature_names(feature_set: str) -> list[str]:
             "ctx.cos_yaw", "ctx.gnss_available", "ctx.log1p_time_since_fix",
             "ctx.log_gnss_sigma_n", "ctx.log_gnss_sigma_e", "ctx.log_gnss_sigma_d",
         ]
+    if feature_set == "flight":
+        names = feature_names("context")
+        unknown = [g for g in context_groups if g not in CONTEXT_GROUPS]
+        if unknown:
+            raise ValueError(f"context group {unknown[0]!r}; expected among "
+                             f"{', '.join(CONTEXT_GROUPS)}")
+        for g in CONTEXT_GROUPS:  # canonical order whatever order was asked
+            if g in context_groups:
+                names += CONTEXT_GROUPS[g]
     return names
 
 
-def n_features(feature_set: str) -> int:
-    return len(feature_names(feature_set))
+def n_features(feature_set: str, context_groups=tuple(CONTEXT_GROUPS)) -> int:
+    return len(feature_names(feature_set, context_groups))
+
+
+def window_mean(t: np.ndarray, x: np.ndarray, valid: np.ndarray, half_width_s: float
+                ) -> np.ndarray:
+    """Mean of x (K, m) over the valid epochs within +-half_width of each epoch; 0 where
+    the window holds none. Cumulative sums: O(K) for irregular epochs."""
+    xv = np.where(valid[:, None], x, 0.0)
+    cs = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(xv, axis=0)])
+    cn = np.concatenate([[0], np.cumsum(valid)])
+    lo = np.searchsorted(t, t - half_width_s, side="left")
+    hi = np.searchsorted(t, t + half_width_s, side="right")
+    n = (cn[hi] - cn[lo])[:, None]
+    return np.where(n > 0, (cs[hi] - cs[lo]) / np.maximum(n, 1), 0.0)
+
+
+def flight_context_features(sample: BlendsSample, config: BlendsConfig) -> np.ndarray:
+    """(K, n) per-flight context of the "flight" feature set, groups as configured."""
+    k = len(sample)
+    groups = config.context_groups
+    inno = sample.innovation if sample.innovation is not None else np.full((k, 3), np.nan)
+    isig = (sample.innovation_sigma if sample.innovation_sigma is not None
+            else np.full((k, 3), np.nan))
+    used = np.all(np.isfinite(inno), axis=1) & np.all(np.isfinite(isig) & (isig > 0), axis=1)
+    parts = []
+    t = sample.t
+    if "innovation" in groups:
+        w = np.clip(np.where(used[:, None], inno / np.where(used[:, None], isig, 1.0), 0.0),
+                    -WHITENED_CAP, WHITENED_CAP)
+        h = 0.5 * INNOVATION_WINDOW_S
+        parts += [window_mean(t, w, used, h), np.sqrt(window_mean(t, w * w, used, h))]
+    if "residual" in groups:
+        r = np.where(used[:, None], inno, 0.0)
+        parts += [np.arcsinh(window_mean(t, r, used, 0.5 * w_s)) for w_s in RESIDUAL_WINDOWS_S]
+        whole = r[used].mean(axis=0) if np.any(used) else np.zeros(3)
+        parts.append(np.arcsinh(np.broadcast_to(whole, (k, 3))))
+    if "accuracy" in groups:
+        cap = config.context_gnss_sigma_max_m
+        rep = np.isfinite(sample.gnss_sigma).all(axis=1)
+        sig = np.clip(np.where(rep[:, None], sample.gnss_sigma, cap), 1e-3, cap)
+        hv = np.log(np.column_stack([sig[:, 0], sig[:, 2]]))
+        med = np.median(hv[rep], axis=0) if np.any(rep) else np.log([cap, cap])
+        parts += [np.where(rep[:, None], hv - med, 0.0), np.broadcast_to(med, (k, 2))]
+    if "disagreement" in groups:
+        var = (np.diagonal(sample.P_f, axis1=1, axis2=2)[:, :3]
+               + np.diagonal(sample.P_b, axis1=1, axis2=2)[:, :3])
+        z = np.clip((sample.dx_b[:, :3] - sample.dx_f[:, :3]) / np.sqrt(var),
+                    -WHITENED_CAP, WHITENED_CAP)
+        every = np.ones(k, dtype=bool)
+        rms = np.sqrt(window_mean(t, (z * z).sum(1, keepdims=True) / 3.0, every,
+                                  0.5 * INNOVATION_WINDOW_S))
+        parts += [z, rms]
+    return np.concatenate(parts, axis=1) if parts else np.zeros((k, 0))
 
 
 def covariance_features(P: np.ndarray, scale: np.ndarray, log_sigma_max: float) -> np.ndarray:
@@ -103,8 +187,10 @@ def compute_features(sample: BlendsSample, config: BlendsConfig) -> np.ndarray:
         covariance_features(sample.P_f, scale, config.feature_log_sigma_max),
         covariance_features(sample.P_b, scale, config.feature_log_sigma_max),
     ]
-    if config.feature_set == "context":
+    if config.feature_set in ("context", "flight"):
         parts.append(context_features(sample, config))
+    if config.feature_set == "flight":
+        parts.append(flight_context_features(sample, config))
     out = np.concatenate(parts, axis=-1)
     if not np.all(np.isfinite(out)):
         raise ValueError(f"non-finite features in sample {sample.name!r}")

@@ -9,6 +9,12 @@ Per epoch, against the label error state d (only dp, dv, psi of d are used):
 
     L = mean over epochs (and flights) of lp Lp + lv Lv + lr LR + lc Lc + lnll Lnll.
 
+Training divides Lp, Lv, LR (and the trace, block by block) by the label variances
+(:class:`LossScales`), so the terms are in comparable units. The NLL is scale-free in its
+gradient: for errors e ~ N(0, C) its expectation over a scalar inflation a of P = a C is
+minimal at a = 1, so it pulls P towards the actual error covariance and never inflates it
+(tests/learning/test_blends_loss.py checks this); the trace term pulls P down only.
+
 The trace term alone rewards shrinking both covariances; the NLL term ties P~_s to the
 actual errors. NEES is reported so that consistency is measured, not assumed.
 SO(3) maps are done with unit quaternions, with series near zero so that values and
@@ -16,6 +22,8 @@ gradients stay finite at a zero rotation.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import torch
@@ -113,21 +121,62 @@ def gaussian_nll_t(err: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
     return 0.5 * ((z * z).sum(-1) + logdet)
 
 
-def loss_terms(d_label: torch.Tensor, dx_s: torch.Tensor, P_s: torch.Tensor) -> dict:
-    """Per-epoch loss terms (each shaped like the leading dims of dx_s)."""
+def loss_terms(d_label: torch.Tensor, dx_s: torch.Tensor, P_s: torch.Tensor | None) -> dict:
+    """Per-epoch loss terms (each shaped like the leading dims of dx_s); without P_s only
+    the three error terms."""
     lp = ((d_label[..., DP] - dx_s[..., DP]) ** 2).sum(-1)
     lv = ((d_label[..., DV] - dx_s[..., DV]) ** 2).sum(-1)
     lr = rotation_error_sq_t(d_label[..., PSI], dx_s[..., PSI])
+    if P_s is None:
+        return {"Lp": lp, "Lv": lv, "LR": lr}
     lc = torch.diagonal(P_s, dim1=-2, dim2=-1).sum(-1)
     nll = gaussian_nll_t(nav_error_t(d_label, dx_s), P_s[..., :9, :9])
     return {"Lp": lp, "Lv": lv, "LR": lr, "Lc": lc, "Lnll": nll}
 
 
+@dataclasses.dataclass(frozen=True)
+class LossScales:
+    """Label variances per block [m^2, (m/s)^2, rad^2]: the mean square of the label
+    error state (label minus the forward filter, i.e. the forward filter's error) over the
+    training samples. Dividing each term by its block's scale puts position, velocity and
+    attitude in one unit (1 = the forward filter's own error) so that the lambdas weigh
+    what they say, whatever the sensors' error sizes; the trace term is normalized block
+    by block the same way (bias blocks carry no label and are left out).
+    """
+
+    p: float = 1.0
+    v: float = 1.0
+    r: float = 1.0
+
+    # Floors keep a label identical to the forward filter from dividing by zero.
+    FLOORS = (1e-4, 1e-6, 1e-10)
+
+    @classmethod
+    def fit(cls, d_label: torch.Tensor) -> LossScales:
+        t = loss_terms(d_label, torch.zeros_like(d_label), None)
+        fl = cls.FLOORS
+        return cls(*(max(float(t[k].mean()), f) for k, f in zip(("Lp", "Lv", "LR"), fl,
+                                                                   strict=True)))
+
+    def to_dict(self) -> dict:
+        return {"p": self.p, "v": self.v, "r": self.r}
+
+
 def bcl_loss(
-    d_label: torch.Tensor, dx_s: torch.Tensor, P_s: torch.Tensor, config: BlendsConfig
+    d_label: torch.Tensor, dx_s: torch.Tensor, P_s: torch.Tensor, config: BlendsConfig,
+    scales: LossScales | None = None,
 ) -> tuple[torch.Tensor, dict]:
-    """Total loss (mean over all leading dims) and the mean of each term (floats)."""
+    """Total loss (mean over all leading dims) and the mean of each term (floats).
+
+    Without ``scales`` the terms are in SI units, as the seed paper writes them.
+    """
     terms = loss_terms(d_label, dx_s, P_s)
+    if scales is not None:
+        diag = torch.diagonal(P_s, dim1=-2, dim2=-1)
+        terms = dict(terms, Lp=terms["Lp"] / scales.p, Lv=terms["Lv"] / scales.v,
+                     LR=terms["LR"] / scales.r,
+                     Lc=(diag[..., DP].sum(-1) / scales.p + diag[..., DV].sum(-1) / scales.v
+                         + diag[..., PSI].sum(-1) / scales.r))
     total = (
         config.lambda_p * terms["Lp"]
         + config.lambda_v * terms["Lv"]

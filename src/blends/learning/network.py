@@ -126,6 +126,10 @@ class Prepared:
     d_label: torch.Tensor | None
     windows: list[tuple[int, int]]
     weights: list[np.ndarray]
+    zone: int | None = None
+    # tfs+offset base: added to dx_s (15,) and to the diagonal of P_s (15,); None = TFS base
+    offset_dx: torch.Tensor | None = None
+    offset_var: torch.Tensor | None = None
 
     @property
     def k(self) -> int:
@@ -154,8 +158,12 @@ class BlendsModel:
     def feature_set(self) -> str:
         return self.config.feature_set
 
-    def prepare(self, sample: BlendsSample, features: np.ndarray | None = None) -> Prepared:
-        """Features, normalization and information matrices of a sample (no weights)."""
+    def prepare(self, sample: BlendsSample, features: np.ndarray | None = None,
+                offset: tuple[np.ndarray, np.ndarray] | None = None) -> Prepared:
+        """Features, normalization and information matrices of a sample (no weights).
+
+        ``offset`` (dx (15,), variance (15,)): the ``tfs+offset`` correction the network
+        works on top of (see :meth:`fuse`)."""
         if features is None:
             features = compute_features(sample, self.config)
         u = self.normalizer.apply(features)
@@ -171,6 +179,10 @@ class BlendsModel:
             d_label=None if sample.d_label is None else torch.as_tensor(sample.d_label),
             windows=windows,
             weights=window_weights(windows, len(sample), self.config.window_overlap),
+            zone=sample.zone,
+            offset_dx=None if offset is None else torch.as_tensor(offset[0], dtype=torch.float64),
+            offset_var=None if offset is None else torch.as_tensor(offset[1],
+                                                                   dtype=torch.float64),
         )
 
     def raw_outputs(self, batch: list[Prepared]) -> torch.Tensor:
@@ -220,7 +232,22 @@ class BlendsModel:
         return s_f, s_b, c
 
     def fuse(self, batch: list[Prepared]) -> tuple[torch.Tensor, torch.Tensor]:
-        """BLENDS (dx_s, P~_s) for the concatenated epochs of the batch (differentiable)."""
+        """BLENDS (dx_s, P~_s) for the concatenated epochs of the batch (differentiable).
+
+        Samples prepared with an offset get it added: dx_s + offset, P~_s + diag(variance)
+        (the network then learns the residual of ``tfs+offset``, and starts equal to it).
+        """
+        dx_s, P_s = self._fuse(batch)
+        if all(p.offset_dx is None for p in batch):
+            return dx_s, P_s
+        zero = torch.zeros(NE, dtype=torch.float64)
+        add = torch.cat([(zero if p.offset_dx is None else p.offset_dx).expand(p.k, NE)
+                         for p in batch])
+        var = torch.cat([(zero if p.offset_var is None else p.offset_var).expand(p.k, NE)
+                         for p in batch])
+        return dx_s + add, P_s + torch.diag_embed(var)
+
+    def _fuse(self, batch: list[Prepared]) -> tuple[torch.Tensor, torch.Tensor]:
         s_f, s_b, c = self.heads(self.raw_outputs(batch))
         return blends_fusion(
             torch.cat([p.dx_f for p in batch]),

@@ -118,6 +118,9 @@ def build_sample(result: ClassicalResult, x_label: np.ndarray | None = None,
     ok = (idx < len(fwd)) & (fwd.t[np.minimum(idx, len(fwd) - 1)] == fixes.t)
     var[idx[ok]] = fixes.var_ned[ok]
     gnss_available, since, sigma = context_from_fixes(fwd.t, used, np.sqrt(var))
+    innovation = np.where(used[:, None], fwd.innovation, np.nan)
+    innovation_sigma = np.sqrt(np.where(used[:, None], np.diagonal(fwd.S, axis1=1, axis2=2),
+                                        np.nan))
     keep = slice(None)
     d_label = None
     if x_label is not None:
@@ -133,8 +136,10 @@ def build_sample(result: ClassicalResult, x_label: np.ndarray | None = None,
                         P_f=fwd.P_post[keep], dx_b=dx_b[keep], P_b=bwd.P_prior[keep],
                         gnss_available=gnss_available[keep], time_since_fix=since[keep],
                         gnss_sigma=sigma[keep], d_label=d_label, name=result.flight.name,
-                        outages=list(result.outages))
+                        outages=list(result.outages), zone=result.flight.zone,
+                        innovation=innovation[keep], innovation_sigma=innovation_sigma[keep])
 
 
-def blends_trajectory(sample: BlendsSample, dx_s: np.ndarray, P_s: np.ndarray) -> Trajectory:
-    return Trajectory("blends", sample.t.copy(), boxplus(sample.x_ref, dx_s), P_s)
+def blends_trajectory(sample: BlendsSample, dx_s: np.ndarray, P_s: np.ndarray,
+                      method: str = "blends") -> Trajectory:
+    return Trajectory(method, sample.t.copy(), boxplus(sample.x_ref, dx_s), P_s)

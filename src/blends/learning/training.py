@@ -32,8 +32,9 @@ from blends.learning.checkpoint import save_checkpoint
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import FeatureNormalizer, compute_features, feature_names
 from blends.learning.fusion import blends_fusion, information_from_covariance, to_state
-from blends.learning.loss import bcl_loss, nees
+from blends.learning.loss import LossScales, bcl_loss, nees
 from blends.learning.network import BlendsModel, Prepared
+from blends.learning.offset import OffsetCorrector
 from blends.navigation.state import DP
 
 
@@ -89,60 +90,112 @@ def _lr_factor(step: int, total: int, config: BlendsConfig) -> float:
     return lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * prog))
 
 
-def _evaluate_prepared(model: BlendsModel, prepared: list[Prepared]) -> dict:
-    """Loss (mean over all epochs) and its terms, and the position RMSE, in eval mode."""
+def _evaluate_prepared(model: BlendsModel, prepared: list[Prepared],
+                       scales: LossScales | None = None) -> dict:
+    """Loss (mean over all epochs) and its terms, and the position RMSE, in eval mode.
+
+    ``loss_by_zone`` holds the mean loss of each zone's samples and ``criterion`` their
+    mean: every training zone counts alike when the checkpoint is picked."""
     model.net.eval()
     tot, terms, sq_pos, n = 0.0, {}, 0.0, 0
+    by_zone: dict = {}
     with torch.no_grad():
         for p in prepared:
             dx_s, P_s = model.fuse([p])
-            loss, parts = bcl_loss(p.d_label, dx_s, P_s, model.config)
+            loss, parts = bcl_loss(p.d_label, dx_s, P_s, model.config, scales)
             tot += float(loss) * p.k
+            z = by_zone.setdefault(p.zone, [0.0, 0])
+            z[0] += float(loss) * p.k
+            z[1] += p.k
             for key, v in parts.items():
                 terms[key] = terms.get(key, 0.0) + v * p.k
             sq_pos += float(((p.d_label[:, DP] - dx_s[:, DP]) ** 2).sum())
             n += p.k
     if n == 0:
-        return {"loss": float("nan"), "pos_rmse_m": float("nan")}
-    out = {"loss": tot / n, "pos_rmse_m": math.sqrt(sq_pos / n)}
+        return {"loss": float("nan"), "pos_rmse_m": float("nan"), "criterion": float("nan")}
+    zone_loss = {str(z): v[0] / v[1] for z, v in by_zone.items()}
+    out = {"loss": tot / n, "pos_rmse_m": math.sqrt(sq_pos / n), "loss_by_zone": zone_loss,
+           "criterion": float(np.mean(list(zone_loss.values())))}
     out.update({key: v / n for key, v in terms.items()})
     return out
 
 
-def train(
-    train_samples: Sequence[BlendsSample],
-    val_samples: Sequence[BlendsSample],
-    config: BlendsConfig | Config,
-    out_dir: str | Path | None = None,
-    progress: Callable[[int, float, float], None] | None = None,
-    seed: int | None = None,
-) -> TrainResult:
-    """Train a BLENDS model; see the module docstring.
+def sample_offsets(samples: Sequence[BlendsSample], offset: OffsetCorrector | None,
+                   leave_one_out: bool) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """The ``tfs+offset`` base of each sample; training flights leave themselves out, so
+    the residual the network learns is the one a new flight of that zone shows."""
+    if offset is None:
+        return [None] * len(samples)
+    return [offset.state_correction(s.zone, exclude=s.name if leave_one_out else None)
+            for s in samples]
 
-    ``seed`` defaults to ``config.seed``. ``progress(epoch, train_loss, val_loss)`` is
-    called after each training epoch (1-based). Without validation samples, the final
-    weights are kept and val_loss is NaN. With ``out_dir`` the best model is saved there
-    as a checkpoint (:mod:`blends.learning.checkpoint`).
-    """
+
+def loss_scales(samples: Sequence[BlendsSample]) -> LossScales:
+    """Label variances of the training samples (see :class:`LossScales`)."""
+    return LossScales.fit(torch.as_tensor(np.concatenate([s.d_label for s in samples])))
+
+
+@dataclass
+class TrainingData:
+    """Everything the members of an ensemble share: normalization, prepared samples."""
+
+    normalizer: FeatureNormalizer
+    names: list[str]
+    train_prep: list[Prepared]
+    val_prep: list[Prepared]
+    scales: LossScales
+    flights: list[str]  # flight name of each training sample
+    n_train_epochs: int
+
+
+def prepare_training(train_samples: Sequence[BlendsSample], val_samples: Sequence[BlendsSample],
+                     config: BlendsConfig | Config,
+                     offset: OffsetCorrector | None = None) -> TrainingData:
     cfg = _blends_config(config)
-    seed = cfg.seed if seed is None else int(seed)
     train_samples, val_samples = list(train_samples), list(val_samples)
     if not train_samples:
         raise ValueError("train: no training samples")
     _check_labelled(train_samples, "train_samples")
     _check_labelled(val_samples, "val_samples")
-    names = feature_names(cfg.feature_set)
+    names = feature_names(cfg.feature_set, cfg.context_groups)
+    feats = [compute_features(s, cfg) for s in train_samples]
+    normalizer = FeatureNormalizer.fit(feats, cfg.feature_clip)
+    with torch.random.fork_rng(devices=[]):  # the throwaway network must not draw globally
+        model = BlendsModel(cfg, names, normalizer)
+    off_train = sample_offsets(train_samples, offset, leave_one_out=True)
+    off_val = sample_offsets(val_samples, offset, leave_one_out=False)
+    train_prep = [model.prepare(s, f, o)
+                  for s, f, o in zip(train_samples, feats, off_train, strict=True)]
+    del feats
+    val_prep = [model.prepare(s, offset=o) for s, o in zip(val_samples, off_val, strict=True)]
+    return TrainingData(normalizer, names, train_prep, val_prep,
+                        loss_scales(train_samples), [s.name for s in train_samples],
+                        int(sum(len(s) for s in train_samples)))
 
+
+def batch_order(flights: Sequence[str], rng: np.random.Generator) -> np.ndarray:
+    """A permutation in which consecutive samples come from different flights where
+    possible: each flight's realizations are shuffled and dealt out round by round, so a
+    batch mixes flights (and zones) instead of repeating one flight's outages."""
+    flights = list(flights)
+    rank = np.zeros(len(flights))
+    for name in set(flights):
+        idx = [i for i, f in enumerate(flights) if f == name]
+        rank[idx] = rng.permutation(len(idx))
+    return np.lexsort((rng.random(len(flights)), rank))
+
+
+def train_member(data: TrainingData, config: BlendsConfig | Config, seed: int,
+                 progress: Callable[[int, float, float], None] | None = None
+                 ) -> tuple[BlendsModel, list[dict], int, float, int, float, bool]:
+    """One network on prepared data: (model, history, best epoch, best criterion, steps,
+    seconds, stopped early). History epoch 0 is the initial network (the base)."""
+    cfg = _blends_config(config)
+    train_prep, val_prep = data.train_prep, data.val_prep
     with torch_settings(cfg.num_threads, deterministic=True), torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         rng = np.random.default_rng(seed)
-        feats = [compute_features(s, cfg) for s in train_samples]
-        normalizer = FeatureNormalizer.fit(feats, cfg.feature_clip)
-        model = BlendsModel(cfg, names, normalizer)
-        train_prep = [model.prepare(s, f) for s, f in zip(train_samples, feats, strict=True)]
-        del feats
-        val_prep = [model.prepare(s) for s in val_samples]
-
+        model = BlendsModel(cfg, data.names, data.normalizer)
         optimizer = torch.optim.AdamW(
             model.net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay
         )
@@ -151,23 +204,24 @@ def train(
         scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda step: _lr_factor(step, total_steps, cfg)
         )
-
-        val0 = _evaluate_prepared(model, val_prep) if val_prep else {"loss": float("nan")}
-        history = [{"epoch": 0, "train_loss": float("nan"), "val": val0, "lr": 0.0}]
+        nan = {"loss": float("nan"), "criterion": float("nan")}
+        val0 = _evaluate_prepared(model, val_prep, data.scales) if val_prep else nan
+        train0 = _evaluate_prepared(model, train_prep, data.scales)
+        history = [{"epoch": 0, "train_loss": train0["loss"], "val": val0, "lr": 0.0}]
         best_state = copy.deepcopy(model.net.state_dict())
-        best_epoch, best_val = 0, val0["loss"]
-        steps, t_train = 0, 0.0
+        best_epoch, best_val = 0, val0["criterion"]
+        steps, t_train, stopped = 0, 0.0, False
 
         for epoch in range(1, cfg.epochs + 1):
             model.net.train()
-            order = rng.permutation(len(train_prep))
+            order = batch_order(data.flights, rng)
             t0 = time.perf_counter()
             loss_sum, epochs_sum = 0.0, 0
             for b in range(steps_per_epoch):
                 batch = [train_prep[i] for i in order[b * cfg.batch_size:(b + 1) * cfg.batch_size]]
                 dx_s, P_s = model.fuse(batch)
                 label = torch.cat([p.d_label for p in batch])
-                loss, _ = bcl_loss(label, dx_s, P_s, cfg)
+                loss, _ = bcl_loss(label, dx_s, P_s, cfg, data.scales)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"non-finite training loss at epoch {epoch}")
                 optimizer.zero_grad(set_to_none=True)
@@ -181,32 +235,65 @@ def train(
                 epochs_sum += k
             t_train += time.perf_counter() - t0
             train_loss = loss_sum / epochs_sum
-            val = _evaluate_prepared(model, val_prep) if val_prep else {"loss": float("nan")}
+            val = _evaluate_prepared(model, val_prep, data.scales) if val_prep else nan
             history.append({"epoch": epoch, "train_loss": train_loss, "val": val,
                             "lr": optimizer.param_groups[0]["lr"]})
             if progress is not None:
-                progress(epoch, train_loss, val["loss"])
-            if not val_prep or val["loss"] < best_val:
+                progress(epoch, train_loss, val["criterion"])
+            if not val_prep or val["criterion"] < best_val:
                 best_state = copy.deepcopy(model.net.state_dict())
-                best_epoch, best_val = epoch, val["loss"]
+                best_epoch, best_val = epoch, val["criterion"]
             elif cfg.patience_epochs and epoch - best_epoch >= cfg.patience_epochs:
+                stopped = epoch < cfg.epochs
                 break
 
         model.net.load_state_dict(best_state)
         model.net.eval()
+    return model, history, best_epoch, best_val, steps, t_train, stopped
 
+
+def history_summary(history: list[dict]) -> list[dict]:
+    return [{"epoch": h["epoch"], "train_loss": h["train_loss"], "val_loss": h["val"]["loss"],
+             "val_criterion": h["val"].get("criterion"),
+             "val_loss_by_zone": h["val"].get("loss_by_zone"),
+             "val_pos_rmse_m": h["val"].get("pos_rmse_m"), "lr": h["lr"]} for h in history]
+
+
+def train(
+    train_samples: Sequence[BlendsSample],
+    val_samples: Sequence[BlendsSample],
+    config: BlendsConfig | Config,
+    out_dir: str | Path | None = None,
+    progress: Callable[[int, float, float], None] | None = None,
+    seed: int | None = None,
+    offset: OffsetCorrector | None = None,
+) -> TrainResult:
+    """Train one BLENDS network; see the module docstring.
+
+    ``seed`` defaults to ``config.seed``. ``progress(epoch, train_loss, val_loss)`` is
+    called after each training epoch (1-based; val_loss is the checkpoint criterion, the
+    mean over zones). Without validation samples, the final weights are kept and val_loss
+    is NaN. With ``offset`` the network works on top of ``tfs+offset`` (see
+    :meth:`BlendsModel.fuse`). With ``out_dir`` the best model is saved there.
+    """
+    cfg = _blends_config(config)
+    seed = cfg.seed if seed is None else int(seed)
+    data = prepare_training(train_samples, val_samples, cfg, offset)
+    model, history, best_epoch, best_val, steps, t_train, stopped = train_member(
+        data, cfg, seed, progress)
     summary = {
         "seed": seed,
         "best_epoch": best_epoch,
         "best_val_loss": best_val,
         "epochs_run": len(history) - 1,
+        "stopped_early": stopped,
         "steps": steps,
         "train_seconds": t_train,
-        "n_train_samples": len(train_samples),
-        "n_val_samples": len(val_samples),
-        "train_epochs_total": int(sum(len(s) for s in train_samples)),
-        "history": [{"epoch": h["epoch"], "train_loss": h["train_loss"],
-                     "val_loss": h["val"]["loss"]} for h in history],
+        "n_train_samples": len(data.train_prep),
+        "n_val_samples": len(data.val_prep),
+        "train_epochs_total": data.n_train_epochs,
+        "loss_scales": data.scales.to_dict(),
+        "history": history_summary(history),
     }
     ckpt = None
     if out_dir is not None:
@@ -246,11 +333,12 @@ def tfs_fusion(sample: BlendsSample) -> tuple[np.ndarray, np.ndarray]:
     return dx_s.numpy(), P_s.numpy()
 
 
-def evaluate(model: BlendsModel, samples: Sequence[BlendsSample]) -> dict:
+def evaluate(model: BlendsModel, samples: Sequence[BlendsSample],
+             scales: LossScales | None = None) -> dict:
     """Loss terms, position RMSE and NEES of BLENDS and of the TFS on labelled samples.
 
     Returns ``{"blends": {...}, "tfs": {...}, "n_epochs": int}`` with, per method, the
-    loss and its terms (means over all epochs), pos_rmse_m, and the mean position and
+    loss (with ``scales``, in the training's units) and its terms (means over all epochs), pos_rmse_m, and the mean position and
     9-state NEES (consistent: about 3 and 9).
     """
     samples = list(samples)
@@ -266,7 +354,7 @@ def evaluate(model: BlendsModel, samples: Sequence[BlendsSample]) -> dict:
                 dx_s, P_s = tfs_fusion(s)
             with torch.no_grad():
                 loss, parts = bcl_loss(torch.as_tensor(s.d_label), torch.as_tensor(dx_s),
-                                       torch.as_tensor(P_s), model.config)
+                                       torch.as_tensor(P_s), model.config, scales)
             ne = nees(s.d_label, dx_s, P_s)
             vals = dict(parts, loss=float(loss),
                         pos_sq=float(np.mean(np.sum((s.d_label[:, DP] - dx_s[:, DP]) ** 2, -1))),

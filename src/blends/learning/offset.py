@@ -1,0 +1,133 @@
+"""The constant-offset corrector ``tfs+offset``: the simplest learned correction, and the
+bar BLENDS has to clear.
+
+Learned from the same RTK labels as BLENDS: per training flight, the mean of
+(label - TFS) position over the epochs with a GNSS fix (what the TFS inherits from the
+GNSS: datum of the RTK base, zone-dependent errors). The correction of a flight is the
+mean of its zone's flights when that zone was trained on, otherwise the mean of all
+training flights. Added to the TFS position, with the offset's own uncertainty added to
+the position covariance so that its NEES stays honest:
+
+* trained zone with n >= 2 flights: the per-axis sample variance s^2 of that zone's
+  flight offsets, times (1 + 1/n) (a new flight's deviation plus the mean's error);
+  with one flight, the pooled within-zone variance of the other zones;
+* unseen zone: the variance of all flight offsets (between zones included), times
+  (1 + 1/n).
+
+Everything is NED metres about the flight's reference, like the error states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from blends.learning.dataset import BlendsSample
+from blends.navigation.state import DP, NE
+
+# Used only when no two flights exist to estimate a spread: an offset learned from one
+# flight is known to about the size of a conventional receiver's slowly varying error.
+SINGLE_FLIGHT_SIGMA_M = (1.0, 1.0, 1.5)
+
+
+def flight_offset(samples: Sequence[BlendsSample], tfs_dx: Sequence[np.ndarray]) -> np.ndarray:
+    """Mean label-minus-TFS position (3,) over the GNSS epochs of one flight's samples."""
+    parts = []
+    for s, dx in zip(samples, tfs_dx, strict=True):
+        if s.d_label is None:
+            raise ValueError(f"{s.name}: the offset needs labelled samples")
+        use = s.gnss_available if np.any(s.gnss_available) else np.ones(len(s), bool)
+        parts.append(s.d_label[use][:, DP] - dx[use][:, DP])
+    return np.concatenate(parts).mean(axis=0)
+
+
+@dataclasses.dataclass
+class OffsetCorrector:
+    """Per-zone and overall mean offsets [m] (label minus TFS, NED) and their spreads."""
+
+    flight_offsets: dict[str, list[float]]  # flight name -> (3,)
+    flight_zones: dict[str, int | None]
+
+    def __post_init__(self):
+        if not self.flight_offsets:
+            raise ValueError("offset corrector: no training flights")
+        self.flight_offsets = {k: [float(x) for x in v] for k, v in self.flight_offsets.items()}
+        self.flight_zones = {k: (None if z is None else int(z))
+                             for k, z in self.flight_zones.items()}
+        missing = set(self.flight_offsets) - set(self.flight_zones)
+        if missing:
+            raise ValueError(f"offset corrector: no zone for {sorted(missing)[:3]}")
+
+    @classmethod
+    def fit(cls, per_flight: Mapping[str, tuple[int | None, np.ndarray]]) -> OffsetCorrector:
+        """From ``{flight: (zone, offset (3,))}``."""
+        return cls({n: list(np.asarray(o, float)) for n, (_, o) in per_flight.items()},
+                   {n: z for n, (z, _) in per_flight.items()})
+
+    def _arr(self, names) -> np.ndarray:
+        return np.array([self.flight_offsets[n] for n in names], dtype=float).reshape(-1, 3)
+
+    @property
+    def zones(self) -> list[int]:
+        return sorted({z for z in self.flight_zones.values() if z is not None})
+
+    def _pooled_within_var(self, names) -> np.ndarray | None:
+        dev, dof = [], 0
+        for z in self.zones:
+            a = self._arr([n for n in names if self.flight_zones[n] == z])
+            if len(a) > 1:
+                dev.append(((a - a.mean(0)) ** 2).sum(0))
+                dof += len(a) - 1
+        return np.sum(dev, axis=0) / dof if dof else None
+
+    def correction(self, zone: int | None = None, exclude: str | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(offset (3,), variance (3,), zone_trained) for a flight of ``zone``.
+
+        ``exclude`` leaves one training flight out (its own offset is not a prediction
+        of itself: used for the residual labels of BLENDS).
+        """
+        names = [n for n in self.flight_offsets if n != exclude] or list(self.flight_offsets)
+        in_zone = [n for n in names if zone is not None and self.flight_zones[n] == zone]
+        if in_zone:
+            a = self._arr(in_zone)
+            if len(a) > 1:
+                var = a.var(0, ddof=1)
+            else:
+                pooled = self._pooled_within_var(names)
+                var = pooled if pooled is not None else np.square(SINGLE_FLIGHT_SIGMA_M)
+            return a.mean(0), var * (1.0 + 1.0 / len(a)), True
+        a = self._arr(names)
+        var = a.var(0, ddof=1) if len(a) > 1 else np.square(SINGLE_FLIGHT_SIGMA_M)
+        return a.mean(0), var * (1.0 + 1.0 / len(a)), False
+
+    def state_correction(self, zone: int | None = None, exclude: str | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """(dx (15,), variance (15,)) on the position block, zeros elsewhere."""
+        c, var, _ = self.correction(zone, exclude)
+        dx, v = np.zeros(NE), np.zeros(NE)
+        dx[DP], v[DP] = c, var
+        return dx, v
+
+    def apply(self, dx_s: np.ndarray, P_s: np.ndarray, zone: int | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Offset-corrected (dx_s, P_s) of a TFS result (K, 15), (K, 15, 15)."""
+        c, v = self.state_correction(zone)
+        P = np.array(P_s, dtype=float, copy=True)
+        idx = np.arange(NE)
+        P[:, idx, idx] += v
+        return np.asarray(dx_s, float) + c, P
+
+    def to_dict(self) -> dict:
+        def entry(zone):
+            c, var, _ = self.correction(zone)
+            return {"offset_ned_m": c.tolist(), "variance_m2": var.tolist()}
+
+        return {"flight_offsets_ned_m": self.flight_offsets, "flight_zones": self.flight_zones,
+                "zones": {str(z): entry(z) for z in self.zones}, "overall": entry(None)}
+
+    @classmethod
+    def from_dict(cls, doc: Mapping) -> OffsetCorrector:
+        return cls(dict(doc["flight_offsets_ned_m"]), dict(doc["flight_zones"]))

@@ -1,0 +1,58 @@
+"""tfs+offset: per-zone and overall means, honest spreads, leave-one-out, and the offset of
+a flight recovered from labelled samples."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from blends.learning.dataset import synthetic_sample
+from blends.learning.offset import OffsetCorrector, flight_offset
+from blends.learning.training import tfs_fusion
+
+PER_FLIGHT = {"a1": (1, [1.0, 0.0, 2.0]), "a2": (1, [3.0, 0.0, 2.0]),
+              "b1": (2, [-1.0, 1.0, 0.0]), "b2": (2, [-1.0, 3.0, 0.0]), "b3": (2, [-1.0, 2.0, 0.0])}
+
+
+def test_zone_overall_and_leave_one_out():
+    oc = OffsetCorrector.fit({k: (z, np.array(v)) for k, (z, v) in PER_FLIGHT.items()})
+    c, var, trained = oc.correction(1)
+    assert trained
+    np.testing.assert_allclose(c, [2.0, 0.0, 2.0])
+    np.testing.assert_allclose(var, np.array([2.0, 0.0, 0.0]) * 1.5)  # s^2 (1 + 1/n)
+    c, var, trained = oc.correction(3)  # unseen: all flights, between-zone spread included
+    assert not trained
+    all_ = np.array([v for _, v in PER_FLIGHT.values()])
+    np.testing.assert_allclose(c, all_.mean(0))
+    np.testing.assert_allclose(var, all_.var(0, ddof=1) * 1.2)
+    assert np.all(var >= oc.correction(2)[1])
+    # Leaving a1 out: zone 1 has one flight left, its variance is the pooled within-zone one.
+    c, var, _ = oc.correction(1, exclude="a1")
+    np.testing.assert_allclose(c, [3.0, 0.0, 2.0])
+    np.testing.assert_allclose(var, [0.0, 2.0, 0.0])  # zone 2's s^2 = (0, 1, 0), times 2
+    back = OffsetCorrector.from_dict(oc.to_dict())
+    assert back.correction(2)[0].tolist() == oc.correction(2)[0].tolist()
+
+
+def test_apply_adds_offset_and_variance_on_position_only():
+    oc = OffsetCorrector.fit({k: (z, np.array(v)) for k, (z, v) in PER_FLIGHT.items()})
+    s = synthetic_sample(np.random.default_rng(0), k=50, outage=None)
+    dx, P = tfs_fusion(s)
+    dx2, P2 = oc.apply(dx, P, zone=2)
+    np.testing.assert_allclose(dx2[:, :3] - dx[:, :3], np.broadcast_to([-1.0, 2.0, 0.0], (50, 3)))
+    np.testing.assert_array_equal(dx2[:, 3:], dx[:, 3:])
+    d = np.diagonal(P2 - P, axis1=1, axis2=2)
+    np.testing.assert_allclose(d[:, :3], np.broadcast_to(oc.correction(2)[1], (50, 3)))
+    assert np.all(d[:, 3:] == 0.0)
+
+
+def test_flight_offset_from_labels_uses_gnss_epochs():
+    s = synthetic_sample(np.random.default_rng(1), k=200, outage=(10.0, 10.0))
+    dx, _ = tfs_fusion(s)
+    label = dx.copy()
+    label[:, :3] += [0.5, -0.25, 1.0]
+    label[~s.gnss_available, :3] += 50.0  # outage epochs must not count
+    got = flight_offset([dataclasses.replace(s, d_label=label)], [dx])
+    np.testing.assert_allclose(got, [0.5, -0.25, 1.0], atol=1e-12)
+    with pytest.raises(ValueError, match="labelled"):
+        flight_offset([s.__class__(**{**s.__dict__, "d_label": None})], [dx])
