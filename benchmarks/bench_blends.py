@@ -9,14 +9,16 @@
 Training is the project's own orchestration, ``blends.experiment.train_campaign`` (what
 ``blends train`` runs): the classical chain on every outage realization of every
 training and validation flight, the RTK-TFS labels, then the network epochs with
-validation-based checkpointing. It reports the two parts separately. Torch uses
-``blends.num_threads`` of the default configuration; numba kernels one core.
+validation-based checkpointing, for every ensemble member (``blends.ensemble_members``).
+It reports the two parts separately. Torch uses ``blends.num_threads`` of the default
+configuration; numba kernels one core.
 
 Inference: a one-hour ``consistent_flight`` (200 Hz IMU, 5 Hz GNSS, 18000 record epochs)
 with one 10 s outage; the classical chain (forward, backward) builds the BLENDS sample
-once, then ``predict`` (features, normalization, windowed transformer, fusion) is timed
-over ``--repeats`` runs (median), with the trained model (or an untrained one of the
-same architecture under ``--model none``, which costs the same).
+once, then the ensemble's ``predict`` (features, normalization, every member's windowed
+transformer and fusion, the TFS and tfs+offset, shrinkage) is timed over ``--repeats``
+runs (median), with the trained model (or untrained members of the same architecture
+under ``--model none``, which cost the same).
 """
 
 from __future__ import annotations
@@ -53,10 +55,10 @@ def main() -> None:
     from blends.config import Config
     from blends.data.simulator import consistent_flight, simulate_campaign
     from blends.experiment import load_model, quick_config, train_campaign
+    from blends.learning.ensemble import BlendsEnsemble
     from blends.learning.features import feature_names
     from blends.learning.network import BlendsModel
     from blends.learning.samples import build_sample
-    from blends.learning.training import predict
     from blends.pipeline import run_classical
 
     config = Config()
@@ -82,7 +84,7 @@ def main() -> None:
             start = time.perf_counter()
             result, info = train_campaign(
                 data, tmp / "model", config,
-                epoch_progress=lambda e, tr, va: epochs_done.append(e))
+                epoch_progress=lambda m, e, tr, va: e and epochs_done.append(e))
             wall = time.perf_counter() - start
             t = info["timings_s"]
             lines.append(
@@ -90,11 +92,12 @@ def main() -> None:
                 f"validation flights, {info['n_train_samples']} training samples of "
                 f"{info['train_epochs_total']} epochs): total {wall:.1f} s = classical chain "
                 f"and labels {t['samples_s']:.1f} s + network {t['training_s']:.1f} s "
-                f"({len(epochs_done)} epochs, {t['training_s'] / max(1, len(epochs_done)):.2f} "
-                f"s each; best epoch {info['best_epoch']})")
+                f"({len(info['members'])} members, {len(epochs_done)} epochs in all, "
+                f"{t['training_s'] / max(1, len(epochs_done)):.2f} s each; epochs kept "
+                f"{[m['best_epoch'] for m in info['members']]})")
             lines.append(f"target: training under 5 min: {wall / 60:.1f} min "
                          f"{'met' if wall < 300 else 'NOT met'}")
-            model = result.model
+            model = result.ensemble
         elif args.model != "none":
             model = load_model(args.model)
 
@@ -111,15 +114,18 @@ def main() -> None:
             from blends.learning.features import FeatureNormalizer, compute_features
 
             feats = compute_features(sample, config.blends)
-            model = BlendsModel(config.blends, feature_names(config.blends.feature_set),
-                                FeatureNormalizer.fit([feats], config.blends.feature_clip))
-        predict(model, sample)  # first call: torch kernels and allocator warm
-        med, times = _median_time(lambda: predict(model, sample), args.repeats)
+            norm = FeatureNormalizer.fit([feats], config.blends.feature_clip)
+            names = feature_names(config.blends.feature_set, config.blends.context_groups)
+            model = BlendsEnsemble([BlendsModel(config.blends, names, norm)
+                                    for _ in range(config.blends.ensemble_members)])
+        model.predict(sample)  # first call: torch kernels and allocator warm
+        med, times = _median_time(lambda: model.predict(sample), args.repeats)
         k = len(sample)
         lines.append(f"inference flight: consistent_flight 'mixed' {duration:.0f} s "
                      f"({flight.imu.t.size} IMU samples, simulated in {sim_s:.1f} s), {k} "
                      f"record epochs; classical chain + sample {chain_s:.2f} s")
-        lines.append(f"BLENDS inference (predict: features, windowed transformer, fusion): "
+        lines.append(f"BLENDS inference ({len(model.members)} members: features, windowed "
+                     f"transformers, fusion, TFS, shrinkage): "
                      f"median {med:.2f} s [min {min(times):.2f}] of {args.repeats}, "
                      f"{med / k * 1e6:.0f} us/epoch, {duration / med:.0f}x real time"
                      + ("" if args.model is None or args.model != "none"

@@ -38,31 +38,41 @@ def test_quick_demo_writes_report_model_and_trajectories(demo):
         assert (report / name).stat().st_size > 1000
     metrics = json.loads((report / "metrics.json").read_text())
     assert set(metrics["flights"]) == {"mars_12", "mars_13"}
+    assert set(metrics["zone_kinds"]) == {"trained", "unseen"}
+    assert "Per zone kind" in (report / "report.md").read_text()
     for flight in metrics["flights"].values():
-        assert {"ekf", "tfs", "rtss", "blends", "tfs_oracle"} <= set(flight["methods"])
+        assert {"ekf", "tfs", "rtss", "tfs+offset", "blends", "tfs_oracle"} <= set(
+            flight["methods"])
         assert len(flight["outages"]) == 1 and flight["outages"][0]["duration_s"] == 10.0
         for m in flight["methods"].values():
             assert np.isfinite(m["prmse"]["3d"])
     html = (report / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 10  # self-contained figures
-    for method in ("ekf", "tfs", "rtss", "blends"):
+    for method in ("ekf", "tfs", "rtss", "offset", "blends"):
         path = report / "mars_12" / f"{method}.csv"
         assert path.read_text().splitlines()[0] == HEADER
         cols = read_trajectory_csv(path)
         assert np.all(np.diff(cols["t"]) > 0)
-    assert (out / "model" / "blends_model.json").exists()
-    assert (out / "model" / "blends_weights.safetensors").exists()
+    assert (out / "model" / "ensemble.json").exists()
+    assert (out / "model" / "member_0" / "blends_model.json").exists()
+    assert (out / "model" / "member_1" / "blends_weights.safetensors").exists()
 
 
-def test_training_on_a_tiny_campaign_beats_the_tfs_on_validation(demo):
-    out, _ = demo
+def test_offset_removes_the_shared_error_and_blends_keeps_it(demo):
+    out, output = demo
     info = json.loads((out / "model" / "training.json").read_text())
-    history = info["history"]
-    initial, best = history[0]["val"], history[info["best_epoch"]]["val"]
-    assert info["best_epoch"] > 0
-    # Epoch 0 is the untrained network, which equals the TFS exactly.
-    assert best["loss"] < initial["loss"]
-    assert best["pos_rmse_m"] < initial["pos_rmse_m"]
+    # The shared offset (1.5, -1.2, 2.0) m, as the TFS carries it, learned from RTK labels.
+    learned = np.array(info["offset"]["overall"]["offset_ned_m"])
+    np.testing.assert_allclose(-learned, [1.5, -1.2, 2.0], atol=0.6)
+    for m in info["members"]:
+        h = m["history"]
+        assert h[m["best_epoch"]]["val_criterion"] <= h[0]["val_criterion"]
+    assert "kept epoch" in output
+    metrics = json.loads((out / "report" / "metrics.json").read_text())
+    for fm in metrics["flights"].values():
+        p = {k: v["prmse"]["3d"] for k, v in fm["methods"].items()}
+        assert p["tfs+offset"] < 0.8 * p["tfs"]
+        assert p["blends"] < 1.1 * p["tfs+offset"]
 
 
 def test_demo_reuses_its_campaign_and_is_reproducible(demo, tmp_path):

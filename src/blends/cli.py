@@ -188,9 +188,19 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
 
 
 def _epoch_printer(console):
+    """Losses as differences from epoch 0 (the untrained start, tfs+offset) on the same set:
+    the two sets differ in flights and outage lengths, so only their changes compare."""
+    start = {}
+
     def show(member, epoch, train_loss, val_loss):
-        console.print(f"  member {member}  epoch {epoch:3d}  train loss {train_loss:.4f}  "
-                      f"val loss {val_loss:.4f}")
+        if epoch == 0:
+            start[member] = (train_loss, val_loss)
+            console.print(f"  member {member}  epoch   0  train loss {train_loss:.4f}  val loss "
+                          f"{val_loss:.4f}  (start: tfs+offset; below, change from these)")
+            return
+        t0, v0 = start.get(member, (0.0, 0.0))
+        console.print(f"  member {member}  epoch {epoch:3d}  train {train_loss - t0:+.4f}  "
+                      f"val {val_loss - v0:+.4f}")
     return show
 
 

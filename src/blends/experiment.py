@@ -211,13 +211,12 @@ def training_lines(info: dict) -> list[str]:
         lines.append(f"member {m['member']} (seed {m['seed']}): {how}; kept epoch "
                      f"{m['best_epoch']}, validation loss {best['val_criterion']:.3f} "
                      f"(start {base['val_criterion']:.3f})")
-    lines.append("losses are in units of each label's mean square (1 per term = the forward "
-                 "filter's own error; epoch 0 = tfs+offset, the network's start). Training "
-                 "loss: mean over the "
-                 "epoch's steps in training mode (dropout on, weights changing); validation: "
-                 "after the epoch, eval mode, on validation outages of every length, mean over "
-                 "zones. The two sets differ in flights and outage lengths, so compare each "
-                 "with its own epoch 0.")
+    lines.append("Losses are in units of each label's mean square (1 per term = the forward "
+                 "filter's own error) plus the Gaussian NLL, whose log-determinant has no "
+                 "fixed zero. Training and validation differ in flights and outage lengths "
+                 "(validation has every length), and the training loss is a running mean in "
+                 "training mode (dropout on, weights changing): compare each with its own "
+                 "epoch 0 (tfs+offset), as the epoch lines do.")
     return lines
 
 
@@ -384,10 +383,11 @@ PAPER_3D_IMPROVEMENT_PCT = (16.7, 25.6)
 
 
 def quick_config(config: Config) -> Config:
-    """Fewer epochs, realizations and placements: the demo in about two minutes."""
+    """Fewer epochs, members, realizations and placements: the demo in a few minutes."""
     return dataclasses.replace(
         config,
-        blends=dataclasses.replace(config.blends, epochs=min(config.blends.epochs, 8)),
+        blends=dataclasses.replace(config.blends, epochs=min(config.blends.epochs, 8),
+                                   ensemble_members=min(config.blends.ensemble_members, 2)),
         experiment=dataclasses.replace(config.experiment, train_realizations=2, monte_carlo=2,
                                        outage_lengths_s=(10.0,)))
 

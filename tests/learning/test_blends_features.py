@@ -179,3 +179,39 @@ def test_config_section():
         BlendsConfig(window_len=100, window_overlap=60)
     scale = BlendsConfig(correction_attitude_deg=1.0).correction_scale_si
     assert len(scale) == 15 and scale[6] == pytest.approx(np.pi / 180)
+
+
+def test_window_mean_over_irregular_epochs():
+    from blends.learning.features import window_mean
+
+    t = np.array([0.0, 1.0, 1.5, 4.0, 10.0])
+    x = np.array([[1.0], [2.0], [3.0], [4.0], [5.0]])
+    valid = np.array([True, True, False, True, True])
+    got = window_mean(t, x, valid, 1.0)[:, 0]
+    np.testing.assert_allclose(got, [1.5, 1.5, 2.0, 4.0, 5.0])
+    assert window_mean(t, x, np.zeros(5, bool), 1.0).tolist() == [[0.0]] * 5
+
+
+def test_flight_feature_set_groups_and_ablation():
+    import dataclasses as dc
+
+    from blends.config import BlendsConfig
+    from blends.learning.dataset import synthetic_sample
+    from blends.learning.features import CONTEXT_GROUPS, compute_features, feature_names
+
+    rng = np.random.default_rng(3)
+    s = synthetic_sample(rng, k=300, outage=(20.0, 10.0))
+    inno = rng.normal(0.0, 1.0, (300, 3)) + [2.0, 0.0, 0.0]  # a biased residual along north
+    s = dc.replace(s, innovation=np.where(s.gnss_available[:, None], inno, np.nan),
+                   innovation_sigma=np.where(s.gnss_available[:, None], np.ones((300, 3)), np.nan))
+    full = BlendsConfig(feature_set="flight")
+    names = feature_names("flight", full.context_groups)
+    f = compute_features(s, full)
+    assert f.shape == (300, len(names)) and np.all(np.isfinite(f))
+    assert len(names) == len(feature_names("context")) + sum(map(len, CONTEXT_GROUPS.values()))
+    col = names.index("resid.flight.n")
+    assert np.allclose(f[:, col], np.arcsinh(inno[s.gnss_available, 0].mean()))
+    for group in CONTEXT_GROUPS:  # each ablation drops exactly its columns
+        kept = tuple(g for g in CONTEXT_GROUPS if g != group)
+        cfg = BlendsConfig(feature_set="flight", context_groups=kept)
+        assert compute_features(s, cfg).shape[1] == len(names) - len(CONTEXT_GROUPS[group])

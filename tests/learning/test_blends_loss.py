@@ -11,6 +11,7 @@ from scipy.stats import multivariate_normal
 
 from blends.config import BlendsConfig
 from blends.learning.loss import (
+    LossScales,
     bcl_loss,
     gaussian_nll_t,
     loss_terms,
@@ -146,3 +147,35 @@ def test_nees_consistent_and_inconsistent():
     assert out["nav9"].mean() == pytest.approx(9.0, abs=0.4)
     over = nees(label, -2.0 * err, P)  # errors twice the claimed sigma
     assert over["position"].mean() == pytest.approx(12.0, abs=0.8)
+
+
+def test_nll_does_not_inflate_the_covariance():
+    # Errors drawn from C: the mean NLL over an inflation a of P = a C is least at a = 1
+    # (its derivative in ln a vanishes there), so the term pulls P to the true spread.
+    rng = np.random.default_rng(4)
+    a_mat = rng.normal(size=(9, 9))
+    cov = a_mat @ a_mat.T + 9 * np.eye(9)
+    e = torch.as_tensor(rng.multivariate_normal(np.zeros(9), cov, size=20000))
+    log_a = torch.zeros((), dtype=torch.float64, requires_grad=True)
+    mean_nll = gaussian_nll_t(e, torch.exp(log_a) * torch.as_tensor(cov).expand(20000, 9, 9))
+    mean_nll.mean().backward()
+    assert abs(float(log_a.grad)) < 0.1  # 4.5 (1 - E[e' C^-1 e] / 9): about 0 at a = 1
+    values = {a: float(gaussian_nll_t(e, a * torch.as_tensor(cov).expand(20000, 9, 9)).mean())
+              for a in (0.5, 0.8, 1.0, 1.25, 2.0)}
+    assert min(values, key=values.get) == 1.0
+
+
+def test_loss_scales_put_terms_in_label_units():
+    d = torch.zeros(100, 15, dtype=torch.float64)
+    d[:, 0] = 3.0  # position label 3 m, velocity 0.1 m/s, attitude 0.01 rad
+    d[:, 3] = 0.1
+    d[:, 6] = 0.01
+    sc = LossScales.fit(d)
+    assert sc.p == pytest.approx(9.0) and sc.v == pytest.approx(0.01)
+    assert sc.r == pytest.approx(1e-4, rel=1e-3)
+    cfg = BlendsConfig(lambda_c=0.0, lambda_nll=0.0)
+    P = torch.eye(15, dtype=torch.float64).expand(100, 15, 15)
+    # The forward filter's own estimate (dx = 0) scores 1 per term.
+    _, parts = bcl_loss(d, torch.zeros_like(d), P, cfg, sc)
+    assert parts["Lp"] == pytest.approx(1.0) and parts["Lv"] == pytest.approx(1.0)
+    assert parts["LR"] == pytest.approx(1.0, rel=1e-3)

@@ -68,12 +68,12 @@ def test_learns_systematic_offset(data, trained):
 
 def test_progress_history_and_best_state(trained):
     res, calls, _ = trained
-    assert [c[0] for c in calls] == list(range(1, TINY.epochs + 1))
+    assert [c[0] for c in calls] == list(range(0, TINY.epochs + 1))
     assert all(math.isfinite(a) and math.isfinite(b) for _, a, b in calls)
     vals = [h["val"]["loss"] for h in res.history]
     assert res.history[0]["epoch"] == 0 and len(vals) == TINY.epochs + 1
     assert res.best_epoch == int(np.argmin(vals)) and res.best_val_loss == min(vals)
-    assert [c[2] for c in calls] == vals[1:]
+    assert [c[2] for c in calls] == vals
     assert res.steps == TINY.epochs * 8 and res.steps_per_second > 0
 
 

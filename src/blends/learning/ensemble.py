@@ -64,6 +64,7 @@ def _ramp(x: np.ndarray, q: float) -> np.ndarray:
 
 
 SCORE_Z_CAP = 4.0
+SPREAD_FLOOR_M = 0.01
 
 
 def feature_score(u: np.ndarray) -> np.ndarray:
@@ -277,7 +278,9 @@ def train_ensemble(train_samples: Sequence[BlendsSample], val_samples: Sequence[
     spreads = [ens.predict(s).spread_m for s in (val_samples or train_samples)]
     ens.calibration = {
         "feature_score_q": float(np.quantile(train_scores, cfg.shrink_feature_quantile)),
-        "spread_q_m": float(np.quantile(np.concatenate(spreads), cfg.shrink_spread_quantile))
+        # Floored: members that all kept the start (identical) must not make noise decisive.
+        "spread_q_m": max(float(np.quantile(np.concatenate(spreads),
+                                            cfg.shrink_spread_quantile)), SPREAD_FLOOR_M)
         if n > 1 else None,
     }
     if ens.calibration["spread_q_m"] is None:

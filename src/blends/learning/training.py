@@ -208,6 +208,8 @@ def train_member(data: TrainingData, config: BlendsConfig | Config, seed: int,
         val0 = _evaluate_prepared(model, val_prep, data.scales) if val_prep else nan
         train0 = _evaluate_prepared(model, train_prep, data.scales)
         history = [{"epoch": 0, "train_loss": train0["loss"], "val": val0, "lr": 0.0}]
+        if progress is not None:
+            progress(0, train0["loss"], val0["criterion"])
         best_state = copy.deepcopy(model.net.state_dict())
         best_epoch, best_val = 0, val0["criterion"]
         steps, t_train, stopped = 0, 0.0, False
@@ -253,8 +255,10 @@ def train_member(data: TrainingData, config: BlendsConfig | Config, seed: int,
 
 
 def history_summary(history: list[dict]) -> list[dict]:
+    terms = ("Lp", "Lv", "LR", "Lc", "Lnll")
     return [{"epoch": h["epoch"], "train_loss": h["train_loss"], "val_loss": h["val"]["loss"],
              "val_criterion": h["val"].get("criterion"),
+             "val_terms": {k: h["val"][k] for k in terms if k in h["val"]},
              "val_loss_by_zone": h["val"].get("loss_by_zone"),
              "val_pos_rmse_m": h["val"].get("pos_rmse_m"), "lr": h["lr"]} for h in history]
 
@@ -271,8 +275,8 @@ def train(
     """Train one BLENDS network; see the module docstring.
 
     ``seed`` defaults to ``config.seed``. ``progress(epoch, train_loss, val_loss)`` is
-    called after each training epoch (1-based; val_loss is the checkpoint criterion, the
-    mean over zones). Without validation samples, the final weights are kept and val_loss
+    called for the initial network (epoch 0, both losses in eval mode) and after each
+    training epoch (val_loss is the checkpoint criterion, the mean over zones). Without validation samples, the final weights are kept and val_loss
     is NaN. With ``offset`` the network works on top of ``tfs+offset`` (see
     :meth:`BlendsModel.fuse`). With ``out_dir`` the best model is saved there.
     """
