@@ -5,6 +5,8 @@
     python benchmarks/bench_blends_seeds.py --small               # 2 x 2, fewer epochs
     python benchmarks/bench_blends_seeds.py --revealing           # GNSS errors a flight reveals
     python benchmarks/bench_blends_seeds.py --campaign-seeds 2021 --train-seeds 0,10
+    python benchmarks/bench_blends_seeds.py --revealing --feature-set flight \
+        --context-groups residual,accuracy,disagreement        # ablation: no innovation
 
 For each campaign seed the built-in campaign is simulated (or reused from --out), and for
 each training seed the whole ensemble is trained (``blends.seed`` = training seed; members
@@ -16,8 +18,9 @@ kind the mean ± std over all runs of the ratios BLENDS / tfs+offset and BLENDS 
 the spread across training seeds of the mean gain over the TFS (percentage points, the
 issue's "at most 3 points" target), per campaign.
 
-``--small`` (2 campaign seeds x 2 training seeds, 16 epochs, 2 members, 2 placements) is
-the documented cheaper option for a busy machine; its spread is a weaker estimate.
+``--small`` (2 campaign seeds x 2 training seeds, at most 12 epochs with patience 4, 2
+members, 1 + 1 placements) is the documented cheaper option for a busy machine; its
+spread is a weaker estimate. The training flights' classical chain runs once per campaign.
 """
 
 from __future__ import annotations
@@ -45,39 +48,70 @@ def main() -> None:
     p.add_argument("--revealing", action="store_true",
                    help="simulate GNSS errors that the flight reveals (gnss.revealing_errors)")
     p.add_argument("--feature-set", default=None, help="blends.feature_set to train")
+    p.add_argument("--context-groups", default=None,
+                   help="comma-separated blends.context_groups of the 'flight' feature set "
+                        "(an ablation leaves one out)")
     args = p.parse_args()
 
     from blends.config import Config
     from blends.data.simulator import simulate_campaign
-    from blends.experiment import campaign_runs, evaluate_flights, load_flights, train_campaign
+    from blends.experiment import (
+        campaign_runs,
+        evaluate_flights,
+        flight_samples,
+        load_flights,
+        training_outages,
+        validation_outages,
+    )
+    from blends.learning.ensemble import fit_offset, train_ensemble
 
     config = Config()
     small = args.small
     camp_seeds = args.campaign_seeds or ([2021, 1234] if small else [2021, 1234, 7])
     train_seeds = args.train_seeds or ([0, 100] if small else [0, 100, 200])
-    n_mc = args.monte_carlo if args.monte_carlo is not None else (2 if small else 4)
+    n_mc = args.monte_carlo if args.monte_carlo is not None else (1 if small else 4)
     blends = config.blends
     if small:
-        blends = dataclasses.replace(blends, epochs=16, ensemble_members=2)
+        blends = dataclasses.replace(blends, epochs=12, patience_epochs=4, ensemble_members=2)
     if args.feature_set:
         blends = dataclasses.replace(blends, feature_set=args.feature_set)
+    if args.context_groups is not None:
+        blends = dataclasses.replace(blends, context_groups=tuple(
+            g for g in args.context_groups.split(",") if g))
     sim = config.simulator
     if args.revealing:
         sim = dataclasses.replace(sim, gnss=dataclasses.replace(sim.gnss, revealing_errors=True))
     config = dataclasses.replace(config, blends=blends, simulator=sim)
-    tag = "revealing" if args.revealing else "default"
+    sim_tag = "revealing" if args.revealing else "default"
+    tag = f"{sim_tag}_{blends.feature_set}"
+    if args.context_groups is not None:
+        tag += "_" + "+".join(blends.context_groups)
 
     rows, table = [], {}
     for cs in camp_seeds:
-        data = args.out / f"{tag}_campaign_{cs}"
+        data = args.out / f"{sim_tag}_campaign_{cs}"
         if not (data / "campaign.json").exists():
             simulate_campaign(data, config, seed=cs, overwrite=True)
         runs = campaign_runs(data)
         flights = load_flights(runs, runs.splits["test"])
+        # The classical chain on the training outages does not depend on the training seed.
+        start = time.perf_counter()
+        rng = np.random.default_rng(config.experiment.seed)
+        train_samples, val_samples, by_flight = [], [], {}
+        for f in load_flights(runs, runs.splits["train"]):
+            by_flight[f.name] = (f.zone, flight_samples(f, config,
+                                                        training_outages(f, config, rng)))
+            train_samples += by_flight[f.name][1]
+        for f in load_flights(runs, runs.splits["val"]):
+            val_samples += flight_samples(f, config, validation_outages(f, config, rng))
+        offset = fit_offset(by_flight)
+        samples_s = time.perf_counter() - start
         for ts in train_seeds:
             cfg = dataclasses.replace(config, blends=dataclasses.replace(config.blends, seed=ts))
             start = time.perf_counter()
-            result, info = train_campaign(data, args.out / f"{tag}_model_{cs}_{ts}", cfg)
+            result = train_ensemble(train_samples, val_samples, cfg, offset,
+                                    out_dir=args.out / f"{tag}_model_{cs}_{ts}")
+            info = {"members": result.members}
             train_s = time.perf_counter() - start
             start = time.perf_counter()
             metrics = evaluate_flights(flights, result.ensemble, cfg,
@@ -95,7 +129,8 @@ def main() -> None:
                             f"TFS+offset {fig['tfs+offset']:.3f}  BLENDS {fig['blends']:.3f} m"
                             f"  BLENDS/offset {fig['ratio_offset']:.3f}  BLENDS/TFS "
                             f"{fig['ratio_tfs']:.3f}  NEES {fig['nees_blends']:.2f}  "
-                            f"(train {train_s:.0f} s, eval {eval_s:.0f} s, kept "
+                            f"(samples {samples_s:.0f} s, train {train_s:.0f} s, eval "
+                            f"{eval_s:.0f} s, kept "
                             f"{[mm['best_epoch'] for mm in info['members']]})")
             print(rows[-2] if len(metrics["zone_kinds"]) > 1 else "", rows[-1], sep="\n",
                   flush=True)

@@ -207,14 +207,15 @@ class BlendsConfig:
     lambda_r: float = 1.0  # per rad^2 of attitude error
     lambda_c: float = 0.01  # trace of the smoothed covariance (paper's BCL)
     lambda_nll: float = 0.1  # Gaussian NLL on the 9 navigation states (consistency)
-    epochs: int = 40
-    batch_size: int = 1  # flights (sample realizations) per optimizer step
-    learning_rate: float = 1e-3
+    epochs: int = 30
+    batch_size: int = 4  # samples per optimizer step, dealt from different flights
+    # 1e-3 with single-flight steps made the training loss jump (28 -> 337 -> 72 -> 453)
+    learning_rate: float = 3e-4
     weight_decay: float = 1e-2
     warmup_fraction: float = 0.05  # of all optimizer steps, linear warm-up
     min_lr_fraction: float = 0.05  # cosine decays to this fraction of the peak rate
     grad_clip_norm: float = 1.0
-    patience_epochs: int = 10  # stop after this many epochs without a better val loss; 0 off
+    patience_epochs: int = 6  # stop after this many epochs without a better val loss; 0 off
     num_threads: int = 1  # torch threads (<= 2); 2 measured up to 4x slower on a busy 2-core box
     seed: int = 0
     # Ensemble and shrinkage (learning/ensemble.py): members differ in their seed only.

@@ -7,8 +7,8 @@ not learned.
 * Shrinkage, per epoch, with a weight w in [0, 1] smoothed over a few seconds:
   w = w_features * w_spread. w_features falls from 1 to 0 as the mean squared z-score of
   the normalized input features (each capped at 16) goes from its training quantile q to
-  2q (inputs unlike any seen in training); w_spread falls likewise as the members' position spread goes
-  from its validation quantile to twice it. The estimate is
+  2q (inputs unlike any seen in training); w_spread falls likewise as the members'
+  position spread goes from its validation quantile to twice it. The estimate is
   base + w (ensemble - base), covariance w P_e + (1-w) P_base + w (1-w) d d^T (the
   mixture's), d = ensemble - base.
 * The base is ``tfs+offset``, itself faded to the TFS as the feature score goes from 2q

@@ -276,7 +276,8 @@ def train(
 
     ``seed`` defaults to ``config.seed``. ``progress(epoch, train_loss, val_loss)`` is
     called for the initial network (epoch 0, both losses in eval mode) and after each
-    training epoch (val_loss is the checkpoint criterion, the mean over zones). Without validation samples, the final weights are kept and val_loss
+    training epoch (val_loss is the checkpoint criterion, the mean over zones). Without
+    validation samples, the final weights are kept and val_loss
     is NaN. With ``offset`` the network works on top of ``tfs+offset`` (see
     :meth:`BlendsModel.fuse`). With ``out_dir`` the best model is saved there.
     """
@@ -342,7 +343,8 @@ def evaluate(model: BlendsModel, samples: Sequence[BlendsSample],
     """Loss terms, position RMSE and NEES of BLENDS and of the TFS on labelled samples.
 
     Returns ``{"blends": {...}, "tfs": {...}, "n_epochs": int}`` with, per method, the
-    loss (with ``scales``, in the training's units) and its terms (means over all epochs), pos_rmse_m, and the mean position and
+    loss (with ``scales``, in the training's units) and its terms (means over all epochs),
+    pos_rmse_m, and the mean position and
     9-state NEES (consistent: about 3 and 9).
     """
     samples = list(samples)
