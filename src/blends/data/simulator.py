@@ -137,7 +137,8 @@ def revealed_errors(ne: np.ndarray, t: np.ndarray, sites: np.ndarray, config: Si
     h_level = max(float(np.hypot(*g.multipath_sigma_m[:2])), g.multipath_push_m)
     factor = dilution[:, 0] * np.sqrt(1.0 + (fade * h_level / g.reported_h_min_m) ** 2)
     return geometry + mp, factor, {"geometry_ned": geometry, "multipath_ned": mp,
-                                   "dilution": dilution[:, 0], "multipath_fade": fade}
+                                   "dilution": dilution[:, 0], "multipath_fade": fade,
+                                   "reported_factor": factor}
 
 
 # ----------------------------------------------------------------------------- IMU
