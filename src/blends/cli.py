@@ -312,8 +312,6 @@ def _csv_floats(text, what):
 def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_lengths,
                      oracle_data, seed, config_file):
     """Evaluate on flights with ground truth: paper protocol, Monte Carlo, report."""
-    import dataclasses
-
     from rich.console import Console
 
     from blends.evaluation.learning_report import zone_kind_lines
@@ -333,8 +331,6 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
         raise UserError(f"{data_dir}: no test runs; name them with --runs")
     lengths = _csv_floats(outage_lengths, "--outage-lengths") if outage_lengths else None
     flights = [_load_run(campaign.root / n) for n in names]
-    flights = [dataclasses.replace(f, zone=campaign.zones.get(f.name)) if f.zone is None else f
-               for f in flights]
     for f in flights:
         if f.truth is None:
             raise UserError(f"{f.name}: no ground truth to evaluate against")
