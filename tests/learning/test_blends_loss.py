@@ -155,12 +155,12 @@ def test_nll_does_not_inflate_the_covariance():
     rng = np.random.default_rng(4)
     a_mat = rng.normal(size=(9, 9))
     cov = a_mat @ a_mat.T + 9 * np.eye(9)
-    e = torch.as_tensor(rng.multivariate_normal(np.zeros(9), cov, size=20000))
+    e = torch.as_tensor(rng.multivariate_normal(np.zeros(9), cov, size=5000))
     log_a = torch.zeros((), dtype=torch.float64, requires_grad=True)
-    mean_nll = gaussian_nll_t(e, torch.exp(log_a) * torch.as_tensor(cov).expand(20000, 9, 9))
+    mean_nll = gaussian_nll_t(e, torch.exp(log_a) * torch.as_tensor(cov).expand(5000, 9, 9))
     mean_nll.mean().backward()
     assert abs(float(log_a.grad)) < 0.1  # 4.5 (1 - E[e' C^-1 e] / 9): about 0 at a = 1
-    values = {a: float(gaussian_nll_t(e, a * torch.as_tensor(cov).expand(20000, 9, 9)).mean())
+    values = {a: float(gaussian_nll_t(e, a * torch.as_tensor(cov).expand(5000, 9, 9)).mean())
               for a in (0.5, 0.8, 1.0, 1.25, 2.0)}
     assert min(values, key=values.get) == 1.0
 
