@@ -47,7 +47,7 @@ def trained(tmp_path_factory):
 def test_untrained_ensemble_is_tfs_plus_offset(trained):
     res, va, _ = trained
     cfg = dataclasses.replace(TINY, epochs=1, learning_rate=0.0)
-    tr = zone_samples(1, 2, k=120)
+    tr = zone_samples(1, 2)
     offset = fit_offset({s.name: (s.zone, [s]) for s in tr})
     ens = train_ensemble(tr, va[:1], cfg, offset, members=2).ensemble
     pred = ens.predict(va[0])
