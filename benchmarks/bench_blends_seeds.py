@@ -34,6 +34,11 @@ from pathlib import Path
 import numpy as np
 
 
+def _std(a: np.ndarray) -> float:
+    """Sample std; 0 for a single run."""
+    return float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
 def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
@@ -154,8 +159,8 @@ def main() -> None:
             gains = [100 * (1 - table[(cs, ts, kind)]["blends"] / table[(cs, ts, kind)]["tfs"])
                      for ts in train_seeds if (cs, ts, kind) in table]
             spreads.append(float(np.max(gains) - np.min(gains)) if gains else float("nan"))
-        summary[kind] = {"blends_over_offset": [float(r_off.mean()), float(r_off.std(ddof=1))],
-                         "blends_over_tfs": [float(r_tfs.mean()), float(r_tfs.std(ddof=1))],
+        summary[kind] = {"blends_over_offset": [float(r_off.mean()), _std(r_off)],
+                         "blends_over_tfs": [float(r_tfs.mean()), _std(r_tfs)],
                          "mean_prmse_3d": {f: float(get(f).mean())
                                            for f in ("tfs", "tfs+offset", "blends")},
                          "nees_blends": [float(get("nees_blends").min()),
@@ -163,8 +168,8 @@ def main() -> None:
                          "gain_spread_points": spreads}
         print(f"{kind:>7} zones: mean 3D PRMSE TFS {get('tfs').mean():.3f}, TFS+offset "
               f"{get('tfs+offset').mean():.3f}, BLENDS {get('blends').mean():.3f} m; "
-              f"BLENDS/offset {r_off.mean():.3f} ± {r_off.std(ddof=1):.3f}, BLENDS/TFS "
-              f"{r_tfs.mean():.3f} ± {r_tfs.std(ddof=1):.3f}; BLENDS NEES "
+              f"BLENDS/offset {r_off.mean():.3f} ± {_std(r_off):.3f}, BLENDS/TFS "
+              f"{r_tfs.mean():.3f} ± {_std(r_tfs):.3f}; BLENDS NEES "
               f"{get('nees_blends').min():.2f}..{get('nees_blends').max():.2f}; spread of the "
               f"gain over the TFS across training seeds (max - min, points) per campaign: "
               + ", ".join(f"{v:.1f}" for v in spreads))
