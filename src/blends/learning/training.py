@@ -3,11 +3,15 @@
 Samples come from upstream with their outages already applied and the filters already
 run (several outage realizations per flight); nothing is inserted or re-run here.
 The normalization is fitted on the training samples only. Each optimizer step takes
-``batch_size`` whole flights (their windows batched together, padded with key-padding
-masks); the loss is the mean over all their epochs. AdamW, linear warm-up then cosine
-decay, gradient-norm clipping. The validation loss is evaluated before training (the
-initial network is exactly the TFS) and after every epoch, and the best state is kept,
-so the returned model is never worse on the validation set than the TFS it starts from.
+``batch_size`` samples dealt from different flights (:func:`batch_order`; their windows
+batched together, padded with key-padding masks); the loss is the mean over all their
+epochs, each term in units of its label's mean square (:class:`LossScales`). AdamW,
+linear warm-up then cosine decay, gradient-norm clipping. With an offset corrector the
+network works on top of ``tfs+offset`` (leave-one-flight-out offsets for the training
+labels). The validation loss is evaluated before training (the initial network is exactly
+the TFS, or tfs+offset) and after every epoch, averaged per zone then over zones, and the
+best state is kept, so the returned model is never worse on the validation set than the
+base it starts from; ``patience_epochs`` without improvement stop the run early.
 
 Reproducibility: the global torch RNG is forked, seeded with ``seed`` and restored
 afterwards; deterministic algorithms are switched on for the run; the same seed, data,
