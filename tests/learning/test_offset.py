@@ -56,3 +56,18 @@ def test_flight_offset_from_labels_uses_gnss_epochs():
     np.testing.assert_allclose(got, [0.5, -0.25, 1.0], atol=1e-12)
     with pytest.raises(ValueError, match="labelled"):
         flight_offset([s.__class__(**{**s.__dict__, "d_label": None})], [dx])
+
+
+def test_within_flight_variance_adds_to_the_spread():
+    rng = np.random.default_rng(2)
+    res = {f"f{i}": (1, rng.normal([1.0, 2.0, 3.0], [0.5, 0.5, 1.0], (400, 3)) + i * 0.1)
+           for i in range(4)}
+    oc = OffsetCorrector.fit(res)
+    means = np.array([r.mean(0) for _, r in res.values()])
+    within = np.mean([r.var(0) for _, r in res.values()], axis=0)
+    c, var, _ = oc.correction(1)
+    np.testing.assert_allclose(c, means.mean(0))
+    np.testing.assert_allclose(var, means.var(0, ddof=1) * 1.25 + within)
+    np.testing.assert_allclose(within, [0.25, 0.25, 1.0], rtol=0.2)
+    back = OffsetCorrector.from_dict(oc.to_dict())
+    np.testing.assert_allclose(back.correction(1)[1], var)

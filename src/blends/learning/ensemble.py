@@ -42,7 +42,7 @@ from blends.learning.checkpoint import (
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import compute_features, window_mean
 from blends.learning.network import BlendsModel
-from blends.learning.offset import OffsetCorrector
+from blends.learning.offset import OffsetCorrector, flight_residuals
 from blends.learning.training import (
     _blends_config,
     history_summary,
@@ -241,10 +241,8 @@ class EnsembleResult:
 def fit_offset(samples_by_flight: dict[str, tuple[int | None, list[BlendsSample]]]
                ) -> OffsetCorrector:
     """The tfs+offset corrector from labelled samples grouped by flight."""
-    from blends.learning.offset import flight_offset
-
     return OffsetCorrector.fit({
-        name: (zone, flight_offset(samples, [tfs_fusion(s)[0] for s in samples]))
+        name: (zone, flight_residuals(samples, [tfs_fusion(s)[0] for s in samples]))
         for name, (zone, samples) in samples_by_flight.items()})
 
 

@@ -12,7 +12,9 @@ the position covariance so that its NEES stays honest:
   flight offsets, times (1 + 1/n) (a new flight's deviation plus the mean's error);
   with one flight, the pooled within-zone variance of the other zones;
 * unseen zone: the variance of all flight offsets (between zones included), times
-  (1 + 1/n).
+  (1 + 1/n);
+* plus, in both cases, the mean within-flight variance of the residual about its flight's
+  mean (the slowly varying part of the GNSS error that no constant removes).
 
 Everything is NED metres about the flight's reference, like the error states.
 """
@@ -34,13 +36,19 @@ SINGLE_FLIGHT_SIGMA_M = (1.0, 1.0, 1.5)
 
 def flight_offset(samples: Sequence[BlendsSample], tfs_dx: Sequence[np.ndarray]) -> np.ndarray:
     """Mean label-minus-TFS position (3,) over the GNSS epochs of one flight's samples."""
+    return flight_residuals(samples, tfs_dx).mean(axis=0)
+
+
+def flight_residuals(samples: Sequence[BlendsSample], tfs_dx: Sequence[np.ndarray]
+                     ) -> np.ndarray:
+    """Label-minus-TFS positions (N, 3) at the GNSS epochs of one flight's samples."""
     parts = []
     for s, dx in zip(samples, tfs_dx, strict=True):
         if s.d_label is None:
             raise ValueError(f"{s.name}: the offset needs labelled samples")
         use = s.gnss_available if np.any(s.gnss_available) else np.ones(len(s), bool)
         parts.append(s.d_label[use][:, DP] - dx[use][:, DP])
-    return np.concatenate(parts).mean(axis=0)
+    return np.concatenate(parts)
 
 
 @dataclasses.dataclass
@@ -49,6 +57,7 @@ class OffsetCorrector:
 
     flight_offsets: dict[str, list[float]]  # flight name -> (3,)
     flight_zones: dict[str, int | None]
+    flight_within_var: dict[str, list[float]] | None = None  # name -> (3,) m^2
 
     def __post_init__(self):
         if not self.flight_offsets:
@@ -59,12 +68,21 @@ class OffsetCorrector:
         missing = set(self.flight_offsets) - set(self.flight_zones)
         if missing:
             raise ValueError(f"offset corrector: no zone for {sorted(missing)[:3]}")
+        within = self.flight_within_var or {}
+        self.flight_within_var = {k: [float(x) for x in within.get(k, (0.0, 0.0, 0.0))]
+                                  for k in self.flight_offsets}
 
     @classmethod
-    def fit(cls, per_flight: Mapping[str, tuple[int | None, np.ndarray]]) -> OffsetCorrector:
-        """From ``{flight: (zone, offset (3,))}``."""
-        return cls({n: list(np.asarray(o, float)) for n, (_, o) in per_flight.items()},
-                   {n: z for n, (z, _) in per_flight.items()})
+    def fit(cls, per_flight: Mapping[str, tuple]) -> OffsetCorrector:
+        """From ``{flight: (zone, offset (3,))}`` or ``{flight: (zone, residuals (N, 3))}``
+        (then the offset is their mean and their variance the within-flight part)."""
+        offsets, zones, within = {}, {}, {}
+        for n, (z, r) in per_flight.items():
+            r = np.asarray(r, float)
+            zones[n] = z
+            offsets[n] = list(r.reshape(-1, 3).mean(0))
+            within[n] = list(r.var(0)) if r.ndim == 2 else [0.0, 0.0, 0.0]
+        return cls(offsets, zones, within)
 
     def _arr(self, names) -> np.ndarray:
         return np.array([self.flight_offsets[n] for n in names], dtype=float).reshape(-1, 3)
@@ -91,6 +109,8 @@ class OffsetCorrector:
         """
         names = [n for n in self.flight_offsets if n != exclude] or list(self.flight_offsets)
         in_zone = [n for n in names if zone is not None and self.flight_zones[n] == zone]
+        used = in_zone or names
+        within = np.mean([self.flight_within_var[n] for n in used], axis=0)
         if in_zone:
             a = self._arr(in_zone)
             if len(a) > 1:
@@ -98,10 +118,10 @@ class OffsetCorrector:
             else:
                 pooled = self._pooled_within_var(names)
                 var = pooled if pooled is not None else np.square(SINGLE_FLIGHT_SIGMA_M)
-            return a.mean(0), var * (1.0 + 1.0 / len(a)), True
+            return a.mean(0), var * (1.0 + 1.0 / len(a)) + within, True
         a = self._arr(names)
         var = a.var(0, ddof=1) if len(a) > 1 else np.square(SINGLE_FLIGHT_SIGMA_M)
-        return a.mean(0), var * (1.0 + 1.0 / len(a)), False
+        return a.mean(0), var * (1.0 + 1.0 / len(a)) + within, False
 
     def state_correction(self, zone: int | None = None, exclude: str | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -126,8 +146,10 @@ class OffsetCorrector:
             return {"offset_ned_m": c.tolist(), "variance_m2": var.tolist()}
 
         return {"flight_offsets_ned_m": self.flight_offsets, "flight_zones": self.flight_zones,
+                "flight_within_variance_m2": self.flight_within_var,
                 "zones": {str(z): entry(z) for z in self.zones}, "overall": entry(None)}
 
     @classmethod
     def from_dict(cls, doc: Mapping) -> OffsetCorrector:
-        return cls(dict(doc["flight_offsets_ned_m"]), dict(doc["flight_zones"]))
+        return cls(dict(doc["flight_offsets_ned_m"]), dict(doc["flight_zones"]),
+                   doc.get("flight_within_variance_m2"))
