@@ -41,6 +41,7 @@ from blends.learning.checkpoint import (
 )
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import compute_features, window_mean
+from blends.learning.fusion import blends_fusion
 from blends.learning.network import BlendsModel
 from blends.learning.offset import OffsetCorrector, flight_residuals
 from blends.learning.training import (
@@ -119,8 +120,10 @@ class BlendsEnsemble:
             return None
         return self.offset.state_correction(sample.zone)
 
-    def member_outputs(self, sample: BlendsSample) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(dx (M, K, 15), P (M, K, 15, 15), normalized features (K, F)) of every member."""
+    def member_outputs(self, sample: BlendsSample
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
+        """(dx (M, K, 15), P (M, K, 15, 15), normalized features (K, F), the TFS (dx, P))
+        of every member; the TFS comes from the same information matrices."""
         feats = compute_features(sample, self.config)
         off = self._offset_of(sample)
         dxs, Ps = [], []
@@ -131,10 +134,14 @@ class BlendsEnsemble:
                 dx, P = m.fuse([prep])
                 dxs.append(dx.numpy())
                 Ps.append(P.numpy())
-        return np.stack(dxs), np.stack(Ps), prep.u.numpy().astype(np.float64)
+            zeros = torch.zeros_like(prep.dx_f)
+            dx_t, P_t = blends_fusion(prep.dx_f, prep.I_f, prep.dx_b, prep.I_b, zeros, zeros,
+                                      zeros)
+        return (np.stack(dxs), np.stack(Ps), prep.u.numpy().astype(np.float64),
+                (dx_t.numpy(), P_t.numpy()))
 
     def predict(self, sample: BlendsSample) -> EnsemblePrediction:
-        dx_m, P_m, u = self.member_outputs(sample)
+        dx_m, P_m, u, (dx_t, P_t) = self.member_outputs(sample)
         dx_e = dx_m.mean(0)
         dev = dx_m - dx_e
         n = dx_m.shape[0]
@@ -151,7 +158,6 @@ class BlendsEnsemble:
         every = np.ones(len(sample), dtype=bool)
         w = window_mean(sample.t, (w_feat * w_spread)[:, None], every, half)[:, 0]
         w_off = window_mean(sample.t, w_off[:, None], every, half)[:, 0]
-        dx_t, P_t = tfs_fusion(sample)
         offset = None
         if self.offset is not None:
             offset = self.offset.apply(dx_t, P_t, sample.zone)
