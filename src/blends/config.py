@@ -595,7 +595,9 @@ class ExperimentConfig:
     train_outage_lengths_s: tuple[float, ...] = (10.0, 30.0, 60.0)
     outage_margin_s: float = 20.0  # outages stay this far from the ends of a flight
     test_outage_s: float = 10.0  # the seed paper's protocol: one outage per test flight
-    monte_carlo: int = 20  # random outage placements per flight and length
+    # random outage placements per flight and length (six test flights: 8 keeps the demo
+    # near its earlier run time with 3x the flights)
+    monte_carlo: int = 8
     outage_lengths_s: tuple[float, ...] = (10.0, 30.0, 60.0)
     seed: int = 0
 
