@@ -16,7 +16,7 @@ from blends.learning.training import evaluate, predict, tfs_fusion, train
 
 TINY = BlendsConfig(d_model=32, num_layers=1, num_heads=4, dim_feedforward=64, window_len=128,
                     window_overlap=32, dropout=0.0, epochs=6, learning_rate=3e-3,
-                    lambda_c=0.01, lambda_nll=0.1)
+                    lambda_c=0.01, lambda_nll=0.1, batch_size=1)
 BIAS = np.array([0.8, -0.6, 0.4])  # metres, NED
 
 
