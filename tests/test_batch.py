@@ -129,7 +129,9 @@ def test_training_samples_built_in_parallel_equal_the_serial_ones():
     serial = campaign_samples(flights[:2], flights[2:], config, np.random.default_rng(5))
     parallel = campaign_samples(flights[:2], flights[2:], config, np.random.default_rng(5),
                                 jobs=2)
-    for got, want in zip(parallel, serial, strict=True):
+    for got_flights, want_flights in zip(parallel, serial, strict=True):
+        got = [s for samples in got_flights for s in samples]
+        want = [s for samples in want_flights for s in samples]
         assert [s.name for s in got] == [s.name for s in want]
         assert len(got) == len(want) > 0
         for a, b in zip(got, want, strict=True):

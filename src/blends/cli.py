@@ -347,8 +347,19 @@ def simulate_command(out_dir, seed, flights, quick, oracle, config_file, overwri
 
 
 def _epoch_printer(console):
-    def show(epoch, train_loss, val_loss):
-        console.print(f"  epoch {epoch:3d}  train loss {train_loss:.4f}  val loss {val_loss:.4f}")
+    """Losses as differences from epoch 0 (the untrained start, tfs+offset) on the same set:
+    the two sets differ in flights and outage lengths, so only their changes compare."""
+    start = {}
+
+    def show(member, epoch, train_loss, val_loss):
+        if epoch == 0:
+            start[member] = (train_loss, val_loss)
+            console.print(f"  member {member}  epoch   0  train loss {train_loss:.4f}  val loss "
+                          f"{val_loss:.4f}  (start: tfs+offset; below, change from these)")
+            return
+        t0, v0 = start.get(member, (0.0, 0.0))
+        console.print(f"  member {member}  epoch {epoch:3d}  train {train_loss - t0:+.4f}  "
+                      f"val {val_loss - v0:+.4f}")
     return show
 
 
@@ -377,7 +388,8 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
     console = Console(stderr=True)
     config = _load_config(config_file)
     _check_out(model_dir, data_dir, overwrite=overwrite)
-    from blends.experiment import train_campaign  # torch: only once the options are right
+    # torch: only once the options are right
+    from blends.experiment import train_campaign, training_lines
 
     split = lambda v: [r.strip() for r in v.split(",") if r.strip()] if v else None  # noqa: E731
     try:
@@ -388,8 +400,9 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
                 scheduler=scheduler)
     except (ValueError, FileNotFoundError, ImportError, *_user_errors()) as exc:
         raise UserError(str(exc)) from exc
-    console.print(f"best epoch {info['best_epoch']} (val loss {info['best_val_loss']:.4f}); "
-                  f"samples {info['timings_s']['samples_s']:.1f} s, training "
+    for line in training_lines(info):
+        console.print(line)
+    console.print(f"samples {info['timings_s']['samples_s']:.1f} s, training "
                   f"{info['timings_s']['training_s']:.1f} s; model in {model_dir}")
 
 
@@ -412,7 +425,8 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
               help="Use the model although it was trained with another filter configuration.")
 def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate, force,
                    any_filter_config):
-    """Smooth one run with BLENDS; writes blends.csv beside ekf/tfs/rtss.csv."""
+    """Smooth one run with BLENDS; writes blends.csv and offset.csv (tfs+offset) beside
+    ekf/tfs/rtss.csv."""
     from rich.console import Console
 
     from blends.experiment import filter_config_mismatch, load_model
@@ -484,6 +498,7 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     from rich.console import Console
 
     from blends.data.plausibility import PlausibilityError, require_plausible
+    from blends.evaluation.learning_report import zone_kind_lines
     from blends.experiment import campaign_runs, evaluate_flights, load_flights, load_model
     from blends.learning.checkpoint import CheckpointError
     from blends.outputs import output_set
@@ -521,6 +536,8 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
         except _user_errors() as exc:
             raise UserError(str(exc)) from exc
     _print_table(result)
+    for line in zone_kind_lines(result["zone_kinds"]):
+        console.print(line)
     console.print(f"report: {report_dir}/report.html, {report_dir}/report.md, "
                   f"{report_dir}/metrics.json")
     from blends.quality import format_quality

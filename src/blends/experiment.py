@@ -25,6 +25,14 @@ from blends.data.insane import find_runs, load_campaign
 from blends.data.plausibility import require_plausible
 from blends.data.runs import load_run
 from blends.evaluation import plots
+from blends.evaluation.learning_report import (
+    accuracy_honesty_table,
+    plot_training_curves,
+    zone_kind,
+    zone_kind_lines,
+    zone_kind_summary,
+    zone_kind_table,
+)
 from blends.evaluation.map_page import FlightTracks, truth_columns, write_map_page
 from blends.evaluation.metrics import (
     compute_series,
@@ -42,8 +50,8 @@ from blends.evaluation.trajectory_io import (
     trajectory_columns,
     write_trajectory_csvs,
 )
-from blends.learning.checkpoint import load_checkpoint
 from blends.learning.dataset import BlendsSample
+from blends.learning.ensemble import BlendsEnsemble, EnsembleResult, fit_offset, train_ensemble
 from blends.learning.network import BlendsModel
 from blends.learning.samples import (
     blends_trajectory,
@@ -52,7 +60,6 @@ from blends.learning.samples import (
     random_outages,
     rtk_label_trajectory,
 )
-from blends.learning.training import TrainResult, predict, train
 from blends.navigation.records import Trajectory
 from blends.outputs import output_set
 from blends.pipeline import ClassicalResult, run_classical, warm_up_flight
@@ -152,9 +159,10 @@ def validation_outages(flight: Flight, config: Config, rng: np.random.Generator)
 def campaign_samples(train_flights: Sequence[Flight], val_flights: Sequence[Flight],
                      config: Config, rng: np.random.Generator, progress: Progress = _quiet,
                      *, jobs: int | None = None, scheduler=None
-                     ) -> tuple[list[BlendsSample], list[BlendsSample]]:
-    """Training and validation samples, one task per flight with ``jobs`` or ``scheduler``
-    (see :mod:`blends.batch`), else in this process; the same samples either way."""
+                     ) -> tuple[list[list[BlendsSample]], list[list[BlendsSample]]]:
+    """Training and validation samples of each flight, one task per flight with ``jobs``
+    or ``scheduler`` (see :mod:`blends.batch`), else in this process; the same samples
+    either way."""
     # Outages drawn here, in flight order, so the samples do not depend on the workers.
     work = ([(f, config, training_outages(f, config, rng)) for f in train_flights]
             + [(f, config, validation_outages(f, config, rng)) for f in val_flights])
@@ -169,18 +177,18 @@ def campaign_samples(train_flights: Sequence[Flight], val_flights: Sequence[Flig
         progress(f"filters on {len(work)} flights in parallel")
         per_flight = map_ordered(flight_samples, work, jobs=jobs, scheduler=scheduler)
     n_train = len(train_flights)
-    return ([s for samples in per_flight[:n_train] for s in samples],
-            [s for samples in per_flight[n_train:] for s in samples])
+    return per_flight[:n_train], per_flight[n_train:]
 
 
 def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
                    train_runs: Sequence[str] | None = None, val_runs: Sequence[str] | None = None,
                    progress: Progress = _quiet,
-                   epoch_progress: Callable[[int, float, float], None] | None = None,
-                   jobs: int | None = None, scheduler=None) -> tuple[TrainResult, dict]:
-    """Train BLENDS on a campaign's training flights; the best checkpoint and
-    training.json go to out_dir as one set (replacing what was there: the caller decides
-    whether that is allowed).
+                   epoch_progress: Callable[[int, int, float, float], None] | None = None,
+                   jobs: int | None = None, scheduler=None) -> tuple[EnsembleResult, dict]:
+    """Fit ``tfs+offset`` and train the BLENDS ensemble on a campaign's training flights;
+    the model folder (and training.json) goes to out_dir as one set, replacing what was
+    there: the caller decides whether that is allowed. ``epoch_progress(member, epoch,
+    train, val)``.
 
     With ``jobs`` (worker processes) or ``scheduler`` (a Dask address) the samples of the
     flights are built in parallel, one task per flight; they equal the serial ones.
@@ -201,24 +209,62 @@ def _train_into(out_dir, runs, train_names, val_names, config, rng, progress, ep
                 jobs, scheduler):
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    train_samples, val_samples = campaign_samples(
-        load_flights(runs, train_names), load_flights(runs, val_names), config, rng,
-        progress, jobs=jobs, scheduler=scheduler)
+    train_flights, val_flights = load_flights(runs, train_names), load_flights(runs, val_names)
+    train_per_flight, val_per_flight = campaign_samples(
+        train_flights, val_flights, config, rng, progress, jobs=jobs, scheduler=scheduler)
+    train_samples = [s for samples in train_per_flight for s in samples]
+    val_samples = [s for samples in val_per_flight for s in samples]
+    by_flight = {f.name: (f.zone, samples)
+                 for f, samples in zip(train_flights, train_per_flight, strict=True)}
+    train_zones = {f.zone for f in train_flights}
+    val_zones = {f.zone for f in val_flights}
     timings["samples_s"] = time.perf_counter() - start
-    progress(f"training on {len(train_samples)} samples ({len(val_samples)} validation)")
-    result = train(train_samples, val_samples, config, out_dir=out_dir,
-                   progress=epoch_progress, seed=config.blends.seed)
+    offset = fit_offset(by_flight)
+    missing = sorted(z for z in train_zones - val_zones if z is not None)
+    if val_names and missing:
+        progress(f"warning: no validation flight from training zone(s) {missing}")
+    progress(f"training {config.blends.ensemble_members} member(s) on {len(train_samples)} "
+             f"samples ({len(val_samples)} validation)")
+    result = train_ensemble(train_samples, val_samples, config, offset, out_dir=out_dir,
+                            progress=epoch_progress)
     timings["training_s"] = result.train_seconds
     info = {"train_runs": train_names, "val_runs": val_names,
+            "train_zones": sorted(z for z in train_zones if z is not None),
+            "val_zones": sorted(z for z in val_zones if z is not None),
+            "val_zones_missing": missing,
             "n_train_samples": len(train_samples), "n_val_samples": len(val_samples),
             "train_epochs_total": int(sum(len(s) for s in train_samples)),
-            "best_epoch": result.best_epoch, "best_val_loss": result.best_val_loss,
+            "members": result.members,
+            "loss_scales": result.ensemble.training.get("loss_scales"),
+            "offset": offset.to_dict(), "calibration": result.ensemble.calibration,
             "label_source": config.experiment.label_source,
             "experiment": to_dict(config.experiment), "filter": to_dict(config.filter),
-            "timings_s": timings, "history": result.history}
+            "timings_s": timings}
     with atomic_open(Path(out_dir) / "training.json", "w") as fh:
         json.dump(to_jsonable(info), fh, indent=2)
     return result, info
+
+
+def training_lines(info: dict) -> list[str]:
+    """What the console says about a training run: per member the epoch kept and why."""
+    lines = []
+    for m in info["members"]:
+        hist = m["history"]
+        best = hist[m["best_epoch"]]
+        base = hist[0]
+        how = (f"stopped early at epoch {m['epochs_run']} (no better validation loss for "
+               f"{m['epochs_run'] - m['best_epoch']} epochs)" if m["stopped_early"]
+               else f"ran all {m['epochs_run']} epochs")
+        lines.append(f"member {m['member']} (seed {m['seed']}): {how}; kept epoch "
+                     f"{m['best_epoch']}, validation loss {best['val_criterion']:.3f} "
+                     f"(start {base['val_criterion']:.3f})")
+    lines.append("Losses are in units of each label's mean square (1 per term = the forward "
+                 "filter's own error) plus the Gaussian NLL, whose log-determinant has no "
+                 "fixed zero. Training and validation differ in flights and outage lengths "
+                 "(validation has every length), and the training loss is a running mean in "
+                 "training mode (dropout on, weights changing): compare each with its own "
+                 "epoch 0 (tfs+offset), as the epoch lines do.")
+    return lines
 
 
 # ----------------------------------------------------------------------------- smoothing
@@ -234,19 +280,25 @@ class SmoothedFlight:
     classical: ClassicalResult
 
 
-def smooth_flight(flight: Flight, model: BlendsModel | None, config: Config,
+def smooth_flight(flight: Flight, model: BlendsEnsemble | BlendsModel | None, config: Config,
                   outages: Sequence[tuple[float, float]],
                   progress: Progress = _quiet) -> SmoothedFlight:
-    """EKF, TFS, RTSS and (with a model) BLENDS on one flight with the outages applied."""
+    """EKF, TFS, RTSS and, with a model, tfs+offset (when the model has one) and BLENDS on
+    one flight with the outages applied."""
     result = run_classical(flight, config.filter, outages, progress=progress)
     sample = build_sample(result)
     trajectories = dict(result.trajectories)
     timings = dict(result.timings)
     if model is not None:
         progress("BLENDS")
+        if isinstance(model, BlendsModel):
+            model = BlendsEnsemble([model])
         start = time.perf_counter()
-        dx_s, P_s = predict(model, sample)
-        trajectories["blends"] = blends_trajectory(sample, dx_s, P_s)
+        pred = model.predict(sample)
+        if pred.offset is not None:
+            trajectories["tfs+offset"] = blends_trajectory(sample, *pred.offset, "tfs+offset")
+        trajectories["blends"] = blends_trajectory(sample, *pred.blends)
+        trajectories["blends"].meta["shrink_weight_mean"] = float(np.mean(pred.weight))
         timings["blends"] = time.perf_counter() - start
     return SmoothedFlight(flight, list(outages), trajectories, timings, sample, result)
 
@@ -303,6 +355,9 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     if flights:
         progress("warming up (numba kernels, first BLENDS call)")
         timings["warm_up_s"] = warm_up(model, config)
+    trained_zones = (model.offset.zones if isinstance(model, BlendsEnsemble)
+                     and model.offset is not None else None)
+    runs_by_kind: dict[str, list] = {}
     for flight in flights:
         # The seed paper's protocol: one outage at a random place.
         progress(f"{flight.name}: paper protocol")
@@ -321,6 +376,9 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
         series = compute_series(flight, trajectories)
         metrics_flights[flight.name] = evaluate_methods(flight, trajectories, outages,
                                                         timings=smoothed.timings, series=series)
+        kind = zone_kind(flight.zone, trained_zones)
+        metrics_flights[flight.name]["zone_kind"] = kind
+        runs_by_kind.setdefault(kind, []).append(metrics_flights[flight.name])
         timings[flight.name] = smoothed.timings
         t0 = flight.t0
         base = fig_dir / flight.name
@@ -367,6 +425,7 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
                 runs_by_length[float(length)].append(run)
                 if float(length) == float(exp.test_outage_s):
                     mc_runs.setdefault(flight.name, []).append(run)
+                    runs_by_kind[kind].append(run)
     monte_carlo_summary = {name: summarize_runs(r) for name, r in mc_runs.items() if r}
     length_summary = summarize_outage_lengths({L: r for L, r in runs_by_length.items() if r})
     if any(runs_by_length.values()):
@@ -380,7 +439,16 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
             run_values(r, "prmse_3d"), fig_dir / f"{name}_monte_carlo.png",
             ylabel="3D PRMSE [m]", title=f"{len(r)} placements of a "
                                           f"{exp.test_outage_s:g} s outage", flight_name=name)
-    metrics = {"flights": metrics_flights}
+    kinds = zone_kind_summary(runs_by_kind)
+    metrics = {"flights": metrics_flights, "zone_kinds": kinds}
+    sections = [("Per zone kind (mean ± std over flights and placements)",
+                 zone_kind_table(kinds)),
+                ("Accuracy and covariance honesty (position NEES beside PCI)",
+                 accuracy_honesty_table(metrics))]
+    members = (model.training.get("members") if isinstance(model, BlendsEnsemble) else None)
+    if members:
+        figures["BLENDS training curves"] = plot_training_curves(
+            members, fig_dir / "training_curves.png")
     feature_set = model.config.feature_set if model is not None else None
     progress("writing the report and the map page")
     write_map_page(report_dir / "map.html", map_tracks)
@@ -388,14 +456,15 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     timings["evaluation_s"] = time.perf_counter() - start_all
     write_report(report_dir, metrics, figures, to_dict(config), monte_carlo=monte_carlo_summary,
                  outage_lengths=length_summary, timings=timings, feature_set=feature_set,
-                 notes=tuple(notes),
+                 notes=tuple(notes), sections=sections,
                  links={"Interactive map of the trajectories (map.html)": "map.html"})
-    return {"flights": metrics_flights, "monte_carlo": monte_carlo_summary,
+    return {"flights": metrics_flights, "zone_kinds": kinds, "monte_carlo": monte_carlo_summary,
             "outage_lengths": length_summary, "timings_s": timings, "quality": quality}
 
 
-def load_model(model_dir: str | Path) -> BlendsModel:
-    return load_checkpoint(model_dir)
+def load_model(model_dir: str | Path) -> BlendsEnsemble:
+    """The BLENDS ensemble (with tfs+offset) of a model folder, or a bare checkpoint."""
+    return BlendsEnsemble.load(model_dir)
 
 
 def filter_config_mismatch(model_dir: str | Path, config: FilterConfig) -> list[str] | None:
@@ -430,10 +499,11 @@ PAPER_3D_IMPROVEMENT_PCT = (16.7, 25.6)
 
 
 def quick_config(config: Config) -> Config:
-    """Fewer epochs, realizations and placements: the demo in about 3 minutes."""
+    """Fewer epochs, members, realizations and placements: the demo in a few minutes."""
     return dataclasses.replace(
         config,
-        blends=dataclasses.replace(config.blends, epochs=min(config.blends.epochs, 8)),
+        blends=dataclasses.replace(config.blends, epochs=min(config.blends.epochs, 8),
+                                   ensemble_members=min(config.blends.ensemble_members, 2)),
         experiment=dataclasses.replace(config.experiment, train_realizations=2, monte_carlo=2,
                                        outage_lengths_s=(10.0,)))
 
@@ -456,7 +526,7 @@ def _campaign(out: Path, config: Config, seed, quick: bool, oracle: bool) -> Pat
 
 def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
              quick: bool = False, progress: Progress = _quiet,
-             epoch_progress: Callable[[int, float, float], None] | None = None) -> dict:
+             epoch_progress: Callable[[int, int, float, float], None] | None = None) -> dict:
     """Simulate (or reuse) the campaign and its oracle twin, train, evaluate, report."""
     out = Path(out_dir)
     if quick:
@@ -478,22 +548,30 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
     test_names = runs.splits["test"]
     flights = load_flights(runs, test_names)
     oracle = {f.name: f for f in load_flights(campaign_runs(oracle_dir), test_names)}
+    kept = ", ".join(str(m["best_epoch"]) for m in info["members"])
     notes = (f"Training: {info['n_train_samples']} samples from {len(info['train_runs'])} "
-             f"flights, best epoch {info['best_epoch']}, labels: "
-             f"{config.experiment.label_source}.",
+             f"flights (zones {info['train_zones']}), {len(info['members'])} ensemble "
+             f"member(s), epochs kept {kept}, labels: {config.experiment.label_source}.",
+             "TFS+offset: the TFS minus the mean GNSS-minus-RTK offset of the training "
+             "flights (per zone where the zone was trained on, else over all), its spread "
+             "added to the position covariance. BLENDS learns the residual of it.",
              "tfs_oracle: the TFS on the oracle twin of each test flight (same IMU, GNSS "
              "without campaign/zone offsets, Gauss-Markov error and latency): the accuracy "
              "a perfect GNSS bias model could reach.")
-    metrics = evaluate_flights(flights, result.model, config, out / "report",
+    metrics = evaluate_flights(flights, result.ensemble, config, out / "report",
                                oracle_flights=oracle, extra_timings=timings, notes=notes,
                                progress=progress)
     timings["evaluation_s"] = metrics["timings_s"]["evaluation_s"]
     lines = [f"report: {out / 'report' / 'report.html'} (and report.md, metrics.json)",
              "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())]
-    for name, fm in metrics["flights"].items():
-        imp = (fm["methods"].get("blends", {}).get("improvement_pct") or {}).get("3d")
-        if imp is not None:
-            lines.append(f"{name}: BLENDS 3D PRMSE improvement over the EKF {imp:+.1f} % "
-                         f"(seed paper: {PAPER_3D_IMPROVEMENT_PCT[0]} % and "
-                         f"{PAPER_3D_IMPROVEMENT_PCT[1]} % on its two flights)")
+    lines += training_lines(info)
+    lines += zone_kind_lines(metrics["zone_kinds"])
+    imps = [(fm["methods"].get("blends", {}).get("improvement_pct") or {}).get("3d")
+            for fm in metrics["flights"].values()]
+    imps = [v for v in imps if v is not None]
+    if imps:
+        lines.append(f"BLENDS 3D PRMSE improvement over the EKF, paper protocol: "
+                     f"{np.mean(imps):+.1f} ± {np.std(imps):.1f} % over {len(imps)} test "
+                     f"flights (seed paper: {PAPER_3D_IMPROVEMENT_PCT[0]} % and "
+                     f"{PAPER_3D_IMPROVEMENT_PCT[1]} % on its two flights)")
     return {"metrics": metrics, "timings": timings, "training": info, "summary_lines": lines}

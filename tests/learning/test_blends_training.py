@@ -11,11 +11,12 @@ import torch
 from blends.config import BlendsConfig, Config
 from blends.learning.checkpoint import load_checkpoint
 from blends.learning.dataset import synthetic_sample
+from blends.learning.loss import LossScales
 from blends.learning.training import evaluate, predict, tfs_fusion, train
 
 TINY = BlendsConfig(d_model=32, num_layers=1, num_heads=4, dim_feedforward=64, window_len=128,
                     window_overlap=32, dropout=0.0, epochs=6, learning_rate=3e-3,
-                    lambda_c=0.01, lambda_nll=0.1)
+                    lambda_c=0.01, lambda_nll=0.1, batch_size=1)
 BIAS = np.array([0.8, -0.6, 0.4])  # metres, NED
 
 
@@ -50,7 +51,7 @@ def trained(data, tmp_path_factory):
 def test_learns_systematic_offset(data, trained):
     res, _, _ = trained
     val = data[1]
-    ev = evaluate(res.model, val)
+    ev = evaluate(res.model, val, LossScales(**res.summary["loss_scales"]))
     tfs_rmse = ev["tfs"]["pos_rmse_m"]
     assert tfs_rmse == pytest.approx(np.linalg.norm(BIAS), rel=1e-6)
     print(f"\n[blends] val pos RMSE TFS {tfs_rmse:.3f} m -> BLENDS {ev['blends']['pos_rmse_m']:.3f}"
@@ -67,12 +68,12 @@ def test_learns_systematic_offset(data, trained):
 
 def test_progress_history_and_best_state(trained):
     res, calls, _ = trained
-    assert [c[0] for c in calls] == list(range(1, TINY.epochs + 1))
+    assert [c[0] for c in calls] == list(range(0, TINY.epochs + 1))
     assert all(math.isfinite(a) and math.isfinite(b) for _, a, b in calls)
     vals = [h["val"]["loss"] for h in res.history]
     assert res.history[0]["epoch"] == 0 and len(vals) == TINY.epochs + 1
     assert res.best_epoch == int(np.argmin(vals)) and res.best_val_loss == min(vals)
-    assert [c[2] for c in calls] == vals[1:]
+    assert [c[2] for c in calls] == vals
     assert res.steps == TINY.epochs * 8 and res.steps_per_second > 0
 
 

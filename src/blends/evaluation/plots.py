@@ -33,7 +33,7 @@ from blends.navigation.records import Trajectory
 
 DPI = 110
 _COLORS = {"truth": "black", "ekf": "#d62728", "tfs": "#1f77b4", "rtss": "#2ca02c",
-           "blends": "#9467bd", "offset": "#ff7f0e", "px4": "#8c564b",
+           "blends": "#9467bd", "tfs+offset": "#ff7f0e", "px4": "#8c564b",
            "tfs_oracle": "#7f7f7f"}
 _EXTRA_COLORS = ("#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
 _OUTAGE_COLOR = "#9a9a9a"
@@ -53,7 +53,7 @@ def color(method: str) -> str:
 # Methods that often coincide get different dash patterns and widths: the TFS is drawn
 # wide and underneath, the RTSS dashed and narrow on top, so both stay visible.
 _LINES = {"truth": ("-", 2.2), "ekf": ("-", 1.1), "tfs": ("-", 2.6), "rtss": ((0, (4, 2)), 1.5),
-          "blends": ("-", 1.4), "offset": ("-.", 1.3), "px4": (":", 1.6),
+          "blends": ("-", 1.4), "tfs+offset": ("-.", 1.3), "px4": (":", 1.6),
           "tfs_oracle": ((0, (1, 1.5)), 1.3)}
 _EXTRA_LINES = ("-.", ":", (0, (5, 1, 1, 1)), (0, (3, 1, 1, 1, 1, 1)))
 
