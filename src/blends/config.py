@@ -87,7 +87,22 @@ class FilterConfig:
     covariance_rate_hz: float = 50.0  # error-covariance propagation rate (<= IMU rate)
     record_interval_s: float = 0.2  # records while GNSS is absent, at this interval
     max_imu_gap_s: float = 0.05  # IMU intervals above this are reported
-    static_duration_s: float = 2.0  # leading rest used for roll/pitch alignment
+    # IMU gaps up to this are bridged inside a filter pass (IMU interpolated, covariance
+    # inflated by the rate variation around the gap); longer gaps split the flight.
+    imu_bridge_max_s: float = 1.0
+    # White-noise densities: "estimated" from the flight's high-frequency content (the
+    # configured values are checked against it), or "configured" (forced).
+    imu_noise: str = "estimated"
+    static_duration_s: float = 2.0  # shortest rest window used for roll/pitch alignment
+    rest_search_s: float = 180.0  # rest windows are searched this far into the log
+    # Without rest: in-motion alignment (gyro-propagated attitude, specific force matched
+    # to the GNSS track) over this window from the start of the log.
+    motion_alignment_window_s: float = 20.0
+    # Fixes rejected in a row for this long declare divergence and reset the filter from
+    # the fixes (PX4 EKF2's GNSS reset timeout is 7 s); at most max_resets per pass.
+    divergence_reset_after_s: float = 7.0
+    max_resets: int = 5
+    nis_window_s: float = 10.0  # windowed normalized innovation squared, quality monitor
     initial_heading_deg: float | None = None  # known heading; None aligns in motion
     heading_alignment_window_s: float = 30.0  # after the vehicle first leaves the pad
     heading_bank: int = 12  # candidate headings of the filter bank (0: motion fit only)

@@ -124,7 +124,8 @@ def _kernel_priors(t, gyro, accel, x0, epochs, rate):
     P0 = np.diag(np.r_[[1.0] * 3, [0.1] * 3, [1e-3] * 3, [1e-3] * 3, [1e-7] * 3])
     return run_kernel(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
                       np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15), P0,
-                      np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf))
+                      np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf),
+                      np.zeros((t.size, 2)), np.inf)
 
 
 def test_default_and_record_rate_covariance_agree_with_per_sample():

@@ -20,29 +20,38 @@ from blends.navigation.mechanization import integrate
 from blends.navigation.state import make_state
 
 
-class AlignmentError(RuntimeError):
-    """The data do not allow an alignment (no rest at the start, no fixes)."""
+class AlignmentError(ValueError):
+    """The data do not allow an alignment; the message says what is missing."""
 
 
 @dataclasses.dataclass
 class Alignment:
-    x0: np.ndarray  # nominal state at imu.t[0]
+    x0: np.ndarray  # nominal state at t0
     sigma0: np.ndarray  # (15,) initial error sigmas
-    heading_source: str  # "given", "motion", "bank" or "none"
-    heading_quality: float  # 0..1, agreement of the motion fit
-    static_accel_std: float  # m/s^2 over the leading rest window
+    heading_source: str  # "given", "motion", "bank", "in_motion" or "none"
+    heading_quality: float  # motion fit agreement 0..1, or the bank's likelihood margin
+    static_accel_std: float  # m/s^2 over the rest window (NaN in motion)
     warnings: list[str]
     roll: float
     pitch: float
-    gyro_rest: np.ndarray  # mean gyro over the rest window
-    pad: tuple[float, float, float]  # antenna position at rest (lat, lon, h)
+    gyro_rest: np.ndarray | None  # mean gyro over the rest window (None in motion)
+    pad: tuple[float, float, float] | None  # antenna position at rest (lat, lon, h)
     lever_arm_m: tuple[float, float, float]
     t_leave: float | None  # when the GNSS first shows the vehicle off the pad
+    t0: float = 0.0  # time of x0: start of the rest window or of the in-motion window
+    method: str = "rest"  # "rest" (gravity at rest) or "in_motion" (GNSS-aided)
+    window: tuple[float, float] = (0.0, 0.0)  # data the alignment used (absolute times)
+    t_aligned: float = 0.0  # end of the data that chose the heading (the bank's window)
 
     def with_heading(self, yaw: float, sigma: float, source: str) -> Alignment:
         """The same alignment with another initial heading (rad) and its sigma."""
-        x0, sigma0 = _initial_state(self.roll, self.pitch, yaw, self.gyro_rest, self.pad,
-                                    self.lever_arm_m, self.sigma0)
+        if self.gyro_rest is not None:
+            x0, sigma0 = _initial_state(self.roll, self.pitch, yaw, self.gyro_rest, self.pad,
+                                        self.lever_arm_m, self.sigma0)
+        else:
+            # In motion the fit's position and velocity do not depend on the heading.
+            x0, sigma0 = self.x0.copy(), self.sigma0.copy()
+            x0[6:10] = rotation.dcm_to_quat(rotation.euler_to_dcm(self.roll, self.pitch, yaw))
         sigma0[8] = sigma
         return dataclasses.replace(self, x0=x0, sigma0=sigma0, heading_source=source)
 
@@ -58,17 +67,18 @@ def _initial_state(roll, pitch, yaw, gyro_rest, pad, lever_arm_m, sigma0):
 
 
 def leave_time(fixes: PositionFixes, t_rest_end: float, distance_m: float = 3.0,
-               n_consecutive: int = 5):
+               n_consecutive: int = 5, t_rest_start: float = -np.inf):
     """When the GNSS first shows the vehicle off the pad for good, or None.
 
     Off the pad means ``n_consecutive`` fixes in a row farther than ``distance_m`` or
-    four times the fixes' own horizontal sigma from the mean position at rest, so a
-    noisy receiver does not fake a departure.
+    four times the fixes' own horizontal sigma from the mean position at rest (the fixes
+    inside [t_rest_start, t_rest_end]), so a noisy receiver does not fake a departure.
     """
     p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt,
                                   (fixes.lat[0], fixes.lon[0], fixes.alt[0]))[:, :2]
-    at_rest = fixes.t <= t_rest_end
-    p_pad = p_fix[at_rest].mean(axis=0) if np.any(at_rest) else p_fix[0]
+    at_rest = (fixes.t >= t_rest_start) & (fixes.t <= t_rest_end)
+    p_pad = (p_fix[at_rest].mean(axis=0) if np.any(at_rest)
+             else p_fix[np.argmin(np.abs(fixes.t - t_rest_end))])
     sigma_h = np.sqrt(np.median(fixes.var_ned[:, 0] + fixes.var_ned[:, 1]))
     limit = max(distance_m, 4.0 * sigma_h)
     away = (fixes.t > t_rest_end) & (np.linalg.norm(p_fix - p_pad, axis=1) > limit)
@@ -77,31 +87,86 @@ def leave_time(fixes: PositionFixes, t_rest_end: float, distance_m: float = 3.0,
     return float(fixes.t[first[0]]) if first.size else None
 
 
+# Rest: per-axis standard deviations within this many times the sensor's own white noise
+# (the configured densities, which describe the sensor, not the airframe's vibration).
+REST_NOISE_FACTOR = 5.0
+# ... and a mean rate within this many prior sigmas of the gyro bias, a specific force
+# within this many prior sigmas of the accelerometer bias from local gravity.
+REST_BIAS_SIGMAS = 5.0
+
+
+def find_rest(imu: ImuData, config: FilterConfig) -> tuple[int, int] | None:
+    """First rest window [i0, i1] (sample indices) in the first ``rest_search_s``, or None.
+
+    Sliding windows of ``static_duration_s``, a quarter window apart. A window is at rest
+    when the accelerometer and gyro vary at their noise floor on every axis, the mean
+    specific force is local gravity and the mean rate is explained by the gyro bias prior
+    and the Earth rate. The first such window is the alignment's: a longer one reaches
+    into the onset of the motion that follows (a take-off's first second passes these
+    tests) and measurably biased the filter (mean NEES 20 against 15 on the
+    filter_consistency flights).
+    """
+    dt = float(np.median(np.diff(imu.t)))
+    m = config.imu
+    n_w = int(round(config.static_duration_s / dt))
+    n = int(np.searchsorted(imu.t, imu.t[0] + config.rest_search_s, side="right"))
+    if n_w < 10 or n < n_w:
+        return None
+    step = max(n_w // 4, 1)
+    starts = np.arange(0, n - n_w + 1, step)
+    stats = []
+    for data in (imu.accel[:n], imu.gyro[:n]):
+        c1 = np.vstack([np.zeros(3), np.cumsum(data, axis=0)])
+        centred = data - data[:n_w].mean(axis=0)  # conditioning of the sum of squares
+        c2 = np.vstack([np.zeros(3), np.cumsum(centred**2, axis=0)])
+        c1c = np.vstack([np.zeros(3), np.cumsum(centred, axis=0)])
+        mean = (c1[starts + n_w] - c1[starts]) / n_w
+        mean_c = (c1c[starts + n_w] - c1c[starts]) / n_w
+        var = (c2[starts + n_w] - c2[starts]) / n_w - mean_c**2
+        stats.append((mean, np.sqrt(np.maximum(var, 0.0))))
+    (f_mean, f_std), (w_mean, w_std) = stats
+    g = float(earth.normal_gravity(0.0, 0.0))  # latitude unknown here: the equator's, lowest
+    sig_ba = np.hypot(m.accel_bias_constant_si, m.accel_bias_gm_sigma_si)
+    sig_bg = np.hypot(m.gyro_bias_constant_si, m.gyro_bias_gm_sigma_si)
+    at_rest = (
+        np.all(f_std <= REST_NOISE_FACTOR * m.accel_vrw_si / np.sqrt(dt), axis=1)
+        & np.all(w_std <= REST_NOISE_FACTOR * m.gyro_arw_si / np.sqrt(dt), axis=1)
+        # Normal gravity spans 9.78-9.83 m/s^2 from the equator to the poles.
+        & (np.abs(np.linalg.norm(f_mean, axis=1) - g) <= REST_BIAS_SIGMAS * sig_ba + 0.06)
+        & (np.max(np.abs(w_mean), axis=1) <= REST_BIAS_SIGMAS * sig_bg + earth.OMEGA_IE)
+    )
+    first = np.flatnonzero(at_rest)
+    if first.size == 0:
+        return None
+    return int(starts[first[0]]), int(starts[first[0]] + n_w - 1)
+
+
 def _level(accel_mean: np.ndarray) -> tuple[float, float]:
     fx, fy, fz = accel_mean
     return float(np.arctan2(-fy, -fz)), float(np.arctan2(fx, np.hypot(fy, fz)))
 
 
 def _motion_heading(imu: ImuData, fixes: PositionFixes, roll: float, pitch: float,
-                    bg: np.ndarray, t_rest_end: float, window_s: float, ref) -> tuple[float, float]:
-    """Heading at imu.t[0] and a fit quality in [0, 1]; NaN heading without motion.
+                    bg: np.ndarray, t_rest_start: float, t_rest_end: float, window_s: float,
+                    ref) -> tuple[float, float]:
+    """Heading at t_rest_start and a fit quality in [0, 1]; NaN heading without motion.
 
-    The IMU is mechanized from the start with heading 0. From shortly before the vehicle
-    first leaves the pad horizontally, over ``window_s``, it predicts a horizontal
-    displacement u(tau); the GNSS gives positions p(tau). The model
+    The IMU is mechanized from the rest window's start with heading 0. From shortly
+    before the vehicle first leaves the pad horizontally, over ``window_s``, it predicts a
+    horizontal displacement u(tau); the GNSS gives positions p(tau). The model
     p = p0 + v0 tau + b tau^2 / 2 + Rz(yaw) u is linear in (cos yaw, sin yaw, p0, v0, b):
     v0 absorbs a slow drift at the window start, b the horizontal acceleration error of a
     residual tilt (accelerometer bias). Rz(yaw) is the heading offset of the whole
     gyro-propagated attitude, hence the heading at the start.
     """
-    t_leave = leave_time(fixes, t_rest_end)
+    t_leave = leave_time(fixes, t_rest_end, t_rest_start=t_rest_start)
     if t_leave is None:
         return float("nan"), 0.0
     p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt, ref)[:, :2]
     t_s = max(t_rest_end, t_leave - 3.0)
     x0 = make_state(ref[0], ref[1], ref[2], np.zeros(3),
                     rotation.dcm_to_quat(rotation.euler_to_dcm(roll, pitch, 0.0)), bg=bg)
-    before = imu.t <= t_s
+    before = (imu.t >= t_rest_start) & (imu.t <= t_s)
     x_s = integrate(x0, imu.t[before], imu.gyro[before], imu.accel[before])[-1]
     x_s[:3] = ref
     x_s[3:6] = 0.0
@@ -126,42 +191,51 @@ def _motion_heading(imu: ImuData, fixes: PositionFixes, roll: float, pitch: floa
     return float(np.arctan2(sol[1], sol[0])), float(np.clip(1.0 - abs(1.0 - scale), 0.0, 1.0))
 
 
-def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig) -> Alignment:
-    """Initial nominal state and sigmas at the first IMU sample."""
+def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
+          rest: tuple[int, int] | None | str = "detect") -> Alignment:
+    """Initial nominal state and sigmas: at the rest interval ``rest`` (sample indices, as
+    :func:`find_rest` gives it; "detect" looks for it) when there is one, else in motion
+    from the first fixes."""
     if len(fixes) == 0:
         raise AlignmentError("no GNSS fixes to align with")
+    if isinstance(rest, str):
+        rest = find_rest(imu, config)
+    if rest is None:
+        return align_in_motion(imu, fixes, config)
+    return _align_at_rest(imu, fixes, config, rest)
+
+
+def _align_at_rest(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
+                   rest_idx: tuple[int, int]) -> Alignment:
     warnings: list[str] = []
     imu_model = config.imu
-    rest = imu.t <= imu.t[0] + config.static_duration_s
-    if np.count_nonzero(rest) < 10:
-        raise AlignmentError(
-            f"the leading rest window ({config.static_duration_s} s) holds fewer than 10 IMU "
-            "samples; lower filter.static_duration_s or check the IMU times")
+    i0, i1 = rest_idx
+    t_rest_start, t_rest_end = float(imu.t[i0]), float(imu.t[i1])
+    rest = slice(i0, i1 + 1)
     accel_rest = imu.accel[rest]
     static_std = float(np.linalg.norm(accel_rest.std(axis=0)))
-    if static_std > 0.5:
-        warnings.append(f"the first {config.static_duration_s} s do not look static "
-                        f"(accel std {static_std:.2f} m/s^2): roll/pitch alignment degraded")
     roll, pitch = _level(accel_rest.mean(axis=0))
-    first = fixes.t <= max(fixes.t[0], imu.t[0] + config.static_duration_s)
-    ref = (float(np.mean(fixes.lat[first])), float(np.mean(fixes.lon[first])),
-           float(np.mean(fixes.alt[first])))
+    at_pad = (fixes.t >= t_rest_start) & (fixes.t <= t_rest_end)
+    if not np.any(at_pad):  # no fix inside the window: the nearest one
+        at_pad = np.arange(len(fixes)) == np.argmin(np.abs(fixes.t - 0.5 * (t_rest_start
+                                                                            + t_rest_end)))
+    ref = (float(np.mean(fixes.lat[at_pad])), float(np.mean(fixes.lon[at_pad])),
+           float(np.mean(fixes.alt[at_pad])))
     gyro_mean = imu.gyro[rest].mean(axis=0)
 
     sigma_heading = config.initial_sigma_heading_deg * DEG
     if config.initial_heading_deg is not None:
         yaw, source, quality = config.initial_heading_deg * DEG, "given", 1.0
     else:
-        yaw, quality = _motion_heading(imu, fixes, roll, pitch, gyro_mean,
-                                       imu.t[0] + config.static_duration_s,
-                                       config.heading_alignment_window_s, ref)
+        yaw, quality = _motion_heading(imu, fixes, roll, pitch, gyro_mean, t_rest_start,
+                                       t_rest_end, config.heading_alignment_window_s, ref)
         source = "motion"
         if not np.isfinite(yaw):
             yaw, source, sigma_heading = 0.0, "none", np.pi / 2
             warnings.append("no horizontal motion in the alignment window: heading unknown")
         elif quality < 0.5:
             warnings.append(f"heading alignment fit is poor (quality {quality:.2f})")
-    n_rest = np.count_nonzero(rest)
+    n_rest = i1 - i0 + 1
     dt = float(np.median(np.diff(imu.t)))
     sigma_bg_rest = np.hypot(imu_model.gyro_arw_si / np.sqrt(n_rest * dt),
                              imu_model.gyro_bias_gm_sigma_si)
@@ -177,4 +251,195 @@ def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig) -> Alignment
     x0, sigma0 = _initial_state(roll, pitch, yaw, gyro_mean, ref, config.lever_arm_m, sigma0)
     return Alignment(x0, sigma0, source, quality, static_std, warnings, roll, pitch, gyro_mean,
                      ref, tuple(config.lever_arm_m),
-                     leave_time(fixes, imu.t[0] + config.static_duration_s))
+                     leave_time(fixes, t_rest_end, t_rest_start=t_rest_start),
+                     t0=t_rest_start, method="rest", window=(t_rest_start, t_rest_end),
+                     t_aligned=t_rest_end)
+
+
+# In-motion alignment: fewest fixes in the window, and the window is doubled (twice at
+# most) while the heading's sigma is above this.
+MOTION_MIN_FIXES = 10
+MOTION_MAX_HEADING_SIGMA = 10.0 * DEG
+_GN_ITERATIONS = 6
+_BIAS_STEP = 1e-4  # rad/s, finite-difference step of the gyro-bias Jacobian
+
+
+def _body_track(t, gyro, accel, bg, ref):
+    """R_{b0 b}(t) and the double integral u(t) of R_{b0 b} f_b from t[0] (attitude relative
+    to the body at t[0], gyro less ``bg``; Earth and transport rates are compensated as in
+    the strapdown, which over a window of seconds is far below the fit's resolution)."""
+    x = make_state(ref[0], ref[1], ref[2], np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+    xs = integrate(x, t, gyro - bg, accel)
+    R = rotation.quat_to_dcm(xs[:, 6:10])
+    f = np.einsum("kij,kj->ki", R, accel)
+    dt = np.diff(t)[:, None]
+    vel = np.vstack([np.zeros(3), np.cumsum(0.5 * (f[1:] + f[:-1]) * dt, axis=0)])
+    pos = np.vstack([np.zeros(3), np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt, axis=0)])
+    return R, pos
+
+
+def _track_at(t_imu, R, u, lever, t_fix):
+    """u + R l at the fix times (the antenna's displacement in the body-at-t0 frame)."""
+    w = np.column_stack([np.interp(t_fix, t_imu, u[:, j]) for j in range(3)])
+    rl = np.einsum("kij,j->ki", R, lever)
+    return w + np.column_stack([np.interp(t_fix, t_imu, rl[:, j]) for j in range(3)])
+
+
+def _solve_in_motion(imu, fixes, config, t_start, t_end, ref):
+    """Gauss-Newton fit of (attitude, p0, v0, vertical accel error, gyro bias) at t_start.
+
+    Model of the fix k at tau = t_k - t_start (NED about ``ref``):
+    ``p_k = p0 + v0 tau + (g + b_d e_d) tau^2 / 2 + C (u_k + R_k l)``, where u_k is the
+    doubly integrated specific force carried by the gyro-propagated attitude R_k (relative
+    to the body at t_start), l the lever arm and C = R_nb(t_start): the optimization-based
+    alignment. The gyro bias enters u and R; it is estimated with its prior as a
+    pseudo-measurement. Gravity dominates the specific force, so the tilt starts from its
+    mean and the heading from the best of a 30-degree grid (each refined without the
+    bias first): one start never flips the solution, whatever the true heading.
+    Returns (C, theta, covariance of theta, normalized residual RMS, number of fixes).
+    """
+    m = config.imu
+    sel_imu = (imu.t >= t_start) & (imu.t <= t_end)
+    t = imu.t[sel_imu]
+    gyro, accel = imu.gyro[sel_imu], imu.accel[sel_imu]
+    sel = (fixes.t > t_start) & (fixes.t <= t[-1])
+    n_fix = int(np.count_nonzero(sel))
+    if n_fix < MOTION_MIN_FIXES or t.size < 10:
+        return None
+    tau = fixes.t[sel] - t_start
+    p = earth.geodetic_to_ned(fixes.lat[sel], fixes.lon[sel], fixes.alt[sel], ref)
+    sigma = np.sqrt(fixes.var_ned[sel])  # (k, 3)
+    g = float(earth.normal_gravity(ref[0], ref[2]))
+    lever = np.asarray(config.lever_arm_m, dtype=float)
+    sig_bg = np.hypot(m.gyro_bias_constant_si, m.gyro_bias_gm_sigma_si)
+
+    def track(bg):
+        R, u = _body_track(t, gyro, accel, bg, ref)
+        return _track_at(t, R, u, lever, fixes.t[sel])
+
+    def residual(C, theta, w):
+        model = (theta[:3] + np.outer(tau, theta[3:6]) + np.outer(0.5 * tau**2,
+                                                                   [0.0, 0.0, g + theta[6]])
+                 + w @ C.T)
+        return np.r_[((p - model) / sigma).reshape(-1), theta[7:10] / sig_bg]
+
+    k = tau.size
+
+    def jacobian(C, w, n_cols):
+        J = np.zeros((3 * k + 3, n_cols))
+        # d model / d psi for C -> Exp(psi) C is -[C w]x; residual = -(d model) / sigma.
+        J[:3 * k, 0:3] = (rotation.skew(w @ C.T) / sigma[:, :, None]).reshape(-1, 3)
+        for axis in range(3):
+            rows_ax = slice(axis, 3 * k, 3)
+            J[rows_ax, 3 + axis] = -1.0 / sigma[:, axis]
+            J[rows_ax, 6 + axis] = -tau / sigma[:, axis]
+        J[2:3 * k:3, 9] = -0.5 * tau**2 / sigma[:, 2]
+        return J
+
+    def gauss_newton_step(C, theta, J, r):
+        delta = np.linalg.lstsq(J, -r, rcond=None)[0]
+        theta = theta.copy()
+        theta[:J.shape[1] - 3] += delta[3:]
+        return rotation.so3_exp(delta[:3]) @ C, theta, delta
+
+    # Multi-start without the gyro bias: tilt from the window's mean specific force in the
+    # body-at-start frame (gravity dominates it), every heading of a coarse grid; the
+    # problem is nearly linear once the heading is within a few tens of degrees.
+    R0, u0 = _body_track(t, gyro, accel, np.zeros(3), ref)
+    w = _track_at(t, R0, u0, lever, fixes.t[sel])
+    f_mean = np.mean(np.einsum("kij,kj->ki", R0, accel), axis=0)
+    roll0, pitch0 = _level(f_mean)
+    best = None
+    for yaw0 in np.arange(12) * (np.pi / 6):
+        C = rotation.euler_to_dcm(roll0, pitch0, yaw0)
+        theta = np.zeros(10)
+        for _ in range(4):
+            C, theta, _ = gauss_newton_step(C, theta, jacobian(C, w, 10), residual(C, theta, w))
+        cost = float(np.sum(residual(C, theta, w) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, C, theta)
+    _, C, theta = best
+
+    for _ in range(_GN_ITERATIONS):
+        w = track(theta[7:10])
+        r = residual(C, theta, w)
+        J = np.zeros((r.size, 13))
+        J[:, :10] = jacobian(C, w, 10)
+        J[3 * k:, 10:] = np.eye(3) / sig_bg
+        for j in range(3):
+            step = np.zeros(3)
+            step[j] = _BIAS_STEP
+            J[:3 * k, 10 + j] = (residual(C, theta, track(theta[7:10] + step))[:3 * k]
+                                 - r[:3 * k]) / _BIAS_STEP
+        C, theta, delta = gauss_newton_step(C, theta, J, r)
+        if np.max(np.abs(delta[:3])) < 1e-6:
+            break
+    w = track(theta[7:10])
+    r = residual(C, theta, w)
+    dof = max(r.size - 13, 1)
+    chi2_ratio = float(np.sum(r**2) / dof)
+    cov = np.linalg.pinv(J.T @ J) * max(1.0, chi2_ratio)
+    return C, theta, cov, float(np.sqrt(chi2_ratio)), n_fix
+
+
+def align_in_motion(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
+                    t_start: float | None = None) -> Alignment:
+    """GNSS-aided alignment in motion from the start of the log (no rest needed).
+
+    Roll, pitch and heading at any heading (a multirotor's heading need not be its
+    course), the velocity, position and gyro bias at the window's start, from the fit of
+    :func:`_solve_in_motion`. The window doubles, twice at most, while the heading is not
+    resolved to ``MOTION_MAX_HEADING_SIGMA``.
+    """
+    if t_start is None:
+        t_start = float(max(imu.t[0], fixes.t[0] - 1.0))
+    ref = (float(fixes.lat[0]), float(fixes.lon[0]), float(fixes.alt[0]))
+    window_s = config.motion_alignment_window_s
+    fit = None
+    for _ in range(3):
+        t_end = min(t_start + window_s, float(imu.t[-1]))
+        fit = _solve_in_motion(imu, fixes, config, t_start, t_end, ref) or fit
+        if fit is not None and np.sqrt(fit[2][2, 2]) <= MOTION_MAX_HEADING_SIGMA:
+            break
+        if t_end >= float(imu.t[-1]):
+            break
+        window_s *= 2.0
+    if fit is None:
+        raise AlignmentError(
+            f"no rest in the first {config.rest_search_s:g} s of the IMU log and fewer than "
+            f"{MOTION_MIN_FIXES} GNSS fixes in the {window_s:g} s from t = {t_start:.2f} s "
+            "to align in motion; check that the IMU and GNSS logs cover the same time")
+    C, theta, cov, rms, _ = fit
+    warnings = []
+    sig = np.sqrt(np.diag(cov))
+    if sig[2] > MOTION_MAX_HEADING_SIGMA:
+        warnings.append(f"in-motion alignment: heading resolved only to {sig[2] / DEG:.0f} "
+                        "deg (little horizontal acceleration in the window)")
+    roll, pitch, yaw = (float(a) for a in rotation.dcm_to_euler(C))
+    if config.initial_heading_deg is not None:
+        yaw = config.initial_heading_deg * DEG
+        C = rotation.euler_to_dcm(roll, pitch, yaw)
+        sig[2] = config.initial_sigma_heading_deg * DEG
+    lat, lon, h = earth.ned_to_geodetic(theta[:3], ref)
+    bg = theta[7:10]
+    m = config.imu
+    # The fit's formal sigmas, floored: the model leaves out the horizontal accelerometer
+    # bias (it aliases into tilt) and the attitude's small Earth-rate terms.
+    sig_tilt_floor = np.hypot(m.accel_bias_constant_si, m.accel_bias_gm_sigma_si) / 9.8
+    sigma0 = np.r_[
+        np.maximum(sig[3:6], config.gnss_sigma_floor_m),
+        # The fit's velocity is the least certain part (accelerometer bias, neglected
+        # rates): never tighter than the configured initial sigma.
+        np.maximum(sig[6:9], config.initial_sigma_velocity_m_s),
+        np.maximum(sig[0:2], 2.0 * sig_tilt_floor), max(sig[2], 0.5 * DEG),
+        [np.hypot(m.accel_bias_constant_si, m.accel_bias_gm_sigma_si)] * 3,
+        np.maximum(sig[10:13], m.gyro_bias_gm_sigma_si),
+    ]
+    # The fitted vertical acceleration error is the down component of R_nb ba; its
+    # smallest-norm accelerometer bias is along the body axis that points down.
+    x0 = make_state(float(lat), float(lon), float(h), theta[3:6], rotation.dcm_to_quat(C),
+                    ba=-theta[6] * C[2, :], bg=bg)
+    source = "given" if config.initial_heading_deg is not None else "in_motion"
+    return Alignment(x0, sigma0, source, float(np.clip(1.0 / rms, 0.0, 1.0)), float("nan"),
+                     warnings, roll, pitch, None, None, tuple(config.lever_arm_m), t_start,
+                     t0=t_start, method="in_motion", window=(t_start, t_end), t_aligned=t_end)

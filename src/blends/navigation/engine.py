@@ -178,11 +178,19 @@ def _feedback(x, dx, P, feedback_sigma, x_out):
 
 @njit(cache=True)
 def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
-               x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma):
-    """Run the filter over the timeline; returns the record arrays (see FilterRecords).
+               x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma, extra_noise,
+               reset_after):
+    """Run the filter over the timeline; returns the record arrays (see FilterRecords)
+    and ``stop_k``.
 
     noise = (arw, vrw, sigma_ba_gm, tau_ba, sigma_bg_gm, tau_bg) in SI;
     feedback_sigma (15,): a block is fed back once all its sigmas are below these.
+    extra_noise (n, 2): gyro and accel white-noise variance densities [SI^2 s] added over
+    the interval that ends at node i (IMU gaps bridged by interpolation; zero elsewhere):
+    the interval's effective density is sqrt(arw^2 + mean of the extra over the interval).
+    reset_after [s]: the loop stops at the epoch where fixes have been rejected in a row
+    for this long (at least three), after recording its prior: ``stop_k`` is that epoch,
+    -1 when the pass ran to the end. The caller resets and restarts there.
 
     Per sample: one allocation-free strapdown step and the scalar accumulation of the
     interval means of R_nb and f_n. Per covariance interval: Phi and Qd of the interval
@@ -229,6 +237,11 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
     acc_r = np.zeros((3, 3))
     acc_f = np.zeros(3)
     acc_tau = 0.0
+    acc_qg = 0.0  # extra gyro / accel variance accumulated over the interval
+    acc_qa = 0.0
+    t_first_rejected = np.nan  # first fix of the current run of rejected fixes
+    n_rejected_run = 0
+    stop_k = -1
     x_start = x.copy()
     n = t.size
     for i in range(n):
@@ -261,6 +274,8 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
             acc_f[1] += (r10 * fb0 + r11 * fb1 + r12 * fb2) * dt
             acc_f[2] += (r20 * fb0 + r21 * fb1 + r22 * fb2) * dt
             acc_tau += dt
+            acc_qg += extra_noise[i, 0] * dt
+            acc_qa += extra_noise[i, 1] * dt
             strapdown_into(x, gyro[i - 1], gyro[i], accel[i - 1], accel[i], dt, x)
         k = node_epoch[i]
         if acc_tau != 0.0 and (abs(acc_tau) >= cov_dt or k >= 0):
@@ -269,7 +284,9 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
                     r_avg[a, b] = acc_r[a, b] / acc_tau
                 f_avg[a] = acc_f[a] / acc_tau
             error_dynamics_into(x_start, r_avg, f_avg, F)
-            discretize_into(F, acc_tau, noise[0], noise[1], noise[2], noise[3], noise[4],
+            arw = np.sqrt(noise[0] ** 2 + acc_qg / acc_tau)
+            vrw = np.sqrt(noise[1] ** 2 + acc_qa / acc_tau)
+            discretize_into(F, acc_tau, arw, vrw, noise[2], noise[3], noise[4],
                             noise[5], phi, qd, work)
             if n_steps == 0:
                 # Identity and zero since the record: the products are phi and qd exactly.
@@ -283,6 +300,8 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
             acc_r[:] = 0.0
             acc_f[:] = 0.0
             acc_tau = 0.0
+            acc_qg = 0.0
+            acc_qa = 0.0
             x_start[:] = x
         if k < 0:
             continue
@@ -311,10 +330,19 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
             S_out[k] = S
             rejected[k] = not accepted
             correction[k] = corr
+            if accepted:
+                n_rejected_run = 0
+            else:
+                if n_rejected_run == 0:
+                    t_first_rejected = t[i]
+                n_rejected_run += 1
+                if n_rejected_run >= 3 and abs(t[i] - t_first_rejected) >= reset_after:
+                    stop_k = k
+                    break
         _feedback(x, dx, P, feedback_sigma, x)
         x_start[:] = x
         x_post[k] = x
         dx_post[k] = dx
         P_post[k] = P
     return (x_prior, dx_prior, P_prior, x_post, dx_post, P_post, Phi, Qd, correction,
-            innovation, S_out, rejected)
+            innovation, S_out, rejected, stop_k)

@@ -14,14 +14,27 @@ import dataclasses
 import time
 
 import numpy as np
+from scipy.stats import chi2
 
 from blends.config import DEG, FilterConfig
 from blends.data.flight import ImuData, PositionFixes
-from blends.navigation import rotation
-from blends.navigation.alignment import Alignment, align
+from blends.navigation import earth, rotation
+from blends.navigation.alignment import (
+    Alignment,
+    AlignmentError,
+    align,
+    align_in_motion,
+    find_rest,
+)
 from blends.navigation.engine import run_kernel
+from blends.navigation.noise import (
+    NoiseModelChoice,
+    choose_noise_model,
+    rest_bias_figures,
+    widen_bias_priors,
+)
 from blends.navigation.records import FilterRecords
-from blends.navigation.state import boxplus
+from blends.navigation.state import boxplus, dcm_nb
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,12 +150,48 @@ def feedback_sigmas(config: FilterConfig, direction: int) -> np.ndarray:
                  [f * sig_ba] * 3, [f * sig_bg] * 3]
 
 
+def bridge_noise(imu: ImuData, t_nodes: np.ndarray, config: FilterConfig) -> np.ndarray:
+    """(n, 2) extra gyro and accel variance densities for the timeline intervals inside IMU
+    gaps (longer than ``max_imu_gap_s``), which the timeline bridges by interpolation.
+
+    The interpolated reading misses the motion during the gap: modelled as an error
+    constant over the gap with the sigma of the readings in the second on either side, it
+    adds sigma^2 T^2 of angle (velocity) variance over a gap of length T, a white density
+    of sigma^2 T spread over the gap.
+    """
+    extra = np.zeros((t_nodes.size, 2))
+    dt = np.diff(imu.t)
+    for i in np.flatnonzero(dt > config.max_imu_gap_s):
+        t_a, t_b = imu.t[i], imu.t[i + 1]
+        near = slice(int(np.searchsorted(imu.t, t_a - 1.0)),
+                     int(np.searchsorted(imu.t, t_b + 1.0, side="right")))
+        length = float(t_b - t_a)
+        sig_g = float(np.max(np.std(imu.gyro[near], axis=0)))
+        sig_a = float(np.max(np.std(imu.accel[near], axis=0)))
+        # node i's interval ends at node i: inside the gap when it ends in (t_a, t_b]
+        inside = (t_nodes > t_a) & (t_nodes <= t_b) if t_nodes[-1] >= t_nodes[0] else (
+            (t_nodes >= t_a) & (t_nodes < t_b))
+        extra[inside] += [sig_g**2 * length, sig_a**2 * length]
+    return extra
+
+
 def run_filter(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.ndarray,
                P0: np.ndarray, config: FilterConfig, t_from: float, t_to: float,
                dx0: np.ndarray | None = None, gate: float | None = None) -> FilterRecords:
     """One pass from ``t_from`` (state x0, covariance P0) to ``t_to`` over the epochs.
 
     ``gate`` overrides the configured chi-square threshold (np.inf: accept every fix).
+    """
+    return run_pass(imu, fixes, epochs, x0, P0, config, t_from, t_to, dx0, gate)[0]
+
+
+def run_pass(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.ndarray,
+             P0: np.ndarray, config: FilterConfig, t_from: float, t_to: float,
+             dx0: np.ndarray | None = None, gate: float | None = None,
+             reset_after_s: float = np.inf) -> tuple[FilterRecords, int]:
+    """:func:`run_filter` that stops at the epoch where fixes have been rejected in a row for
+    ``reset_after_s`` (see :func:`blends.navigation.engine.run_kernel`); returns the
+    records (NaN past a stop) and that epoch, or -1.
     """
     t, gyro, accel, node_epoch = build_timeline(imu, epochs, t_from, t_to)
     k = epochs.size
@@ -163,12 +212,63 @@ def run_filter(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.nd
                      np.asarray(P0, dtype=float), np.asarray(config.lever_arm_m, dtype=float),
                      _noise_vector(config), config.gating_threshold if gate is None else gate,
                      1.0 / config.covariance_rate_hz,
-                     feedback_sigmas(config, 1 if t_to > t_from else -1))
+                     feedback_sigmas(config, 1 if t_to > t_from else -1),
+                     bridge_noise(imu, t, config), float(reset_after_s))
     names = ("x_prior", "dx_prior", "P_prior", "x_post", "dx_post", "P_post", "Phi", "Qd",
              "correction", "innovation", "S", "rejected")
-    arrays = dict(zip(names, out, strict=True))
+    arrays = dict(zip(names, out[:-1], strict=True))
     return FilterRecords(t=epochs.copy(), has_fix=fix_ok, direction=1 if t_to > t_from else -1,
-                         **arrays)
+                         **arrays), int(out[-1])
+
+
+def imu_gaps(imu: ImuData, limit_s: float) -> list[tuple[float, float]]:
+    """(time, length) of every IMU interval longer than the limit (bridged, and reported)."""
+    dt = np.diff(imu.t)
+    idx = np.flatnonzero(dt > limit_s)
+    return [(float(imu.t[i]), float(dt[i])) for i in idx]
+
+
+def normalized_innovations(records: FilterRecords) -> np.ndarray:
+    """NIS of every offered fix (accepted or rejected), NaN elsewhere."""
+    nis = np.full(len(records), np.nan)
+    used = records.has_fix & np.isfinite(records.innovation).all(axis=1)
+    nu, S = records.innovation[used], records.S[used]
+    nis[used] = np.einsum("ki,ki->k", nu, np.linalg.solve(S, nu[..., None])[..., 0])
+    return nis
+
+
+def windowed_nis(records: FilterRecords, t_from: float, window_s: float,
+                 probability: float = 0.99) -> dict:
+    """Mean NIS over consecutive windows after ``t_from`` against its chi-square band.
+
+    With n fixes in a window, n times the mean NIS is chi-square with 3n degrees of
+    freedom for a consistent filter; a window outside the two-sided ``probability`` band
+    is too confident (above) or too cautious (below). Windows with fewer than 3 fixes
+    are skipped (outages).
+    """
+    nis = normalized_innovations(records)
+    ok = np.isfinite(nis) & (records.t > t_from)
+    t, v = records.t[ok], nis[ok]
+    out = {"window_s": float(window_s), "probability": probability, "windows": 0,
+           "mean": float(np.mean(v) / 3.0) if v.size else None,
+           "fraction_windows_outside_band": 0.0, "fraction_windows_above_band": 0.0,
+           "max_window_mean": None}
+    if v.size == 0:
+        return out
+    idx = np.floor((t - t[0]) / window_s).astype(np.int64)
+    sums = np.bincount(idx, weights=v)
+    counts = np.bincount(idx)
+    keep = counts >= 3
+    sums, counts = sums[keep], counts[keep]
+    if counts.size == 0:
+        return out
+    lo = chi2.ppf(0.5 * (1.0 - probability), 3 * counts)
+    hi = chi2.ppf(0.5 * (1.0 + probability), 3 * counts)
+    out.update(windows=int(counts.size),
+               fraction_windows_outside_band=float(np.mean((sums < lo) | (sums > hi))),
+               fraction_windows_above_band=float(np.mean(sums > hi)),
+               max_window_mean=float(np.max(sums / counts) / 3.0))
+    return out
 
 
 @dataclasses.dataclass
@@ -179,58 +279,112 @@ class ForwardResult:
     epochs: np.ndarray
     imu_gaps: list[tuple[float, float]]
     seconds: float
+    noise: NoiseModelChoice | None = None
+    config: FilterConfig | None = None  # the configuration the pass ran with (noise used)
+    resets: list[dict] = dataclasses.field(default_factory=list)  # t absolute, epoch, cause
+    divergence_unresolved: bool = False
+    alignment_check: dict = dataclasses.field(default_factory=dict)
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    diverged: np.ndarray | None = None  # (K,) epochs of the rejected stretches before resets
 
+    def quality(self) -> dict:
+        """JSON-ready verdict material (the ``quality`` object of summary.json).
 
-def imu_gaps(imu: ImuData, limit_s: float) -> list[tuple[float, float]]:
-    """(time, length) of every IMU interval longer than the limit (reported, not bridged)."""
-    dt = np.diff(imu.t)
-    idx = np.flatnonzero(dt > limit_s)
-    return [(float(imu.t[i]), float(dt[i])) for i in idx]
+        Times are seconds after the first IMU sample. ``alignment.confidence`` is the
+        fraction of fixes accepted (chi-square gate) in the check window that follows the
+        alignment (``alignment.check_window``); 1.0 for a given heading with no fixes to
+        check against.
+        """
+        t0 = float(self.records.t[0]) if self.t_first_imu is None else self.t_first_imu
+        a = self.alignment
+        rec = self.records
+        after = rec.t > a.t_aligned
+        n_used = int(np.count_nonzero(rec.has_fix & ~rec.rejected))
+        check = self.alignment_check
+        nis = windowed_nis(rec, a.t_aligned, self.config.nis_window_s if self.config else 10.0)
+        noise = (self.noise.summary() if self.noise is not None else
+                 {"estimated": {}, "configured": {}, "used": "configured", "warnings": []})
+        return {
+            "alignment": {
+                "method": a.method,
+                "window": [float(a.window[0] - t0), float(a.window[1] - t0)],
+                "confidence": float(check.get("accepted_fraction", 1.0)),
+                "heading_source": a.heading_source,
+                "t_aligned": float(a.t_aligned - t0),
+                "check_window": [float(w - t0) for w in check.get("window", (a.t_aligned,
+                                                                               a.t_aligned))],
+                "warnings": list(a.warnings),
+            },
+            "noise": noise,
+            "fixes": {"used": n_used, "rejected": rec.n_rejected,
+                      "rejected_after_alignment": int(np.count_nonzero(rec.rejected & after)),
+                      "withheld_outages": int(self.fixes.n_withheld)},
+            "resets": [{"t": float(r["t"] - t0), "cause": r["cause"]} for r in self.resets],
+            "nis": nis,
+            "imu_gaps_bridged": [{"t": float(t - t0), "length_s": float(d)}
+                                 for t, d in self.imu_gaps],
+            "divergence_unresolved": bool(self.divergence_unresolved),
+            "warnings": list(self.warnings),
+        }
+
+    @property
+    def t_first_imu(self) -> float | None:
+        return self.alignment_check.get("t_first_imu")
 
 
 # Negative log-likelihood lead of the best heading over the runner-up that counts as clear
 # (a likelihood ratio of e^10).
 BANK_MIN_MARGIN = 10.0
+# The alignment is contradicted when fewer than this fraction of the fixes in the window
+# that follows it pass the gate (with at least CHECK_MIN_FIXES fixes in it).
+CHECK_MIN_ACCEPTED = 0.5
+CHECK_MIN_FIXES = 10
+CHECK_ALTERNATIVES = 3  # runner-up headings of the bank tried when the choice fails
+OUTAGE_BREAK_S = 2.0  # a longer interval between fixes ends the check window
 
 
 def _negative_log_likelihood(records: FilterRecords) -> float:
-    used = records.has_fix
+    used = records.has_fix & np.isfinite(records.innovation).all(axis=1)
     nu, S = records.innovation[used], records.S[used]
     return float(np.sum(np.einsum("ki,kij,kj->k", nu, np.linalg.inv(S), nu))
                  + np.sum(np.linalg.slogdet(S)[1]))
 
 
 def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
-                   alignment: Alignment, config: FilterConfig) -> Alignment:
-    """Initial heading from a bank of filters: the candidate whose fixes fit best.
+                   alignment: Alignment, config: FilterConfig
+                   ) -> tuple[Alignment, list[Alignment]]:
+    """Initial heading from a bank of filters: the candidate whose fixes fit best, and the
+    other candidates well away from it, best first.
 
-    Candidates are the motion fit (if any) and ``heading_bank`` evenly spaced headings,
-    each run with gating off from the start to ``heading_alignment_window_s`` after the
-    vehicle leaves the pad; the one with the smallest innovation negative log-likelihood
-    wins. Every motion a quadrotor flies makes the wrong headings disagree with the fixes
-    sooner or later, including straight legs while the yaw rotates, where the
-    closed-form fit has no information.
+    Candidates are the motion fit or the in-motion solution (if any) and ``heading_bank``
+    evenly spaced headings, each run with gating off from the alignment to
+    ``heading_alignment_window_s`` after the vehicle leaves the pad; the one with the
+    smallest innovation negative log-likelihood wins. Every motion a quadrotor flies makes
+    the wrong headings disagree with the fixes sooner or later, including straight legs
+    while the yaw rotates, where the closed-form fit has no information.
+    ``alignment.t_aligned`` is set to the end of the window used.
     """
     n = config.heading_bank
     if n <= 0 or alignment.heading_source == "given" or alignment.t_leave is None:
-        return alignment
+        return alignment, []
     half_spacing = np.pi / n
     motion_yaw = rotation.dcm_to_euler(rotation.quat_to_dcm(alignment.x0[6:10]))[2]
-    candidates = ([(float(motion_yaw), config.initial_sigma_heading_deg * DEG, "motion")]
-                  if alignment.heading_source == "motion" else [])
+    own = alignment.heading_source in ("motion", "in_motion")
+    candidates = ([(float(motion_yaw), float(alignment.sigma0[8]), alignment.heading_source)]
+                  if own else [])
     candidates += [(2.0 * np.pi * i / n, half_spacing, "bank") for i in range(n)]
     # A window that shows no clear winner (hover, straight flight) is doubled, twice.
     window_s = config.heading_alignment_window_s
     for _ in range(3):
         t_end = min(float(epochs[-1]), alignment.t_leave + window_s)
-        window = epochs[epochs <= t_end]
+        window = epochs[(epochs >= alignment.t0) & (epochs <= t_end)]
         if window.size < 10:
-            return alignment
+            return alignment, []
         scores = []
         for yaw, sigma, _ in candidates:
             trial = alignment.with_heading(yaw, max(sigma, half_spacing), "bank")
             rec = run_filter(imu, fixes, window, trial.x0, np.diag(trial.sigma0**2), config,
-                             float(imu.t[0]), float(window[-1]), gate=np.inf)
+                             alignment.t0, float(window[-1]), gate=np.inf)
             scores.append(_negative_log_likelihood(rec))
         # The lead over the best candidate well away from the winner (its neighbours
         # bracket the same heading and score alike).
@@ -246,30 +400,272 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
     # The bank supersedes the closed-form fit, so its quality warning no longer applies.
     out.warnings = [w for w in out.warnings if not w.startswith("heading alignment fit")]
     out.heading_quality = margin
-    return out
+    out.t_aligned = float(window[-1])
+    others = [i for i in np.argsort(scores) if far[i]]
+    alternatives = []
+    for i in others[:CHECK_ALTERNATIVES]:
+        alt = alignment.with_heading(candidates[i][0], half_spacing, "bank")
+        alt.t_aligned = out.t_aligned
+        alternatives.append(alt)
+    return out, alternatives
+
+
+def check_alignment(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
+                    alignment: Alignment, config: FilterConfig) -> dict:
+    """How well the fixes that follow the alignment agree with it.
+
+    The filter runs with its gate from the alignment to ``heading_alignment_window_s``
+    past ``alignment.t_aligned``; returns the fraction of the fixes in that check window
+    that pass the gate, their number and the window.
+    """
+    t_a = alignment.t_aligned
+    t_end = min(float(epochs[-1]), t_a + config.heading_alignment_window_s)
+    window = epochs[(epochs >= alignment.t0) & (epochs <= t_end)]
+    if window.size < 2:
+        return {"accepted_fraction": 1.0, "fixes": 0, "window": (t_a, t_end)}
+    rec = run_filter(imu, fixes, window, alignment.x0, np.diag(alignment.sigma0**2), config,
+                     alignment.t0, float(window[-1]))
+    sel = rec.has_fix & (rec.t > t_a)
+    # Only the fixes that follow without a break: after an outage a loose heading may
+    # rightly leave the filter off for a while (the resets deal with that), which says
+    # nothing about the heading chosen.
+    t_fix = rec.t[sel]
+    breaks = np.flatnonzero(np.diff(np.r_[t_a, t_fix]) > OUTAGE_BREAK_S)
+    if breaks.size:
+        sel &= rec.t < (t_fix[breaks[0]] if breaks[0] < t_fix.size else np.inf)
+    n = int(np.count_nonzero(sel))
+    frac = float(np.mean(~rec.rejected[sel])) if n else 1.0
+    return {"accepted_fraction": frac, "fixes": n, "window": (t_a, t_end)}
+
+
+def _choose_checked(imu, fixes, epochs, alignment, alternatives, config):
+    """The first of the bank's choice and its runners-up that the following fixes accept."""
+    tried = []
+    for cand in [alignment, *alternatives]:
+        check = check_alignment(imu, fixes, epochs, cand, config)
+        tried.append((cand, check))
+        if check["fixes"] < CHECK_MIN_FIXES or check["accepted_fraction"] >= CHECK_MIN_ACCEPTED:
+            if cand is not alignment:
+                cand.warnings.append(
+                    f"the first heading choice was contradicted by the fixes that followed "
+                    f"({tried[0][1]['accepted_fraction'] * 100:.0f} % accepted); a runner-up "
+                    f"of the bank passed ({check['accepted_fraction'] * 100:.0f} %)")
+            return cand, check
+    first = tried[0][1]
+    yaw = np.degrees(rotation.dcm_to_euler(rotation.quat_to_dcm(alignment.x0[6:10]))[2])
+    raise AlignmentError(
+        f"alignment ({alignment.method}, heading {yaw:.0f} deg from {alignment.heading_source}) "
+        f"is contradicted by the GNSS fixes that follow it: only "
+        f"{first['accepted_fraction'] * 100:.0f} % of {first['fixes']} fixes between "
+        f"{first['window'][0] - imu.t[0]:.1f} s and {first['window'][1] - imu.t[0]:.1f} s "
+        f"pass the gate, and no other heading of the bank does better than "
+        f"{max(c[1]['accepted_fraction'] for c in tried) * 100:.0f} %; check the IMU axes "
+        "and units, the lever arm and the GNSS time")
+
+
+def _navigate_back(imu: ImuData, alignment: Alignment, config: FilterConfig):
+    """State and covariance at the first IMU sample when the alignment is later.
+
+    Reverse-time mechanization and covariance propagation from the alignment back to the
+    log's start, without fixes (they are the forward filter's, and a fix may count once).
+    """
+    t0 = float(imu.t[0])
+    x0, P0 = alignment.x0, np.diag(alignment.sigma0**2)
+    if alignment.t0 <= t0:
+        return x0, P0
+    empty = PreparedFixes(*(np.zeros(0) for _ in range(4)), np.zeros((0, 3)), 0)
+    rec = run_filter(imu, empty, np.array([t0]), x0, P0, config, alignment.t0, t0)
+    return boxplus(rec.x_prior[0], rec.dx_prior[0]), rec.P_prior[0]
+
+
+# Covariance of the forward records in the stretch of rejected fixes before a reset is
+# multiplied by this: those estimates are known to be off, so the smoothers lean on the
+# backward filter there (sigma x100).
+DIVERGED_COVARIANCE_SCALE = 1e4
+_RESET_FIT_S = 3.0  # the reset's position and velocity: line fit to the last fixes
+
+
+def _reset_state(imu, fixes, records, k, config):
+    """Nominal state and covariance at epoch k from the fixes, and the reset's cause."""
+    t_k = float(records.t[k])
+    x_prior = boxplus(records.x_prior[k], records.dx_prior[k])
+    P_prior = records.P_prior[k]
+    ref = (float(x_prior[0]), float(x_prior[1]), float(x_prior[2]))
+    recent = (fixes.t < t_k) & (fixes.t >= t_k - _RESET_FIT_S)
+    if np.count_nonzero(recent) < 3:
+        recent = (fixes.t < t_k) & (fixes.t >= t_k - config.divergence_reset_after_s)
+    p = earth.geodetic_to_ned(fixes.lat[recent], fixes.lon[recent], fixes.alt[recent], ref)
+    tau = fixes.t[recent] - t_k
+    a = np.column_stack([np.ones_like(tau), tau])
+    coef, *_ = np.linalg.lstsq(a, p, rcond=None)
+    cov_ab = np.linalg.inv(a.T @ a)
+    var_fix = np.median(fixes.var_ned[recent], axis=0)
+    resid = p - a @ coef
+    var_fit = np.maximum(var_fix, np.mean(resid**2, axis=0))
+    x = x_prior.copy()
+    P = np.zeros((15, 15))
+    P[9:15, 9:15] = P_prior[9:15, 9:15]
+    P[6:9, 6:9] = P_prior[6:9, 6:9]
+    why = f"fixes rejected for {config.divergence_reset_after_s:.0f} s"
+    cause = f"{why}: position and velocity reset"
+    try:
+        realigned = align_in_motion(imu, PositionFixes(fixes.t, fixes.lat, fixes.lon,
+                                                       fixes.alt, fixes.var_ned),
+                                    config, t_start=t_k)
+    except AlignmentError:
+        realigned = None
+    if realigned is not None:
+        psi = rotation.so3_log(rotation.quat_to_dcm(realigned.x0[6:10]) @ dcm_nb(x_prior).T)
+        sig = np.sqrt(np.diag(P_prior)[6:9] + realigned.sigma0[6:9] ** 2)
+        if np.any(np.abs(psi) > 3.0 * sig):
+            x[6:10] = realigned.x0[6:10]
+            x[13:16] = realigned.x0[13:16]
+            P[6:9, 6:9] = np.diag(realigned.sigma0[6:9] ** 2)
+            P[12:15, 12:15] = np.diag(np.maximum(realigned.sigma0[12:15] ** 2,
+                                                 np.diag(P_prior)[12:15]))
+            off = np.degrees(np.linalg.norm(psi))
+            cause = (f"{why}: attitude re-aligned in motion ({off:.1f} deg off), position "
+                     "and velocity reset")
+    lever = dcm_nb(x) @ np.asarray(config.lever_arm_m)
+    lat, lon, h = earth.ned_to_geodetic(coef[0] - lever, ref)
+    x[0], x[1], x[2] = float(lat), float(lon), float(h)
+    x[3:6] = coef[1]
+    P[0:3, 0:3] = np.diag(var_fit)
+    # A line over the last seconds misses the acceleration: at least 1 m/s.
+    P[3:6, 3:6] = np.diag(var_fit * cov_ab[1, 1] + 1.0)
+    return x, P, cause
+
+
+def _run_with_resets(imu, fixes, epochs, x_start, P_start, config):
+    """The forward pass, reset from the fixes whenever they are rejected for too long.
+
+    A reset at epoch k starts a new pass there: the records from k on are the new pass's,
+    ``Phi[k] = 0`` and ``Qd[k] = P-_k`` (no dynamic link across the jump: the RTSS does not
+    smooth across it), and the forward covariances of the rejected stretch before it are
+    scaled by ``DIVERGED_COVARIANCE_SCALE``.
+    """
+    t_end = float(imu.t[-1])
+    records, stop = run_pass(imu, fixes, epochs, x_start, P_start, config, float(imu.t[0]),
+                             t_end, reset_after_s=config.divergence_reset_after_s)
+    resets: list[dict] = []
+    diverged = np.zeros(len(records), dtype=bool)
+    while stop >= 0:
+        x, P, cause = _reset_state(imu, fixes, records, stop, config)
+        resets.append({"t": float(records.t[stop]), "epoch": int(stop), "cause": cause})
+        # The rejected stretch: back from the stop to the last accepted fix.
+        accepted = np.flatnonzero(records.has_fix[:stop] & ~records.rejected[:stop])
+        first_bad = int(accepted[-1]) + 1 if accepted.size else 0
+        for name in ("P_prior", "P_post"):
+            getattr(records, name)[first_bad:stop] *= DIVERGED_COVARIANCE_SCALE
+        diverged[first_bad:stop + 1] = True
+        budget = np.inf if len(resets) >= config.max_resets else config.divergence_reset_after_s
+        new, stop = run_pass(imu, fixes, epochs, x, P, config, float(records.t[stop]), t_end,
+                             reset_after_s=budget)
+        k = resets[-1]["epoch"]
+        for field in dataclasses.fields(FilterRecords):
+            value = getattr(records, field.name)
+            if isinstance(value, np.ndarray) and value.shape[:1] == (len(records),):
+                value[k:] = getattr(new, field.name)[k:]
+        records.Phi[k] = 0.0
+        records.Qd[k] = records.P_prior[k]
+    return records, resets, diverged
+
+
+def _divergence_unresolved(records: FilterRecords, config: FilterConfig, t_from: float) -> bool:
+    """Fixes still rejected in a row for longer than the reset time once resets are spent,
+    or at the end of the flight."""
+    offered = np.flatnonzero(records.has_fix & (records.t > t_from))
+    run_start = None
+    for k in offered:
+        if records.rejected[k]:
+            run_start = records.t[k] if run_start is None else run_start
+            if records.t[k] - run_start >= config.divergence_reset_after_s:
+                return True
+        else:
+            run_start = None
+    return False
 
 
 def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
                    outages: tuple[tuple[float, float], ...] = ()) -> ForwardResult:
-    """Align and run the closed-loop forward EKF over the whole IMU span."""
+    """Align and run the closed-loop forward EKF over the whole IMU span.
+
+    Alignment at the first rest interval of the log (anywhere in its first
+    ``rest_search_s``), else in motion; the heading chosen is checked against the fixes
+    that follow. With the alignment later than the log's start, the state is navigated
+    back to the start, so the whole log is filtered. The IMU white noise is the flight's
+    own unless ``imu_noise: configured``. Raises :class:`AlignmentError` when the data
+    allow no alignment the fixes accept.
+    """
     start = time.perf_counter()
     fixes = prepare_fixes(gnss, config, outages)
-    alignment = align(imu, PositionFixes(fixes.t, fixes.lat, fixes.lon, fixes.alt,
-                                         fixes.var_ned), config)
-    epochs = record_epochs(fixes.t, imu.t[0], imu.t[-1], config.record_interval_s)
-    alignment = select_heading(imu, fixes, epochs, alignment, config)
-    P0 = np.diag(alignment.sigma0**2)
-    records = run_filter(imu, fixes, epochs, alignment.x0, P0, config, imu.t[0], imu.t[-1])
-    return ForwardResult(records, alignment, fixes, epochs, imu_gaps(imu, config.max_imu_gap_s),
-                         time.perf_counter() - start)
+    if fixes.t.size == 0:
+        raise AlignmentError("no GNSS fixes left to align with (outages cover them all?)")
+    n_inside = int(np.count_nonzero((fixes.t >= imu.t[0]) & (fixes.t <= imu.t[-1])))
+    if n_inside < CHECK_MIN_FIXES:
+        raise AlignmentError(
+            f"only {n_inside} GNSS fixes fall inside the IMU log's time span "
+            f"[{imu.t[0]:.3f}, {imu.t[-1]:.3f}] s (fixes span [{fixes.t[0]:.3f}, "
+            f"{fixes.t[-1]:.3f}] s): check that the IMU and GNSS logs cover the same time")
+    fix_view = PositionFixes(fixes.t, fixes.lat, fixes.lon, fixes.alt, fixes.var_ned)
+    rest = find_rest(imu, config)
+    gyro_bias, accel_bias = (None, None)
+    if rest is not None:
+        window = slice(rest[0], rest[1] + 1)
+        gyro_bias, accel_bias = rest_bias_figures(
+            imu.gyro[window].mean(axis=0), imu.accel[window].mean(axis=0),
+            float(earth.normal_gravity(fixes.lat[0], fixes.alt[0])))
+    noise = choose_noise_model(imu, config, gyro_bias, accel_bias)
+    cfg = dataclasses.replace(config, imu=noise.used)
+    alignment = align(imu, fix_view, cfg, rest)
+    if alignment.method == "in_motion" and cfg.imu_noise == "estimated":
+        bg_deg_h = float(np.max(np.abs(alignment.x0[13:16])) / DEG * 3600.0)
+        noise.gyro_bias_deg_h = bg_deg_h
+        noise.used = widen_bias_priors(noise.used, bg_deg_h, None, noise.warnings)
+        cfg = dataclasses.replace(config, imu=noise.used)
+    epochs = record_epochs(fixes.t, imu.t[0], imu.t[-1], cfg.record_interval_s)
+    alignment, alternatives = select_heading(imu, fixes, epochs, alignment, cfg)
+    alignment, check = _choose_checked(imu, fixes, epochs, alignment, alternatives, cfg)
+    check["t_first_imu"] = float(imu.t[0])
+    x_start, P_start = _navigate_back(imu, alignment, cfg)
+    records, resets, diverged = _run_with_resets(imu, fixes, epochs, x_start, P_start, cfg)
+    gaps = imu_gaps(imu, cfg.max_imu_gap_s)
+    warnings = list(noise.warnings)
+    long_gaps = [g for g in gaps if g[1] > cfg.imu_bridge_max_s]
+    if long_gaps:
+        longest = max(g[1] for g in long_gaps)
+        warnings.append(f"{len(long_gaps)} IMU gap(s) longer than filter.imu_bridge_max_s = "
+                        f"{cfg.imu_bridge_max_s:g} s bridged (longest {longest:.1f} s)")
+    for r in resets:
+        warnings.append(f"filter reset at t = {r['t'] - imu.t[0]:.1f} s: {r['cause']}")
+    unresolved = _divergence_unresolved(records, cfg, alignment.t_aligned)
+    if unresolved:
+        warnings.append("fixes are still rejected for longer than "
+                        f"{cfg.divergence_reset_after_s:g} s in a row after "
+                        f"{len(resets)} reset(s): divergence not resolved")
+    return ForwardResult(records, alignment, fixes, epochs, gaps, time.perf_counter() - start,
+                         noise=noise, config=cfg, resets=resets,
+                         divergence_unresolved=unresolved, alignment_check=check,
+                         warnings=warnings, diverged=diverged)
 
 
 def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
                     diffuse_scale: float | None = None) -> FilterRecords:
-    """The backward filter at the forward filter's epochs, started with no information."""
+    """The backward filter at the forward filter's epochs, started with no information,
+    on the fixes less those the forward filter rejected as outliers."""
     rec = forward.records
+    if forward.config is not None:  # the noise model the forward pass used
+        config = dataclasses.replace(config, imu=forward.config.imu)
     scale = config.backward_diffuse_scale if diffuse_scale is None else diffuse_scale
     x_end = boxplus(rec.x_post[-1], rec.dx_post[-1])
     P0 = scale * np.diag(forward.alignment.sigma0**2)
-    return run_filter(imu, forward.fixes, forward.epochs, x_end, P0, config,
+    # The fixes the forward filter rejected while consistent are outliers (a GNSS jump
+    # near the end would pass the gate of a backward filter that knows nothing yet); in
+    # the stretches before a reset the forward filter was the one off, not the fixes.
+    outliers = rec.rejected & ~forward.diverged if forward.diverged is not None else rec.rejected
+    fx = forward.fixes
+    keep = ~np.isin(fx.t, rec.t[outliers])
+    fixes = PreparedFixes(fx.t[keep], fx.lat[keep], fx.lon[keep], fx.alt[keep],
+                          fx.var_ned[keep], fx.n_withheld)
+    return run_filter(imu, fixes, forward.epochs, x_end, P0, config,
                       float(forward.epochs[-1]), float(forward.epochs[0]))

@@ -29,6 +29,7 @@ from blends.navigation.rotation import (
     quat_to_rotvec,
 )
 from blends.navigation.smoother_kernels import rtss_kernel, tfs_kernel
+from blends.navigation.state import boxplus as boxplus_ins
 
 Boxplus = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Boxminus = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -255,13 +256,71 @@ def tfs(
             and _ins_shapes(x_ref, forward.P_post)):
         # Compiled per-epoch fusion (no stacked temporaries); the numpy path below is its
         # reference and raises the usual errors if a matrix is not positive definite.
-        x_s, P_s, status, _ = tfs_kernel(*(_f64(a) for a in (
-            x_ref, dx_f, forward.P_post, backward.x_prior, backward.dx_prior,
-            backward.P_prior)))
-        if status == 0:
-            return Trajectory("tfs", np.array(forward.t, dtype=float), x_s, P_s,
-                              meta={"backward_form": "covariance"})
+        result = _tfs_compiled(forward, backward, x_ref, dx_f)
+        if result is not None:
+            return result
     return _tfs_numpy(forward, backward, boxplus, boxminus)
+
+
+# A backward covariance that is not positive definite at an epoch is repaired by flooring
+# its eigenvalues at this fraction of the largest (a diffuse P_b near the end of the
+# backward pass spans ~1e12 in scale; float64 keeps ~1e-16 of it).
+PSD_FLOOR_RELATIVE = 1e-13
+
+
+def floor_covariance(P: np.ndarray) -> np.ndarray | None:
+    """Nearest symmetric matrix with eigenvalues floored; None when P is not finite."""
+    if not np.all(np.isfinite(P)):
+        return None
+    w, v = np.linalg.eigh(_sym(P))
+    floor = max(float(np.max(np.abs(w))) * PSD_FLOOR_RELATIVE, np.finfo(float).tiny)
+    return _sym((v * np.maximum(w, floor)) @ v.T)
+
+
+def _tfs_compiled(forward, backward, x_ref, dx_f) -> Trajectory | None:
+    """The compiled TFS; epochs whose backward covariance (or fused information) is not
+    positive definite are repaired (P_b floored) or, when P_b is not finite, fused without
+    the backward estimate, each with a warning. None when P_f itself is bad (the numpy
+    path raises naming the epochs)."""
+    args = [_f64(a) for a in (x_ref, dx_f, forward.P_post, backward.x_prior,
+                              backward.dx_prior, backward.P_prior)]
+    n_ep = x_ref.shape[0]
+    x_out = np.empty((n_ep, state.NX))
+    P_out = np.empty((n_ep, state.NE, state.NE))
+    warnings: list[str] = []
+    start = 0
+    copied = False
+    floored: set[int] = set()
+    while start < n_ep:
+        x_s, P_s, status, k = tfs_kernel(*(a[start:] for a in args))
+        end = n_ep if status == 0 else start + k
+        x_out[start:end] = x_s[:end - start]
+        P_out[start:end] = P_s[:end - start]
+        if status == 0:
+            break
+        if status == 1:
+            return None
+        if not copied:  # repairs go to a copy: the records stay as the filter wrote them
+            args[5] = args[5].copy()
+            copied = True
+        repaired = floor_covariance(args[5][end]) if end not in floored else None
+        if repaired is not None and status == 2:
+            args[5][end] = repaired
+            floored.add(end)
+            warnings.append(f"tfs: backward covariance not positive definite at epoch {end} "
+                            f"(t = {forward.t[end]:.3f} s): eigenvalues floored")
+        else:
+            # Not finite, or the fusion itself is not PD: the forward estimate alone.
+            x_out[end] = boxplus_ins(x_ref[end], dx_f[end])
+            P_out[end] = forward.P_post[end]
+            warnings.append(f"tfs: backward estimate unusable at epoch {end} "
+                            f"(t = {forward.t[end]:.3f} s): forward estimate kept there")
+            end += 1
+        start = end
+    meta = {"backward_form": "covariance"}
+    if warnings:
+        meta["warnings"] = warnings
+    return Trajectory("tfs", np.array(forward.t, dtype=float), x_out, P_out, meta=meta)
 
 
 def _f64(a) -> np.ndarray:
