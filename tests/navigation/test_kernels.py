@@ -30,7 +30,7 @@ from blends.navigation.error_model import (
 from blends.navigation.measurements import gnss_position_residual
 from blends.navigation.mechanization import strapdown_into, strapdown_step
 from blends.navigation.smoother_kernels import boxminus1, rtss_kernel, tfs_kernel
-from blends.navigation.state import boxminus, make_state
+from blends.navigation.state import boxminus, boxplus, make_state
 
 
 def _random_spd(rng, n):
@@ -238,3 +238,19 @@ def test_boxminus1_equals_vectorized_boxminus():
 if __name__ == "__main__":
     records = dict(np.load(sys.argv[1]))
     np.savez(sys.argv[2], **_run_kernels(records))
+
+
+def test_tfs_floors_a_backward_covariance_that_is_not_positive_definite(chain):
+    fwd, bwd = chain
+    good = smoothers.tfs(fwd, bwd)
+    bad = dataclasses.replace(bwd, P_prior=bwd.P_prior.copy())
+    bad.P_prior[9, 4, 4] = -abs(bad.P_prior[9, 4, 4])  # indefinite at one epoch
+    bad.P_prior[12] = np.nan  # unusable at another
+    out = smoothers.tfs(fwd, bad)
+    assert len(out.meta["warnings"]) == 2
+    assert "floored" in out.meta["warnings"][0] and "forward estimate" in out.meta["warnings"][1]
+    assert np.isfinite(out.x).all() and np.isfinite(out.P).all()
+    np.testing.assert_array_equal(out.x[12], boxplus(fwd.x_post[12], fwd.dx_post[12]))
+    others = np.setdiff1d(np.arange(len(fwd)), [9, 12])
+    np.testing.assert_allclose(out.x[others], good.x[others], rtol=0, atol=1e-12)
+    assert bad.P_prior[9, 4, 4] < 0.0  # the repair works on a copy, not the records

@@ -1,0 +1,73 @@
+"""The navigation core on the scenarios of blends.data.scenarios, over several seeds.
+
+    python benchmarks/scenario_table.py [--seeds 5] [--scenarios carried_start,...]
+
+Per scenario and seed: the 3-D RMS error of the forward filter once aligned and of the
+TFS over the whole log against the truth, as a ratio to the fixes' own 3-D RMS error
+(pass: < 1.25), the resets, the fixes rejected after alignment and whether the filter
+refused (AlignmentError). Prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "navigation"))
+
+from motion import truth_states  # noqa: E402  (test helper: truth as filter states)
+
+from blends.data import scenarios  # noqa: E402
+from blends.navigation.alignment import AlignmentError  # noqa: E402
+from blends.navigation.filters import backward_filter, forward_filter  # noqa: E402
+from blends.navigation.smoothers import tfs  # noqa: E402
+from blends.navigation.state import boxminus, boxplus  # noqa: E402
+
+
+def _rms_error(flight, t, x, mask=None) -> float:
+    e = np.linalg.norm(boxminus(truth_states(flight, t, with_biases=False), x)[:, :3], axis=1)
+    e = e if mask is None else e[mask]
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def run(name: str, seed: int) -> dict:
+    sc = scenarios.SCENARIOS[name](seed)
+    f = sc.flight
+    try:
+        fwd = forward_filter(f.imu, f.gnss, sc.config, sc.outages)
+    except AlignmentError as exc:
+        return {"refused": str(exc)[:60]}
+    rec = fwd.records
+    ekf = _rms_error(f, rec.t, boxplus(rec.x_post, rec.dx_post), rec.t > fwd.alignment.t_aligned)
+    sm = tfs(rec, backward_filter(f.imu, fwd, sc.config))
+    q = fwd.quality()
+    return {"ekf": ekf / sc.fix_rms_m, "tfs": _rms_error(f, sm.t, sm.x) / sc.fix_rms_m,
+            "fix_rms": sc.fix_rms_m, "resets": len(q["resets"]),
+            "rejected_after": q["fixes"]["rejected_after_alignment"],
+            "method": q["alignment"]["method"], "unresolved": q["divergence_unresolved"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--scenarios", default=",".join(scenarios.SCENARIOS))
+    args = parser.parse_args()
+    print("| scenario | seed | alignment | EKF / fixes RMS | TFS / fixes RMS | fixes RMS [m] "
+          "| resets | rejected after alignment | refused |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in args.scenarios.split(","):
+        for seed in range(args.seeds):
+            r = run(name, 100 + seed)
+            if "refused" in r:
+                print(f"| {name} | {100 + seed} | | | | | | | {r['refused']} |")
+                continue
+            print(f"| {name} | {100 + seed} | {r['method']} | {r['ekf']:.2f} | {r['tfs']:.2f} "
+                  f"| {r['fix_rms']:.2f} | {r['resets']} | {r['rejected_after']} "
+                  f"| no{' (divergence unresolved)' if r['unresolved'] else ''} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
