@@ -46,9 +46,11 @@ def test_large_gyro_turn_on_bias_widens_the_prior():
         CONFIG.imu, gyro_bias_constant_deg_h=200.0))
     fwd = forward_filter(imu, flight.gnss, config)
     q = fwd.quality()
-    assert q["noise"]["used_model"]["gyro_bias_constant_deg_h"] > 2800.0
+    true_bg = flight.meta["truth_imu_bias"]["gyro"][0] + bias
+    largest = np.max(np.abs(true_bg)) / DEG * 3600.0  # the simulated residual bias added
+    widened = q["noise"]["used_model"]["gyro_bias_constant_deg_h"]
+    assert 0.95 * largest < widened < 1.05 * largest
     assert any("turn-on bias" in w for w in q["noise"]["warnings"])
     # At rest the bias is measured: the filter's estimate is the true one.
-    true_bg = flight.meta["truth_imu_bias"]["gyro"][0] + bias
     np.testing.assert_allclose(fwd.records.x_post[0, 13:16], true_bg, atol=3e-4)
 

@@ -106,3 +106,22 @@ def test_rts_residual_must_use_the_prior_nominal(runs):
     bad = rtss(naive)
     d = boxminus(bad.x, traj["rtss"].x)[:, :3]
     assert np.sqrt(np.mean(d**2)) > 0.05
+
+
+def test_smoothers_nees_next_to_the_outage_ends_in_the_chi_square_band(runs):
+    # Position NEES at the last epoch inside the outage and the first fix after it, and
+    # at the last fix before it: where a smoother's two sides meet the outage.
+    hi = chi2.ppf(0.99, 3 * N_RUNS) / N_RUNS
+    for m in ("tfs", "rtss"):
+        at = {"last_before": [], "last_inside": [], "first_after": []}
+        for flight, fwd, _, traj, errors in runs:
+            r = fwd.records
+            t = r.t - flight.t0
+            ks = {"last_before": np.flatnonzero(r.has_fix & (t < OUTAGE[0]))[-1],
+                  "last_inside": np.flatnonzero(t < OUTAGE[1])[-1],
+                  "first_after": np.flatnonzero(r.has_fix & (t >= OUTAGE[1]))[0]}
+            for key, k in ks.items():
+                e = errors[m][k, :3]
+                at[key].append(e @ np.linalg.solve(traj[m].P[k, :3, :3], e))
+        for key, values in at.items():
+            assert np.mean(values) < hi, (m, key, values)

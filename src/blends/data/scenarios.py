@@ -75,7 +75,7 @@ def _smooth_offsets(tau: np.ndarray, length: float, rng: np.random.Generator, sc
     return signal * _set_down(tau, length)
 
 
-def carried_start(seed, duration_s: float = 100.0) -> Scenario:
+def carried_start(seed, duration_s: float = 80.0) -> Scenario:
     """Carried and turned by hand (walked some metres, yawed by up to 180 deg, tilted by
     up to ~15 deg) for the first 10-16 s, then set on the pad, where the flight rests for
     5 s before it takes off. IMU and fixes of the carried part follow the same error
@@ -173,7 +173,7 @@ def _add_vibration(flight: Flight, rng: np.random.Generator, factor: float,
     return dataclasses.replace(flight, imu=ImuData(t, out["gyro"], out["accel"]))
 
 
-def inflight_start(seed, duration_s: float = 90.0) -> Scenario:
+def inflight_start(seed, duration_s: float = 60.0) -> Scenario:
     """The log starts in the air, 10-30 s into a flight's patterns (the take-off and the
     pad never seen), with the airframe vibrating as a flying vehicle does (8-12x the
     sensor noise; a hover without vibration would pass for rest), so no part of the log
@@ -196,7 +196,7 @@ def inflight_start(seed, duration_s: float = 90.0) -> Scenario:
                     meta={"cut_after_liftoff_s": cut})
 
 
-def vibration(seed, duration_s: float = 100.0) -> Scenario:
+def vibration(seed, duration_s: float = 70.0) -> Scenario:
     """Vibration 4-10x the configured white noise while the motors run (the configuration
     still states the sensor's own noise, as users configure it)."""
     flight, rng = _base(seed, duration_s)
@@ -206,7 +206,7 @@ def vibration(seed, duration_s: float = 100.0) -> Scenario:
                     meta={"factor": factor})
 
 
-def gnss_jumps(seed, duration_s: float = 100.0, jump_m: float = 20.0,
+def gnss_jumps(seed, duration_s: float = 80.0, jump_m: float = 20.0,
                jump_s: float = 5.0, earliest_s: float = 45.0) -> Scenario:
     """The fixes jump ``jump_m`` horizontally (random direction) for ``jump_s``, at a
     random time from ``earliest_s`` after take-off to 20 s before the end."""
@@ -225,7 +225,7 @@ def gnss_jumps(seed, duration_s: float = 100.0, jump_m: float = 20.0,
                     meta={"jump": (start, start + jump_s), "n_jumped": int(inside.sum())})
 
 
-def early_outage(seed, duration_s: float = 110.0, outage_s: float = 10.0) -> Scenario:
+def early_outage(seed, duration_s: float = 90.0, outage_s: float = 10.0) -> Scenario:
     """A ``outage_s`` outage 35-45 s after take-off: right after the heading was aligned
     from the first half minute of motion, while it is still loose."""
     flight, rng = _base(seed, duration_s)

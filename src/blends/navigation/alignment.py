@@ -93,6 +93,10 @@ REST_NOISE_FACTOR = 5.0
 # ... and a mean rate within this many prior sigmas of the gyro bias, a specific force
 # within this many prior sigmas of the accelerometer bias from local gravity.
 REST_BIAS_SIGMAS = 5.0
+# ... or below this rate: a consumer MEMS gyro's turn-on bias reaches ~1 deg/s even
+# calibrated (the prior may be the part to widen), while a carried vehicle's rate varies
+# and fails the noise test; only a perfectly steady slower turn would pass for rest.
+REST_RATE_FLOOR = 1.0 * DEG
 
 
 def find_rest(imu: ImuData, config: FilterConfig) -> tuple[int, int] | None:
@@ -133,7 +137,8 @@ def find_rest(imu: ImuData, config: FilterConfig) -> tuple[int, int] | None:
         & np.all(w_std <= REST_NOISE_FACTOR * m.gyro_arw_si / np.sqrt(dt), axis=1)
         # Normal gravity spans 9.78-9.83 m/s^2 from the equator to the poles.
         & (np.abs(np.linalg.norm(f_mean, axis=1) - g) <= REST_BIAS_SIGMAS * sig_ba + 0.06)
-        & (np.max(np.abs(w_mean), axis=1) <= REST_BIAS_SIGMAS * sig_bg + earth.OMEGA_IE)
+        & (np.max(np.abs(w_mean), axis=1)
+           <= max(REST_BIAS_SIGMAS * sig_bg, REST_RATE_FLOOR) + earth.OMEGA_IE)
     )
     first = np.flatnonzero(at_rest)
     if first.size == 0:
