@@ -286,6 +286,7 @@ class ForwardResult:
     alignment_check: dict = dataclasses.field(default_factory=dict)
     warnings: list[str] = dataclasses.field(default_factory=list)
     diverged: np.ndarray | None = None  # (K,) epochs of the rejected stretches before resets
+    t_first_imu: float | None = None  # the log's first IMU sample (quality times from it)
 
     def quality(self) -> dict:
         """JSON-ready verdict material (the ``quality`` object of summary.json).
@@ -326,10 +327,6 @@ class ForwardResult:
             "divergence_unresolved": bool(self.divergence_unresolved),
             "warnings": list(self.warnings),
         }
-
-    @property
-    def t_first_imu(self) -> float | None:
-        return self.alignment_check.get("t_first_imu")
 
 
 # Negative log-likelihood lead of the best heading over the runner-up that counts as clear
@@ -626,7 +623,6 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     epochs = record_epochs(fixes.t, imu.t[0], imu.t[-1], cfg.record_interval_s)
     alignment, alternatives = select_heading(imu, fixes, epochs, alignment, cfg)
     alignment, check = _choose_checked(imu, fixes, epochs, alignment, alternatives, cfg)
-    check["t_first_imu"] = float(imu.t[0])
     x_start, P_start = _navigate_back(imu, alignment, cfg)
     records, resets, diverged = _run_with_resets(imu, fixes, epochs, x_start, P_start, cfg)
     gaps = imu_gaps(imu, cfg.max_imu_gap_s)
@@ -646,7 +642,7 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     return ForwardResult(records, alignment, fixes, epochs, gaps, time.perf_counter() - start,
                          noise=noise, config=cfg, resets=resets,
                          divergence_unresolved=unresolved, alignment_check=check,
-                         warnings=warnings, diverged=diverged)
+                         warnings=warnings, diverged=diverged, t_first_imu=float(imu.t[0]))
 
 
 def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,

@@ -47,8 +47,11 @@ class NoiseModelChoice:
 
     def summary(self) -> dict:
         """JSON-ready figures in human units (the ``noise`` part of the quality object)."""
-        estimated = {"gyro_arw_deg_rt_h": self.gyro_arw_deg_rt_h,
-                     "accel_vrw_m_s_rt_h": self.accel_vrw_m_s_rt_h}
+        def finite(v):  # JSON has no NaN: a log too short to measure gives None
+            return float(v) if np.isfinite(v) else None
+
+        estimated = {"gyro_arw_deg_rt_h": finite(self.gyro_arw_deg_rt_h),
+                     "accel_vrw_m_s_rt_h": finite(self.accel_vrw_m_s_rt_h)}
         if self.gyro_bias_deg_h is not None:
             estimated["gyro_turn_on_bias_deg_h"] = self.gyro_bias_deg_h
         if self.accel_bias_mg is not None:
