@@ -52,6 +52,8 @@ def test_scenario_navigates_within_the_fixes_error(name, seed):
     q = fwd.quality()
     assert not q["divergence_unresolved"]
     assert q["fixes"]["rejected_after_alignment"] <= scenario.meta.get("n_jumped", 0) + 2
+    # The innovations stay in their chi-square band (a 5 s jump spoils one window or two).
+    assert q["nis"]["windows"] >= 2 and q["nis"]["fraction_windows_outside_band"] <= 0.34
     if name == "carried_start":
         # The rest on the pad is found after the carrying, and the log before it filtered.
         assert q["alignment"]["method"] == "rest"
@@ -84,6 +86,9 @@ def test_permanent_gnss_step_resets_the_filter_from_the_fixes():
     later = rec.has_fix & (rec.t > rec.t[k])
     assert np.mean(rec.rejected[later]) < 0.02
     assert not q["divergence_unresolved"]
+    # The rejected stretch before the reset shows in the windowed NIS.
+    assert q["nis"]["fraction_windows_above_band"] > 0.0
+    assert q["nis"]["max_window_mean"] > 10.0
 
 
 def test_alignment_refused_when_imu_and_gnss_do_not_overlap():
