@@ -445,6 +445,8 @@ def align_in_motion(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
     x0 = make_state(float(lat), float(lon), float(h), theta[3:6], rotation.dcm_to_quat(C),
                     ba=-theta[6] * C[2, :], bg=bg)
     source = "given" if config.initial_heading_deg is not None else "in_motion"
+    # heading_quality: 1 / normalized residual RMS of the fit (1 when the fixes fit to
+    # their own noise, lower when the model leaves more unexplained).
     return Alignment(x0, sigma0, source, float(np.clip(1.0 / rms, 0.0, 1.0)), float("nan"),
                      warnings, roll, pitch, None, None, tuple(config.lever_arm_m), t_start,
                      t0=t_start, method="in_motion", window=(t_start, t_end), t_aligned=t_end)
