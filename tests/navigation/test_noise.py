@@ -15,7 +15,7 @@ CONFIG = scenarios.SCENARIO_CONFIG
 
 
 def test_estimate_matches_the_noise_of_a_flight_that_follows_the_configuration():
-    flight = consistent_flight(60.0, CONFIG, 4, motion="figure8")
+    flight = consistent_flight(40.0, CONFIG, 4, motion="figure8")
     choice = choose_noise_model(flight.imu, CONFIG)
     assert choice.source == "estimated" and not choice.warnings
     # Within 10 %: the louder half of the windows reads a few per cent high.
@@ -24,7 +24,7 @@ def test_estimate_matches_the_noise_of_a_flight_that_follows_the_configuration()
 
 
 def test_vibration_is_measured_and_a_wrong_configuration_called_out():
-    sc = scenarios.vibration(8, duration_s=60.0)
+    sc = scenarios.vibration(8, duration_s=40.0)
     choice = choose_noise_model(sc.flight.imu, sc.config)
     factor = sc.meta["factor"]
     # Vibration while the motors run (most of the log) on top of the sensor noise.
@@ -39,7 +39,7 @@ def test_vibration_is_measured_and_a_wrong_configuration_called_out():
 
 
 def test_large_gyro_turn_on_bias_widens_the_prior():
-    flight = consistent_flight(80.0, CONFIG, 6, motion="circle")
+    flight = consistent_flight(60.0, CONFIG, 6, motion="circle")
     bias = np.array([2900.0, -1500.0, 800.0]) * DEG / 3600.0  # deg/h, as on a DJI/Xsens log
     imu = ImuData(flight.imu.t, flight.imu.gyro + bias, flight.imu.accel)
     config = dataclasses.replace(CONFIG, imu=dataclasses.replace(
