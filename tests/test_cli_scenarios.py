@@ -46,7 +46,8 @@ def _fixes_rms(flight, t_from):
 
 def _error_ratio(flight, out):
     """EKF 3-D RMS error once aligned, over the fixes' own RMS in the same span."""
-    t_aligned = json.loads((out / "summary.json").read_text())["quality"]["alignment"]["window"][1]
+    quality = json.loads((out / "summary.json").read_text())["quality"]
+    t_aligned = flight.t0 + quality["alignment"]["t_aligned"]
     cols = read_trajectory_csv(out / "ekf.csv")
     tr = flight.truth
     sel = (cols["t"] >= t_aligned) & (cols["t"] <= tr.t[-1])

@@ -36,7 +36,7 @@ def test_a_consistent_filter_gets_ok_and_an_overconfident_one_does_not(flight, r
     good = assemble_quality(result)
     assert good["verdict"] == "ok", good["verdict"]
     assert 1.5 < good["nis"]["mean"] < 4.5
-    assert good["fixes"]["used"] > 200 and good["segments"][0]["start"] == flight.t0
+    assert good["fixes"]["used"] > 200 and good["segments"][0]["start"] == 0.0
     # The receiver claims 10x less noise than it has: innovations 10 sigma.
     g = flight.gnss
     claims = dataclasses.replace(flight, gnss=PositionFixes(g.t, g.lat, g.lon, g.alt,
@@ -44,7 +44,7 @@ def test_a_consistent_filter_gets_ok_and_an_overconfident_one_does_not(flight, r
     bad = assemble_quality(run_classical(claims, CONFIG, methods=("ekf",)))
     assert bad["verdict"] != "ok"
     assert any("windows" in r for r in bad["verdict"])
-    lines = format_quality(bad, flight.t0)
+    lines = format_quality(bad)
     assert lines[0] == "quality: NOT TRUSTWORTHY" and any("reason:" in x for x in lines)
 
 

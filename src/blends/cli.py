@@ -180,7 +180,7 @@ def _report_job(console, job, force):
     quality = job.summary["quality"]
     for warning in quality["warnings"]:
         console.print(f"[yellow]warning:[/] {warning}")
-    for line in format_quality(quality, job.flight.t0):
+    for line in format_quality(quality):
         console.print(line, markup=False)
     _verdict_exit(console, [] if verdict_ok(quality) else quality["verdict"], force, shown=True)
 
@@ -546,7 +546,7 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     for flight in flights:
         quality = result["quality"][flight.name]
         for line in [f"{flight.name} {x}" if i == 0 else x
-                     for i, x in enumerate(format_quality(quality, flight.t0))]:
+                     for i, x in enumerate(format_quality(quality))]:
             console.print(line, markup=False)
     for name, quality in result["quality"].items():
         if quality["verdict"] != "ok":

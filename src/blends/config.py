@@ -187,7 +187,19 @@ class FilterConfig:
     covariance_rate_hz: Positive = 50.0  # error-covariance propagation rate (<= IMU rate)
     record_interval_s: Positive = 0.2  # records while GNSS is absent, at this interval
     max_imu_gap_s: Positive = 0.05  # IMU intervals above this are reported
-    static_duration_s: Positive = 2.0  # leading rest used for roll/pitch alignment
+    # White-noise densities: "estimated" from the flight's high-frequency content (the
+    # configured values are checked against it), or "configured" (forced).
+    imu_noise: Annotated[str, OneOf(("estimated", "configured"))] = "estimated"
+    static_duration_s: Positive = 2.0  # shortest rest window used for roll/pitch alignment
+    rest_search_s: Positive = 180.0  # rest windows are searched this far into the log
+    # Without rest: in-motion alignment (gyro-propagated attitude, specific force matched
+    # to the GNSS track) over this window from the start of the log.
+    motion_alignment_window_s: Positive = 20.0
+    # Fixes rejected in a row for this long declare divergence and reset the filter from
+    # the fixes (PX4 EKF2's GNSS reset timeout is 7 s); at most max_resets per pass.
+    divergence_reset_after_s: Positive = 7.0
+    max_resets: Annotated[int, Ge(0)] = 5
+    nis_window_s: Positive = 10.0  # windowed normalized innovation squared, quality monitor
     initial_heading_deg: float | None = None  # known heading; None aligns in motion
     heading_alignment_window_s: Positive = 30.0  # after the vehicle first leaves the pad
     # candidate headings of the filter bank (0: motion fit only)
@@ -209,7 +221,7 @@ class FilterConfig:
 
     @property
     def gating_threshold(self) -> float:
-        from blends.evaluation.metrics import chi2_ppf
+        from blends.chisquare import chi2_ppf
 
         return float(chi2_ppf(self.gating_probability, 3))
 

@@ -1,8 +1,8 @@
 """The verdict of a result: summary.json's ``quality`` object and its console summary.
 
 Assembled from the input's plausibility findings, the segments of the flight and each
-segment's :meth:`ForwardResult.quality`. Times are seconds on the IMU clock, as in the
-trajectory CSVs. The verdict is "ok" or the list of reasons it is not; the thresholds
+segment's :meth:`ForwardResult.quality`. Times are seconds after the flight's first IMU
+sample, as the outages of the command line. The verdict is "ok" or the list of reasons it is not; the thresholds
 come from the chi-square statistics of a filter whose innovations follow its own
 covariance (DESIGN.md, "Verdict"):
 
@@ -19,8 +19,8 @@ covariance (DESIGN.md, "Verdict"):
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
 
+from blends.chisquare import chi2_ppf, chi2_sf
 from blends.data.plausibility import Finding
 from blends.navigation.records import FilterRecords
 from blends.pipeline import ClassicalResult
@@ -37,8 +37,8 @@ MIN_FIXES_FOR_VERDICT = 20  # fewer fixes after alignment: no rejection-rate ver
 def rejection_limit(gating_probability: float) -> float:
     """Fraction of fixes the gate rejects when the innovations are REJECTION_SIGMA_FACTOR
     times the size the filter's covariance allows."""
-    gate = chi2.ppf(gating_probability, 3)
-    return float(chi2.sf(gate / REJECTION_SIGMA_FACTOR**2, 3))
+    gate = chi2_ppf(gating_probability, 3)
+    return float(chi2_sf(gate / REJECTION_SIGMA_FACTOR**2, 3))
 
 
 def nis_windows(records: FilterRecords, t_from: float,
@@ -66,7 +66,7 @@ def nis_summary(windows: list[tuple[float, int, float]]) -> dict:
     n = np.array([w[1] for w in windows])
     mean = np.array([w[2] for w in windows])
     a = (1.0 - NIS_BAND_PROBABILITY) / 2.0
-    lo, hi = chi2.ppf(a, 3 * n) / n, chi2.ppf(1.0 - a, 3 * n) / n
+    lo, hi = chi2_ppf(a, 3 * n) / n, chi2_ppf(1.0 - a, 3 * n) / n
     return {"window_s": NIS_WINDOW_S, "n_windows": int(n.size),
             "mean": float(np.sum(mean * n) / np.sum(n)),
             "window_mean_max": float(mean.max()),
@@ -76,14 +76,16 @@ def nis_summary(windows: list[tuple[float, int, float]]) -> dict:
             "far_factor": NIS_FAR_FACTOR}
 
 
-def _segment_entry(n: int, segment, gating_probability: float) -> tuple[dict, list, dict]:
-    entry = {"segment": n, "start": segment.start, "end": segment.end}
+def _segment_entry(n: int, segment, t0: float) -> tuple[dict, list, dict]:
+    """One segment's quality, times in seconds after ``t0`` (the flight's first IMU
+    sample)."""
+    entry = {"segment": n, "start": segment.start - t0, "end": segment.end - t0}
     if segment.forward is None:
         entry["dropped"] = segment.dropped
         return entry, [], {}
-    q = segment.forward.quality()
+    q = segment.forward.quality(t0)
     rec = segment.forward.records
-    t_aligned = float(q["alignment"]["window"][1])
+    t_aligned = t0 + float(q["alignment"]["t_aligned"])
     late = rec.has_fix & (rec.t > t_aligned)
     windows = nis_windows(rec, t_aligned)
     entry.update(q)
@@ -101,7 +103,7 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
              "offered_after_alignment": 0}
     resets, first = [], None
     for n, segment in enumerate(classical.segments, 1):
-        entry, windows, q = _segment_entry(n, segment, gating_probability)
+        entry, windows, q = _segment_entry(n, segment, classical.flight.t0)
         segments.append(entry)
         if not q:
             continue
@@ -145,14 +147,14 @@ def verdict_ok(quality: dict) -> bool:
     return quality["verdict"] == "ok"
 
 
-def format_quality(quality: dict, t0: float) -> list[str]:
+def format_quality(quality: dict) -> list[str]:
     """A short console block; times in seconds after the first IMU sample."""
     lines = [f"quality: {'ok' if verdict_ok(quality) else 'NOT TRUSTWORTHY'}"]
     al = quality["alignment"]
     if al:
         lines.append(f"  alignment: {al['method']}, heading from {al['heading_source']}, "
                      f"confidence {al['confidence']:.2f}, settled at "
-                     f"{al['window'][1] - t0:.1f} s")
+                     f"{al['t_aligned']:.1f} s")
     fx = quality["fixes"]
     lines.append(f"  fixes: {fx['used']} used, {fx['rejected']} rejected "
                  f"({fx['rejected_after_alignment']} of {fx['offered_after_alignment']} after "
@@ -164,11 +166,11 @@ def format_quality(quality: dict, t0: float) -> list[str]:
                      f"{100 * nis['fraction_windows_outside_band']:.0f} % outside the "
                      f"{100 * nis['band_probability']:.0f} % band")
     resets = quality["resets"]
-    lines.append("  resets: " + (", ".join(f"{r['t'] - t0:.1f} s ({r['cause']})" for r in resets)
+    lines.append("  resets: " + (", ".join(f"{r['t']:.1f} s ({r['cause']})" for r in resets)
                                  if resets else "none"))
     if len(quality["segments"]) > 1:
         lines.append("  segments: " + ", ".join(
-            f"{s['start'] - t0:.1f}-{s['end'] - t0:.1f} s"
+            f"{s['start']:.1f}-{s['end']:.1f} s"
             + (" dropped" if s.get("dropped") else "") for s in quality["segments"]))
     if not verdict_ok(quality):
         lines += [f"  reason: {r}" for r in quality["verdict"]]

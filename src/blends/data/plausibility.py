@@ -327,7 +327,7 @@ TRACK_FALSE_ALARM = 1e-3
 
 
 def _track_finding(flight: Flight) -> Finding | None:
-    from scipy.stats import chi2
+    from blends.chisquare import chi2_ppf
 
     lags = np.arange(-MAX_LAG_S, MAX_LAG_S + 1e-9, GRID_S / 2)
     results = track_consistency(flight, lags)
@@ -335,7 +335,7 @@ def _track_finding(flight: Flight) -> Finding | None:
     n = tc["n_independent"]
     if n < 3:
         return None
-    limit = float(chi2.ppf(1.0 - TRACK_FALSE_ALARM, n) / n)
+    limit = float(chi2_ppf(1.0 - TRACK_FALSE_ALARM, n) / n)
     if tc["chi2"] <= limit:
         return None
     scores = np.array([r["chi2"] for r in results])

@@ -48,8 +48,8 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
-from scipy.special import gammaincinv
 
+from blends.chisquare import chi2_ppf
 from blends.data.flight import Flight, GroundTruth
 from blends.navigation import earth
 from blends.navigation import state as st
@@ -236,12 +236,6 @@ def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:
                 continue
             out[k] = float(y @ y)
     return out
-
-
-def chi2_ppf(probability, dof) -> np.ndarray:
-    """Quantile of the chi-square distribution (what ``scipy.stats.chi2.ppf`` computes),
-    from scipy.special: importing scipy.stats costs a second of every command's start."""
-    return 2.0 * gammaincinv(np.asarray(dof, dtype=float) / 2.0, probability)
 
 
 def chi2_band(n_epochs: int, dof: int, probability: float = 0.95) -> tuple[float, float]:

@@ -20,10 +20,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter, MaxNLocator
 
+from blends.chisquare import chi2_ppf
 from blends.data.flight import Flight
 from blends.evaluation.metrics import (
     MethodSeries,
-    chi2_ppf,
     method_label,
     order_methods,
     position_ned,
