@@ -96,7 +96,7 @@ def trajectory_columns(trajectory: Trajectory, ref: Sequence[float]) -> dict[str
 
 
 def _format_rows_python(t: np.ndarray, body: np.ndarray) -> bytes:
-    """Rows of (t, body) as text by Python's own formatting: the reference the vectorized
+    """Rows of (t, body) as text by Python's own formatting: the reference the compiled
     path reproduces, used for blocks that path cannot hold exactly."""
     row = "%r, " + _ROW_FORMAT + "\n"
     values = np.column_stack([t, body]).ravel().tolist()  # Python floats: %r is repr
