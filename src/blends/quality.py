@@ -3,8 +3,8 @@
 Assembled from the input's plausibility findings, the segments of the flight and each
 segment's :meth:`ForwardResult.quality`. Times are seconds after the flight's first IMU
 sample, as the outages of the command line. The verdict is "ok" or the list of reasons
-it is not; the thresholds come from the chi-square statistics of a filter whose innovations follow its own
-covariance (DESIGN.md, "Verdict"):
+it is not; the thresholds come from the chi-square statistics of a filter whose
+innovations follow its own covariance (DESIGN.md, "Verdict"):
 
 * fixes rejected after alignment: the 3-D gate rejects a fix with probability
   1 - gating_probability; a larger rejected fraction than the gate would reject if the
