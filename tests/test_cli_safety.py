@@ -97,7 +97,8 @@ def test_training_that_fails_leaves_no_partial_checkpoint(tmp_path, monkeypatch)
         (Path(out_dir) / "blends_weights.safetensors").write_bytes(b"half")
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr("blends.experiment.train", crash)
+    monkeypatch.setattr("blends.experiment.fit_offset", lambda _by_flight: None)
+    monkeypatch.setattr("blends.experiment.train_ensemble", crash)
     monkeypatch.setattr("blends.experiment.flight_samples", lambda *a, **k: [])
     with pytest.raises(RuntimeError, match="disk full"):
         train_campaign(INSANE_FIXTURE, tmp_path / "model", Config(), ["mars_fx"], [])

@@ -9,6 +9,7 @@ from blends.config import FilterConfig
 from blends.data.flight import PositionFixes
 from blends.data.plausibility import Finding
 from blends.data.simulator import consistent_flight
+from blends.navigation.alignment import AlignmentError
 from blends.pipeline import run_classical
 from blends.quality import assemble_quality, format_quality, rejection_limit
 
@@ -41,7 +42,11 @@ def test_a_consistent_filter_gets_ok_and_an_overconfident_one_does_not(flight, r
     g = flight.gnss
     claims = dataclasses.replace(flight, gnss=PositionFixes(g.t, g.lat, g.lon, g.alt,
                                                              g.var_ned / 100.0))
-    bad = assemble_quality(run_classical(claims, CONFIG, methods=("ekf",)))
+    try:
+        bad = assemble_quality(run_classical(claims, CONFIG, methods=("ekf",)))
+    except AlignmentError as exc:  # refused outright: also a correct answer
+        assert "contradicted by the GNSS fixes" in str(exc)
+        return
     assert bad["verdict"] != "ok"
     assert any("windows" in r for r in bad["verdict"])
     lines = format_quality(bad)

@@ -199,7 +199,8 @@ def _report_job(console, job, force):
 @click.option("--model", "model_dir", default=None,
               type=click.Path(exists=True, file_okay=False),
               help="BLENDS checkpoint: smooth every flight with it, as blends smooth does.")
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False),
+              help="YAML or JSON configuration (human units).")
 def batch_command(root, out_dir, jobs, scheduler, methods, model_dir, config_file):
     """Process every run under ROOT on all cores (or a cluster); resumable."""
     from rich.console import Console

@@ -202,7 +202,7 @@ def train_campaign(data_dir: str | Path, out_dir: str | Path, config: Config,
     with output_set(out_dir) as stage:
         result, info = _train_into(stage, runs, train_names, val_names, config, rng, progress,
                                    epoch_progress, jobs, scheduler)
-    return dataclasses.replace(result, checkpoint=Path(out_dir)), info
+    return result, info
 
 
 def _train_into(out_dir, runs, train_names, val_names, config, rng, progress, epoch_progress,

@@ -118,12 +118,15 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
     if fixes["used"] == 0:
         reasons.append("no GNSS fix was used: the trajectory is purely inertial")
     limit = rejection_limit(gating_probability)
-    offered = fixes["offered_after_alignment"]
-    if offered >= MIN_FIXES_FOR_VERDICT and fixes["rejected_after_alignment"] > limit * offered:
+    offered, rejected, when = (fixes["offered_after_alignment"],
+                               fixes["rejected_after_alignment"], "after alignment")
+    if offered < MIN_FIXES_FOR_VERDICT:  # alignment took (nearly) the whole flight
+        offered, rejected, when = fixes["used"] + fixes["rejected"], fixes["rejected"], "in all"
+    if offered >= MIN_FIXES_FOR_VERDICT and rejected > limit * offered:
         reasons.append(
-            f"{fixes['rejected_after_alignment']} of {offered} fixes after alignment were "
-            f"rejected ({100 * fixes['rejected_after_alignment'] / offered:.0f} %); a filter "
-            f"whose innovations are even twice its own sigma rejects {100 * limit:.0f} %")
+            f"{rejected} of {offered} fixes {when} were rejected "
+            f"({100 * rejected / offered:.0f} %); a filter whose innovations are even twice "
+            f"its own sigma rejects {100 * limit:.0f} %")
     nis = nis_summary(all_windows)
     if nis["n_windows"] >= 3 and nis["fraction_windows_far_above"] > NIS_MAX_FAR_FRACTION:
         reasons.append(

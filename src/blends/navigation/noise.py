@@ -126,7 +126,7 @@ def choose_noise_model(imu: ImuData, config: FilterConfig, gyro_bias_deg_h: floa
                                    "deg/sqrt(h)"),
                                   ("accel_vrw_m_s_rt_h", vrw, configured.accel_vrw_m_s_rt_h,
                                    "m/s/sqrt(h)")):
-        if np.isfinite(est) and not (1.0 / DISAGREEMENT_RATIO <= conf / est
+        if np.isfinite(est) and est > 0 and not (1.0 / DISAGREEMENT_RATIO <= conf / est
                                      <= DISAGREEMENT_RATIO):
             warnings.append(f"filter.imu.{name} = {conf:g} {unit} disagrees with the "
                             f"{est:.3g} {unit} measured in this flight by more than "
@@ -136,13 +136,13 @@ def choose_noise_model(imu: ImuData, config: FilterConfig, gyro_bias_deg_h: floa
         raise ValueError(f"filter.imu_noise: {source!r}; expected 'estimated' or 'configured'")
     used = configured
     if source == "estimated":
-        if np.isfinite(arw) and np.isfinite(vrw):
+        if np.isfinite(arw) and np.isfinite(vrw) and arw > 0 and vrw > 0:
             used = dataclasses.replace(used, gyro_arw_deg_rt_h=float(arw),
                                        accel_vrw_m_s_rt_h=float(vrw))
         else:
             source = "configured"
-            warnings.append("the log is too short to measure the IMU noise: configured "
-                            "values used")
+            warnings.append("the IMU noise cannot be measured in this log (too short, or "
+                            "no high-frequency content): configured values used")
         used = widen_bias_priors(used, gyro_bias_deg_h, accel_bias_mg, warnings)
     return NoiseModelChoice(used, configured, source, float(arw), float(vrw), gyro_bias_deg_h,
                             accel_bias_mg, warnings)
