@@ -80,7 +80,7 @@ def make_flight(duration: float, seed: int, path: Path) -> dict:
 
 
 def load_flight(path: Path, seconds: float | None = None):
-    from blends.data.flight import ImuData, PositionFixes
+    from blends.navigation.sensors import ImuData, PositionFixes
 
     z = np.load(path)
     t = z["t"]

@@ -6,10 +6,10 @@ import pytest
 from scipy.stats import chi2
 
 from blends.config import FilterConfig
-from blends.data.flight import PositionFixes
 from blends.data.plausibility import Finding
 from blends.data.simulator import consistent_flight
 from blends.navigation.alignment import AlignmentError
+from blends.navigation.sensors import PositionFixes
 from blends.pipeline import run_classical
 from blends.quality import assemble_quality, format_quality, rejection_limit
 

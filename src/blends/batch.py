@@ -141,8 +141,9 @@ def warm_worker() -> None:
     import numpy as np
 
     from blends.config import FilterConfig
-    from blends.data.flight import Flight, ImuData, PositionFixes
+    from blends.data.flight import Flight
     from blends.evaluation.trajectory_io import _format_rows
+    from blends.navigation.sensors import ImuData, PositionFixes
     from blends.pipeline import run_classical
 
     t = np.arange(0.0, 12.0, 0.01)

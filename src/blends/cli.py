@@ -59,9 +59,9 @@ def _load_run(run_dir, policy="error"):
 
 def _user_errors():
     """The library's errors a user can fix (input, configuration, output folder)."""
-    from blends.data.flight import FlightDataError
     from blends.data.plausibility import PlausibilityError
     from blends.navigation.alignment import AlignmentError
+    from blends.navigation.sensors import FlightDataError
     from blends.outputs import OutputError
     from blends.pipeline import SegmentError
 

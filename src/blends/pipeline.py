@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from blends.config import FilterConfig
-from blends.data.flight import Flight, ImuData, PositionFixes
+from blends.data.flight import Flight
 from blends.data.runs import flight_filter_config
 from blends.navigation.alignment import AlignmentError
 from blends.navigation.filters import (
@@ -26,6 +26,7 @@ from blends.navigation.filters import (
     prepare_fixes,
 )
 from blends.navigation.records import FilterRecords, Trajectory
+from blends.navigation.sensors import ImuData, PositionFixes
 from blends.navigation.smoothers import rtss, tfs
 from blends.navigation.state import boxplus
 

@@ -14,7 +14,7 @@ import pytest
 from conftest import INSANE_FIXTURE, load_make_fixture
 
 from blends.data import insane, insane_writer
-from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
+from blends.data.flight import Flight, GroundTruth
 from blends.data.insane import (
     InsaneFormatError,
     find_runs,
@@ -24,6 +24,7 @@ from blends.data.insane import (
 )
 from blends.navigation import earth
 from blends.navigation.rotation import dcm_to_euler, quat_to_dcm
+from blends.navigation.sensors import ImuData, PositionFixes
 
 RUN = INSANE_FIXTURE / "mars_fx"
 SENSORS = RUN / "mars_fx_sensors"

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from blends.data import faults
-from blends.data.flight import ImuData
 from blends.data.plausibility import (
     PlausibilityError,
     check_flight,
@@ -15,6 +14,7 @@ from blends.data.plausibility import (
     track_consistency,
 )
 from blends.data.simulator import FlightPlan, simulate_flight
+from blends.navigation.sensors import ImuData
 
 FILES = {"imu": "log/px4_imu.csv", "gnss": "log/px4_gps.csv"}
 

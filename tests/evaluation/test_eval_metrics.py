@@ -10,12 +10,13 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 from scipy.stats import chi2
 
-from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
+from blends.data.flight import Flight, GroundTruth
 from blends.evaluation import metrics as M
 from blends.navigation import earth
 from blends.navigation import state as st
 from blends.navigation.records import Trajectory
 from blends.navigation.rotation import quat_from_rotvec, quat_multiply
+from blends.navigation.sensors import ImuData, PositionFixes
 
 REF = (np.deg2rad(30.599929), np.deg2rad(34.867308), 526.594)
 T0 = 1_634_567_890.25  # absolute Unix time, as INSANE gives it

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
+from blends.data.flight import Flight, GroundTruth
 from blends.evaluation import metrics as M
 from blends.evaluation import plots as PL
 from blends.evaluation import report as R
@@ -19,6 +19,7 @@ from blends.navigation import earth
 from blends.navigation import state as st
 from blends.navigation.records import Trajectory
 from blends.navigation.rotation import dcm_to_quat, euler_to_dcm
+from blends.navigation.sensors import ImuData, PositionFixes
 
 REF = (np.deg2rad(30.599929), np.deg2rad(34.867308), 526.594)
 T0 = 1_634_567_890.123456789

@@ -10,11 +10,11 @@ import pytest
 from twin_scenario import scenario_records
 
 from blends.config import FilterConfig
-from blends.data.flight import ImuData, PositionFixes
 from blends.navigation import earth, rotation
 from blends.navigation.engine import joseph_update
 from blends.navigation.filters import forward_filter
 from blends.navigation.mechanization import imu_from_trajectory
+from blends.navigation.sensors import ImuData, PositionFixes
 
 
 def _random_spd(rng, n):

@@ -111,7 +111,7 @@ def test_latency_and_outages_in_fix_preparation():
 def test_heading_alignment_from_motion_at_any_true_heading(yaw_deg):
     flight = consistent_flight(90.0, CONFIG, 7, motion="figure8", initial_yaw_deg=yaw_deg)
     fixes = prepare_fixes(flight.gnss, CONFIG)
-    from blends.data.flight import PositionFixes
+    from blends.navigation.sensors import PositionFixes
 
     a = align(flight.imu, PositionFixes(fixes.t, fixes.lat, fixes.lon, fixes.alt,
                                         fixes.var_ned), CONFIG)

@@ -6,10 +6,10 @@ import numpy as np
 
 from blends.config import DEG
 from blends.data import scenarios
-from blends.data.flight import ImuData
 from blends.data.simulator import consistent_flight
 from blends.navigation.filters import forward_filter
 from blends.navigation.noise import choose_noise_model
+from blends.navigation.sensors import ImuData
 
 CONFIG = scenarios.SCENARIO_CONFIG
 

@@ -11,9 +11,9 @@ import pytest
 from motion import truth_states
 
 from blends.data import scenarios
-from blends.data.flight import ImuData, PositionFixes
 from blends.navigation.alignment import AlignmentError
 from blends.navigation.filters import backward_filter, forward_filter
+from blends.navigation.sensors import ImuData, PositionFixes
 from blends.navigation.smoothers import tfs
 from blends.navigation.state import boxminus, boxplus
 

@@ -9,9 +9,9 @@ import numpy as np
 from motion import synthesize
 
 from blends.config import FilterConfig
-from blends.data.flight import ImuData, PositionFixes
 from blends.navigation import earth
 from blends.navigation.filters import backward_filter, forward_filter
+from blends.navigation.sensors import ImuData, PositionFixes
 
 
 def noisy_chain(seconds, seed, outages):

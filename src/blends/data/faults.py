@@ -16,7 +16,8 @@ import math
 import numpy as np
 
 from blends.config import G0
-from blends.data.flight import Flight, ImuData, PositionFixes
+from blends.data.flight import Flight
+from blends.navigation.sensors import ImuData, PositionFixes
 
 ACCEL_UNITS = {"g": 1.0 / G0, "mg": 1000.0 / G0}
 GYRO_UNITS = {"deg/s": 180.0 / math.pi}

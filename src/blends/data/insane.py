@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
+from blends.data.flight import Flight, GroundTruth
 from blends.data.validation import (
     TIMESTAMP_POLICIES,
     InputFormatError,
@@ -67,6 +67,7 @@ from blends.data.validation import (
 )
 from blends.navigation import earth
 from blends.navigation.rotation import quat_multiply
+from blends.navigation.sensors import ImuData, PositionFixes
 
 __all__ = [
     "InsaneFormatError",

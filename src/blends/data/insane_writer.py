@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from blends.data.flight import Flight, GroundTruth, PositionFixes
+from blends.data.flight import Flight, GroundTruth
 from blends.data.insane import (
     _FLU_FRD,
     _IMU_COLS,
@@ -35,6 +35,7 @@ from blends.data.insane import (
 )
 from blends.navigation import earth
 from blends.navigation.rotation import quat_multiply
+from blends.navigation.sensors import PositionFixes
 
 __all__ = ["write_insane"]
 

@@ -36,9 +36,10 @@ import math
 import numpy as np
 
 from blends.config import G0
-from blends.data.flight import Flight, ImuData
+from blends.data.flight import Flight
 from blends.navigation import earth
 from blends.navigation.rotation import quat_from_rotvec, quat_multiply, quat_to_dcm
+from blends.navigation.sensors import ImuData
 
 # Sample intervals a log in seconds can have: IMU 10 Hz to 10 kHz, GNSS 100 Hz to 1/min.
 IMU_INTERVAL_S = (1e-4, 0.1)

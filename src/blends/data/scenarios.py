@@ -22,10 +22,11 @@ import dataclasses
 import numpy as np
 
 from blends.config import DEG, FilterConfig
-from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
+from blends.data.flight import Flight, GroundTruth
 from blends.data.simulator import consistent_flight
 from blends.navigation import earth, rotation
 from blends.navigation.mechanization import imu_from_trajectory
+from blends.navigation.sensors import ImuData, PositionFixes
 
 # The filter configuration the consistent flights' sensors match (fixed GNSS sigmas,
 # no latency; the lever arm is the filter's default).

@@ -31,10 +31,11 @@ import numpy as np
 
 from blends.config import DEG, G0, FilterConfig, ImuErrorModel, SimulatorConfig
 from blends.data import sensors
-from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
+from blends.data.flight import Flight, GroundTruth
 from blends.data.trajectories import PATTERNS, Trajectory, build_trajectory
 from blends.navigation import earth
 from blends.navigation.rotation import dcm_to_quat, quat_to_dcm
+from blends.navigation.sensors import ImuData, PositionFixes
 
 
 @dataclasses.dataclass(frozen=True)

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from blends.data.flight import Flight, GroundTruth, ImuData, PositionFixes
+from blends.data.flight import Flight, GroundTruth
 from blends.data.validation import (
     InputFormatError,
     Table,
@@ -57,6 +57,7 @@ from blends.data.validation import (
 from blends.navigation import earth
 from blends.navigation import state as st
 from blends.navigation.records import Trajectory
+from blends.navigation.sensors import ImuData, PositionFixes
 
 __all__ = ["ULogFormatError", "load_ulog", "ULOG_SUFFIX", "PEER_METHOD"]
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from blends.data.flight import FlightDataError
+from blends.navigation.sensors import FlightDataError
 
 __all__ = ["InputFormatError", "Table", "TIMESTAMP_POLICIES", "MAX_LISTED", "check_times",
            "gaps", "flight_part", "require_lat_lon", "finite_number", "show",

@@ -14,9 +14,9 @@ import dataclasses
 import numpy as np
 
 from blends.config import DEG, FilterConfig
-from blends.data.flight import ImuData, PositionFixes
 from blends.navigation import earth, rotation
 from blends.navigation.mechanization import integrate
+from blends.navigation.sensors import ImuData, PositionFixes
 from blends.navigation.state import make_state
 
 

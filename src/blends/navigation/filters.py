@@ -17,7 +17,6 @@ import numpy as np
 
 from blends.chisquare import chi2_ppf
 from blends.config import DEG, FilterConfig
-from blends.data.flight import ImuData, PositionFixes
 from blends.navigation import earth, rotation
 from blends.navigation.alignment import (
     Alignment,
@@ -34,6 +33,7 @@ from blends.navigation.noise import (
     widen_bias_priors,
 )
 from blends.navigation.records import FilterRecords
+from blends.navigation.sensors import ImuData, PositionFixes
 from blends.navigation.state import boxplus, dcm_nb
 
 

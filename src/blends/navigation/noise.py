@@ -20,7 +20,7 @@ import dataclasses
 import numpy as np
 
 from blends.config import DEG, G0, SQRT_HOUR, FilterConfig, ImuErrorModel
-from blends.data.flight import ImuData
+from blends.navigation.sensors import ImuData
 
 WINDOW_S = 1.0
 MAX_WINDOWS = 300
