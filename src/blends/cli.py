@@ -57,6 +57,17 @@ def _load_run(run_dir, policy="error"):
     return flight
 
 
+def _parse_methods(methods: str) -> list[str]:
+    from blends.pipeline import CLASSICAL_METHODS
+
+    wanted = [m.strip().lower() for m in methods.split(",") if m.strip()]
+    bad = sorted(set(wanted) - set(CLASSICAL_METHODS))
+    if bad or not wanted:
+        raise UserError(f"--methods: unknown {bad or 'empty list'}; choose from "
+                        f"{', '.join(CLASSICAL_METHODS)}")
+    return wanted
+
+
 def _user_errors():
     """The library's errors a user can fix (input, configuration, output folder)."""
     from blends.data.plausibility import PlausibilityError
@@ -138,16 +149,12 @@ def filter_command(run_dir, out_dir, outages, methods, config_file, timestamps, 
     """Run the EKF and the classical smoothers on one run (INSANE folder or PX4 .ulg)."""
     from rich.console import Console
 
-    from blends.pipeline import CLASSICAL_METHODS, absolute_outages
+    from blends.pipeline import absolute_outages
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
     config = _load_config(config_file)
-    wanted = [m.strip().lower() for m in methods.split(",") if m.strip()]
-    bad = sorted(set(wanted) - set(CLASSICAL_METHODS))
-    if bad or not wanted:
-        raise UserError(f"--methods: unknown {bad or 'empty list'}; choose from "
-                        f"{', '.join(CLASSICAL_METHODS)}")
+    wanted = _parse_methods(methods)
     _check_out(out_dir, run_dir)
     flight = _load_run(run_dir, timestamps)
     try:
@@ -206,21 +213,16 @@ def batch_command(root, out_dir, jobs, scheduler, methods, model_dir, config_fil
     from rich.console import Console
 
     from blends.batch import run_batch
-    from blends.data.insane import InsaneFormatError
-    from blends.pipeline import CLASSICAL_METHODS
+    from blends.data.validation import InputFormatError
 
     console = Console(stderr=True)
     config = _load_config(config_file)
-    wanted = [m.strip().lower() for m in methods.split(",") if m.strip()]
-    bad = sorted(set(wanted) - set(CLASSICAL_METHODS))
-    if bad or not wanted:
-        raise UserError(f"--methods: unknown {bad or 'empty list'}; choose from "
-                        f"{', '.join(CLASSICAL_METHODS)}")
+    wanted = _parse_methods(methods)
     try:
         with _batch_progress(console) as progress:
             result = run_batch(root, out_dir, config, wanted, model_dir, jobs=jobs,
                                scheduler=scheduler, progress=progress)
-    except (InsaneFormatError, FileNotFoundError, NotADirectoryError, ImportError) as exc:
+    except (InputFormatError, FileNotFoundError, NotADirectoryError, ImportError) as exc:
         raise UserError(str(exc)) from exc
     for row in result.rows:
         if row["status"] == "failed":
