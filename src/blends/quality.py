@@ -22,6 +22,7 @@ import numpy as np
 
 from blends.chisquare import chi2_ppf, chi2_sf
 from blends.data.plausibility import Finding
+from blends.navigation.filters import normalized_innovations
 from blends.navigation.records import FilterRecords
 from blends.pipeline import ClassicalResult
 
@@ -45,11 +46,11 @@ def nis_windows(records: FilterRecords, t_from: float,
                 window_s: float = NIS_WINDOW_S) -> list[tuple[float, int, float]]:
     """(window start, fixes, mean NIS) of the fixes offered after ``t_from`` (rejected
     ones included: they are the evidence), in windows of ``window_s``."""
-    offered = records.has_fix & (records.t > t_from)
+    nis = normalized_innovations(records)
+    offered = np.isfinite(nis) & (records.t > t_from)
     if not np.any(offered):
         return []
-    nu, S, t = records.innovation[offered], records.S[offered], records.t[offered]
-    nis = np.einsum("ki,ki->k", nu, np.linalg.solve(S, nu[..., None])[..., 0])
+    nis, t = nis[offered], records.t[offered]
     idx = np.floor((t - t[0]) / window_s).astype(np.int64)
     out = []
     for w in np.unique(idx):
