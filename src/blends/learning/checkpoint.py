@@ -106,29 +106,34 @@ def save_checkpoint(model: BlendsModel, directory: str | Path, extra: dict | Non
     return meta_path
 
 
+def read_description(path: Path, fmt: str, version: int) -> dict:
+    """A JSON description (a checkpoint's or an ensemble's) after its format, version and
+    content-hash checks."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{path}: unreadable {fmt} description: {exc}") from exc
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
+        raise CheckpointError(f"{path}: not a {fmt} description")
+    if doc.get("format_version") != version:
+        raise CheckpointError(f"{path}: format version {doc.get('format_version')!r}, this "
+                              f"code reads version {version}")
+    try:
+        digest = metadata_digest(doc)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: malformed {fmt} description: {exc}") from exc
+    if digest != doc.get("metadata_sha256"):
+        raise CheckpointError(f"{path}: content hash mismatch; the description was edited")
+    return doc
+
+
 def read_metadata(directory: str | Path) -> dict:
     """The checkpoint's JSON, after the format, version and integrity checks."""
     directory = Path(directory)
     meta_path = directory / META_FILE
     if not meta_path.is_file():
         raise CheckpointError(f"{meta_path}: checkpoint description missing")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{meta_path}: unreadable checkpoint description: {exc}") from exc
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{meta_path}: not a {FORMAT} description")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{meta_path}: format version {meta.get('format_version')!r}, this code reads "
-            f"version {FORMAT_VERSION}"
-        )
-    try:
-        digest = metadata_digest(meta)
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"{meta_path}: malformed checkpoint description: {exc}") from exc
-    if digest != meta.get("metadata_sha256"):
-        raise CheckpointError(f"{meta_path}: content hash mismatch; the description was edited")
+    meta = read_description(meta_path, FORMAT, FORMAT_VERSION)
     weights_path = directory / str(meta.get("weights_file", WEIGHTS_FILE))
     if not weights_path.is_file():
         raise CheckpointError(f"{weights_path}: checkpoint weights missing")

@@ -36,6 +36,7 @@ from blends.learning.checkpoint import (
     CheckpointError,
     load_checkpoint,
     metadata_digest,
+    read_description,
     read_metadata,
     save_checkpoint,
 )
@@ -204,17 +205,7 @@ class BlendsEnsemble:
             if (directory / META_FILE).is_file():
                 return cls([load_checkpoint(directory)])
             raise CheckpointError(f"{directory}: neither {ENSEMBLE_FILE} nor {META_FILE} found")
-        try:
-            doc = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise CheckpointError(f"{path}: unreadable ensemble description: {exc}") from exc
-        if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-            raise CheckpointError(f"{path}: not a {FORMAT} description")
-        if doc.get("format_version") != FORMAT_VERSION:
-            raise CheckpointError(f"{path}: format version {doc.get('format_version')!r}, "
-                                  f"this code reads version {FORMAT_VERSION}")
-        if metadata_digest(doc) != doc.get("metadata_sha256"):
-            raise CheckpointError(f"{path}: content hash mismatch; the description was edited")
+        doc = read_description(path, FORMAT, FORMAT_VERSION)
         members = []
         for sub, digest in zip(doc["members"], doc["member_metadata_sha256"], strict=True):
             if read_metadata(directory / sub)["metadata_sha256"] != digest:
