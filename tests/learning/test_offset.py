@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from blends.learning.dataset import synthetic_sample
-from blends.learning.offset import OffsetCorrector, flight_offset
+from blends.learning.offset import SINGLE_FLIGHT_SIGMA_M, OffsetCorrector, flight_offset
 from blends.learning.training import tfs_fusion
 
 PER_FLIGHT = {"a1": (1, [1.0, 0.0, 2.0]), "a2": (1, [3.0, 0.0, 2.0]),
@@ -19,17 +19,20 @@ def test_zone_overall_and_leave_one_out():
     c, var, trained = oc.correction(1)
     assert trained
     np.testing.assert_allclose(c, [2.0, 0.0, 2.0])
-    np.testing.assert_allclose(var, np.array([2.0, 0.0, 0.0]) * 1.5)  # s^2 (1 + 1/n)
+    # s^2 pooled over zones: ((2, 0, 0) + (0, 2, 0)) / 3 dof, times nu / (nu - 2) = 3
+    np.testing.assert_allclose(var, np.array([2.0, 2.0, 0.0]) / 3 * 3 * 1.5)  # (1 + 1/n)
     c, var, trained = oc.correction(3)  # unseen: all flights, between-zone spread included
     assert not trained
     all_ = np.array([v for _, v in PER_FLIGHT.values()])
     np.testing.assert_allclose(c, all_.mean(0))
-    np.testing.assert_allclose(var, all_.var(0, ddof=1) * 1.2)
+    np.testing.assert_allclose(var, all_.var(0, ddof=1) * 4 / 2 * 1.2)  # t: nu / (nu - 2)
     assert np.all(var >= oc.correction(2)[1])
-    # Leaving a1 out: zone 1 has one flight left, its variance is the pooled within-zone one.
+    # Leaving a1 out: zone 1 has one flight left; the pooled spread is zone 2's alone, of
+    # 2 dof, so no t factor exists and the prior is its floor.
     c, var, _ = oc.correction(1, exclude="a1")
     np.testing.assert_allclose(c, [3.0, 0.0, 2.0])
-    np.testing.assert_allclose(var, [0.0, 2.0, 0.0])  # zone 2's s^2 = (0, 1, 0), times 2
+    np.testing.assert_allclose(var, np.maximum([0.0, 1.0, 0.0],
+                                               np.square(SINGLE_FLIGHT_SIGMA_M)) * 2)
     back = OffsetCorrector.from_dict(oc.to_dict())
     assert back.correction(2)[0].tolist() == oc.correction(2)[0].tolist()
 
@@ -67,7 +70,30 @@ def test_within_flight_variance_adds_to_the_spread():
     within = np.mean([r.var(0) for _, r in res.values()], axis=0)
     c, var, _ = oc.correction(1)
     np.testing.assert_allclose(c, means.mean(0))
-    np.testing.assert_allclose(var, means.var(0, ddof=1) * 1.25 + within)
+    np.testing.assert_allclose(var, means.var(0, ddof=1) * 3 * 1.25 + within)  # nu = 3
     np.testing.assert_allclose(within, [0.25, 0.25, 1.0], rtol=0.2)
     back = OffsetCorrector.from_dict(oc.to_dict())
     np.testing.assert_allclose(back.correction(1)[1], var)
+
+
+@pytest.mark.parametrize("zones, flights", [(2, 5), (3, 3), (2, 8)])
+def test_predicted_offset_is_consistent_over_many_campaigns(zones, flights):
+    """A new flight's offset deviation, divided by the predicted variance, has a mean NEES
+    of 3 (3 axes) over many random campaigns of few flights: the sample spread of a few
+    flights must not make the correction over-confident on average (1 / s^2 is biased)."""
+    rng = np.random.default_rng(3)
+    sigma = np.array([0.8, 0.5, 1.5])
+    trained, unseen = [], []
+    for _ in range(1500):
+        zone_mean = rng.normal(0.0, 2.0, (zones, 3))
+        per = {f"z{z}f{i}": (z, zone_mean[z] + sigma * rng.standard_normal(3))
+               for z in range(zones) for i in range(flights)}
+        oc = OffsetCorrector.fit(per)
+        c, var, _ = oc.correction(0)
+        trained.append(np.sum((zone_mean[0] + sigma * rng.standard_normal(3) - c) ** 2 / var))
+        # Unseen zone in an exchangeable world (zone offsets all alike: the rule's model).
+        same = {k: (z, v - zone_mean[z]) for k, (z, v) in per.items()}
+        c, var, _ = OffsetCorrector.fit(same).correction(zones)
+        unseen.append(np.sum((sigma * rng.standard_normal(3) - c) ** 2 / var))
+    assert 2.7 < np.mean(trained) < 3.3
+    assert 2.7 < np.mean(unseen) < 3.3

@@ -8,11 +8,15 @@ mean of its zone's flights when that zone was trained on, otherwise the mean of 
 training flights. Added to the TFS position, with the offset's own uncertainty added to
 the position covariance so that its NEES stays honest:
 
-* trained zone with n >= 2 flights: the per-axis sample variance s^2 of that zone's
-  flight offsets, times (1 + 1/n) (a new flight's deviation plus the mean's error);
-  with one flight, the pooled within-zone variance of the other zones;
-* unseen zone: the variance of all flight offsets (between zones included), times
-  (1 + 1/n);
+* trained zone (n flights): the between-flight variance s^2 pooled over the trained
+  zones (the zones' flights about their own zone mean, nu = N - Z degrees of freedom),
+  times (1 + 1/n) (a new flight's deviation plus the zone mean's error);
+* unseen zone: the variance of all N flight offsets about their mean (between zones
+  included, nu = N - 1), times (1 + 1/N);
+* both times nu / (nu - 2), the variance of the Student-t predictive: s^2 from a few
+  flights is as often too small as too large, and 1 / s^2 is then too large on average
+  (with nu = 3, three times on average), so the NEES is too high. With nu <= 2
+  no such factor exists and ``SINGLE_FLIGHT_SIGMA_M`` is the floor of the spread;
 * plus, in both cases, the mean within-flight variance of the residual about its flight's
   mean (the slowly varying part of the GNSS error that no constant removes).
 
@@ -91,14 +95,22 @@ class OffsetCorrector:
     def zones(self) -> list[int]:
         return sorted({z for z in self.flight_zones.values() if z is not None})
 
-    def _pooled_within_var(self, names) -> np.ndarray | None:
+    def _pooled_within_var(self, names) -> tuple[np.ndarray, int]:
+        """Between-flight variance pooled over the zones' own means, and its dof."""
         dev, dof = [], 0
         for z in self.zones:
             a = self._arr([n for n in names if self.flight_zones[n] == z])
             if len(a) > 1:
                 dev.append(((a - a.mean(0)) ** 2).sum(0))
                 dof += len(a) - 1
-        return np.sum(dev, axis=0) / dof if dof else None
+        return (np.sum(dev, axis=0) / dof if dof else np.zeros(3)), dof
+
+    @staticmethod
+    def _predictive(var: np.ndarray, dof: int) -> np.ndarray:
+        """Student-t predictive variance of a sample variance with ``dof``."""
+        if dof > 2:
+            return var * dof / (dof - 2.0)
+        return np.maximum(var, np.square(SINGLE_FLIGHT_SIGMA_M))
 
     def correction(self, zone: int | None = None, exclude: str | None = None
                    ) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -111,17 +123,12 @@ class OffsetCorrector:
         in_zone = [n for n in names if zone is not None and self.flight_zones[n] == zone]
         used = in_zone or names
         within = np.mean([self.flight_within_var[n] for n in used], axis=0)
+        a = self._arr(used)
         if in_zone:
-            a = self._arr(in_zone)
-            if len(a) > 1:
-                var = a.var(0, ddof=1)
-            else:
-                pooled = self._pooled_within_var(names)
-                var = pooled if pooled is not None else np.square(SINGLE_FLIGHT_SIGMA_M)
-            return a.mean(0), var * (1.0 + 1.0 / len(a)) + within, True
-        a = self._arr(names)
-        var = a.var(0, ddof=1) if len(a) > 1 else np.square(SINGLE_FLIGHT_SIGMA_M)
-        return a.mean(0), var * (1.0 + 1.0 / len(a)) + within, False
+            var = self._predictive(*self._pooled_within_var(names))
+        else:
+            var = self._predictive(a.var(0, ddof=1) if len(a) > 1 else np.zeros(3), len(a) - 1)
+        return a.mean(0), var * (1.0 + 1.0 / len(a)) + within, bool(in_zone)
 
     def state_correction(self, zone: int | None = None, exclude: str | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
