@@ -38,7 +38,8 @@ import numpy as np
 from blends.config import G0
 from blends.data.flight import Flight
 from blends.navigation import earth
-from blends.navigation.rotation import quat_from_rotvec, quat_multiply, quat_to_dcm
+from blends.navigation.mechanization import chain_midpoints
+from blends.navigation.rotation import quat_from_rotvec, quat_to_dcm
 from blends.navigation.sensors import ImuData
 
 # Sample intervals a log in seconds can have: IMU 10 Hz to 10 kHz, GNSS 100 Hz to 1/min.
@@ -222,12 +223,7 @@ def _imu_specific_force(flight: Flight, grid: np.ndarray):
     rotvec = np.stack([np.bincount(idx, imu.gyro[:, j] * dt, minlength=nb) for j in range(3)],
                       1)
     # Attitude at the middle of each block: half of its own rotation on top of the rest.
-    q = np.empty((nb, 4))
-    q_start = np.array([1.0, 0.0, 0.0, 0.0])
-    dq_half = quat_from_rotvec(0.5 * rotvec)
-    for b in range(nb):
-        q[b] = quat_multiply(q_start, dq_half[b])
-        q_start = quat_multiply(q[b], dq_half[b])
+    q = chain_midpoints(quat_from_rotvec(0.5 * rotvec))
     f0 = np.einsum("bij,bj->bi", quat_to_dcm(q), f_block)
     t_block = imu.t[0] + (np.arange(nb) + 0.5) * BLOCK_S
     lo = np.searchsorted(t_block, grid - SMOOTH_S / 2)
@@ -246,7 +242,7 @@ def _imu_specific_force(flight: Flight, grid: np.ndarray):
 def _gnss_specific_force(flight: Flight, grid: np.ndarray):
     """NED acceleration minus gravity from a local quadratic fit of the fixes over SMOOTH_S
     about each grid time (NaN where fewer than 6 fixes fall in the window), and the fit's
-    acceleration sigma per axis from its residuals."""
+    acceleration sigma per axis from its residuals (NaN where the fit is rank-deficient)."""
     g = flight.gnss
     ned = earth.geodetic_to_ned(g.lat, g.lon, g.alt, flight.ref)
     f = np.full((grid.size, 3), np.nan)
@@ -254,14 +250,40 @@ def _gnss_specific_force(flight: Flight, grid: np.ndarray):
     lo = np.searchsorted(g.t, grid - SMOOTH_S / 2)
     hi = np.searchsorted(g.t, grid + SMOOTH_S / 2)
     grav = float(earth.normal_gravity(np.median(g.lat), np.median(g.alt)))
-    for i in np.flatnonzero(hi - lo >= 6):
-        tau = g.t[lo[i]:hi[i]] - grid[i]
-        a = np.column_stack([np.ones_like(tau), tau, 0.5 * tau**2])
-        coef, res, _, _ = np.linalg.lstsq(a, ned[lo[i]:hi[i]], rcond=None)
-        f[i] = coef[2] - np.array([0.0, 0.0, grav])
-        s2 = float(np.sum(res)) / (3 * (tau.size - 3)) if res.size else np.nan
-        sig[i] = np.sqrt(s2 * np.linalg.inv(a.T @ a)[2, 2])
+    fitted = np.flatnonzero(hi - lo >= 6)
+    for chunk in np.array_split(fitted, max(1, -(-fitted.size // _FIT_CHUNK))):
+        if chunk.size:
+            f[chunk], sig[chunk] = _quadratic_fits(g.t, ned, lo[chunk], hi[chunk], grid[chunk])
+    f[:, 2] -= grav
     return f, sig
+
+
+_FIT_CHUNK = 2048  # windows fitted at once (bounds the memory of the stacked fits)
+
+
+def _quadratic_fits(t, y, lo, hi, t_mid):
+    """Least-squares fits of y[lo:hi] by c0 + c1 tau + c2 tau^2 / 2 (tau = t - t_mid) for
+    every window at once: (c2 per axis, sigma of c2 from the residuals of the three axes).
+
+    The windows are padded to the longest with zero rows, which change no least-squares
+    solution, and solved through their SVD with lstsq's rank cut.
+    """
+    m = hi - lo
+    rows = lo[:, None] + np.arange(int(m.max()))
+    real = rows < hi[:, None]
+    rows = np.minimum(rows, t.size - 1)
+    tau = np.where(real, t[rows] - t_mid[:, None], 0.0)
+    a = np.stack([real.astype(float), tau, 0.5 * tau**2], axis=-1)
+    b = np.where(real[..., None], y[rows], 0.0)
+    u, s, vt = np.linalg.svd(a, full_matrices=False)
+    full = s > np.finfo(float).eps * np.maximum(m, 3)[:, None] * s[:, :1]
+    inv_s = np.where(full, 1.0 / np.where(full, s, 1.0), 0.0)
+    coef = np.swapaxes(vt, 1, 2) @ (inv_s[..., None] * (np.swapaxes(u, 1, 2) @ b))
+    res = np.sum((b - a @ coef) ** 2, axis=(1, 2))
+    # (a^T a)^-1 [2, 2] from the SVD; a rank-deficient fit has no residual figure.
+    var_c2 = np.sum((vt[:, :, 2] * inv_s) ** 2, axis=1)
+    sig = np.where(full.all(axis=1), np.sqrt(res / (3 * (m - 3)) * var_c2), np.nan)
+    return coef[:, 2, :], sig
 
 
 def _angles(f: np.ndarray, lag: int) -> np.ndarray:
@@ -278,10 +300,10 @@ GRID_S = 0.5
 MODEL_FLOOR_DEG = 1.0
 
 
-def _pair_residuals(f_imu, sig_imu, f_gnss, sig_gnss, unbroken) -> dict:
+def _pair_residuals(th_imu, th_gnss, rel, unbroken) -> dict:
+    """The pairs' residuals from the turn angles of the two and the relative sigma of the
+    specific force at each grid time."""
     k = int(round(PAIR_S / GRID_S))
-    th_imu, th_gnss = _angles(f_imu, k), _angles(f_gnss, k)
-    rel = np.hypot(sig_gnss, sig_imu) / np.linalg.norm(f_gnss, axis=1)
     sigma = np.sqrt(rel[:-k] ** 2 + rel[k:] ** 2 + math.radians(MODEL_FLOOR_DEG) ** 2)
     sel = np.isfinite(th_gnss) & np.isfinite(th_imu) & np.isfinite(sigma) & unbroken
     if not np.any(sel):
@@ -312,14 +334,18 @@ def track_consistency(flight: Flight, lags_s=(0.0,)) -> list[dict]:
     unbroken = (np.searchsorted(gap_ends, grid[k:] + SMOOTH_S / 2)
                 == np.searchsorted(gap_ends, grid[:-k] - SMOOTH_S / 2)) if grid.size > k else \
         np.empty(0, dtype=bool)
+    if grid.size * GRID_S < 2 * PAIR_S:
+        return [_pair_residuals(np.empty(0), np.empty(0), np.empty(0), np.empty(0, dtype=bool))
+                for _ in lags_s]
+    # Computed once for every lag: a pair k grid steps apart is 2k steps of the fine grid.
+    th_imu = _angles(f_imu, k)
+    th_fine = _angles(f_gnss, 2 * k)
+    norm_fine = np.linalg.norm(f_gnss, axis=1)
     out = []
     for lag in lags_s:
-        if grid.size * GRID_S < 2 * PAIR_S:
-            out.append(_pair_residuals(np.empty((0, 3)), np.empty(0), np.empty((0, 3)),
-                                       np.empty(0), np.empty(0, dtype=bool)))
-            continue
         idx = np.round((grid + lag - fine[0]) / step).astype(np.int64)
-        out.append(_pair_residuals(f_imu, sig_imu, f_gnss[idx], sig_gnss[idx], unbroken))
+        rel = np.hypot(sig_gnss[idx], sig_imu) / norm_fine[idx]
+        out.append(_pair_residuals(th_imu, th_fine[idx[:-k]], rel, unbroken))
     return out
 
 

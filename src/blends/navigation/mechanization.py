@@ -64,6 +64,18 @@ def quat_mul(p, q):
 
 
 @njit(cache=True)
+def chain_midpoints(dq_half):
+    """Attitude at the middle of each of a sequence of rotations, each given by its half
+    (q_half): q_mid[b] = q_start[b] * q_half[b], q_start[b + 1] = q_mid[b] * q_half[b]."""
+    out = np.empty((dq_half.shape[0], 4))
+    q_start = np.array([1.0, 0.0, 0.0, 0.0])
+    for b in range(dq_half.shape[0]):
+        out[b] = quat_mul(q_start, dq_half[b])
+        q_start = quat_mul(out[b], dq_half[b])
+    return out
+
+
+@njit(cache=True)
 def quat_from_rotvec1(rv):
     theta = np.sqrt(rv[0] ** 2 + rv[1] ** 2 + rv[2] ** 2)
     out = np.empty(4)
