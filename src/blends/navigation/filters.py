@@ -101,8 +101,19 @@ def build_timeline(imu: ImuData, epochs: np.ndarray, t_from: float, t_to: float)
     n_fixed = 2 + np.count_nonzero(sel)
     ep_idx = np.flatnonzero((epochs >= lo) & (epochs <= hi))
     node_epoch[inverse[n_fixed:]] = ep_idx
-    gyro = np.column_stack([np.interp(t_nodes, imu.t, imu.gyro[:, j]) for j in range(3)])
-    accel = np.column_stack([np.interp(t_nodes, imu.t, imu.accel[:, j]) for j in range(3)])
+    # np.interp returns a sample itself at its own time, so only the nodes that are not
+    # IMU samples are interpolated (the same values, in a fraction of the time).
+    samples = inverse[1:n_fixed - 1]  # the node of each IMU sample (times increase)
+    other = np.ones(t_nodes.size, dtype=bool)
+    other[samples] = False
+    t_other = t_nodes[other]
+    gyro = np.empty((t_nodes.size, 3))
+    accel = np.empty((t_nodes.size, 3))
+    gyro[samples] = imu.gyro[sel]
+    accel[samples] = imu.accel[sel]
+    for j in range(3):
+        gyro[other, j] = np.interp(t_other, imu.t, imu.gyro[:, j])
+        accel[other, j] = np.interp(t_other, imu.t, imu.accel[:, j])
     if t_to < t_from:
         t_nodes, gyro, accel, node_epoch = (a[::-1].copy() for a in (t_nodes, gyro, accel,
                                                                      node_epoch))
