@@ -88,3 +88,17 @@ def test_filter_command_imports_neither_torch_nor_scipy_stats(tmp_path):
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().splitlines()[-1] == "[]"
     assert (tmp_path / "summary.json").exists()  # the metrics (truth) path ran too
+
+
+def test_smoothing_path_imports_no_plotting():
+    """blends smooth (the experiment module's smoothing) must not pay for matplotlib or
+    folium, which only the evaluation report draws with."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom blends.experiment import smooth_flight, warm_up\n"
+            "print(sorted(m for m in ('matplotlib', 'folium') if m in sys.modules))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == "[]"

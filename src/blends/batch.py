@@ -198,8 +198,9 @@ def run_task(task: BatchTask) -> dict:
         load_start = time.perf_counter()
         flight = load_run(task.run_dir)
         read_s = time.perf_counter() - load_start
+        # The worker's kernels were loaded once when it started (warm_worker).
         job = process_flight(flight, task.config, task.out_dir, (), task.methods,
-                             model=_model(task.model_dir))
+                             model=_model(task.model_dir), warm_up=False)
         summary = dict(job.summary)
         summary["batch"] = {"key": task.key, "read_s": read_s,
                             "duration_s": flight.duration_s}

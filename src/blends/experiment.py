@@ -24,16 +24,6 @@ from blends.data.flight import Flight
 from blends.data.insane import find_runs, load_campaign
 from blends.data.plausibility import require_plausible
 from blends.data.runs import load_run
-from blends.evaluation import plots
-from blends.evaluation.learning_report import (
-    accuracy_honesty_table,
-    plot_training_curves,
-    zone_kind,
-    zone_kind_lines,
-    zone_kind_summary,
-    zone_kind_table,
-)
-from blends.evaluation.map_page import FlightTracks, truth_columns, write_map_page
 from blends.evaluation.metrics import (
     compute_series,
     evaluate_methods,
@@ -43,7 +33,6 @@ from blends.evaluation.metrics import (
     summarize_runs,
     to_jsonable,
 )
-from blends.evaluation.report import write_report
 from blends.evaluation.separation import forward_backward_separation, separation_summary
 from blends.evaluation.trajectory_io import (
     atomic_open,
@@ -337,6 +326,19 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
                      extra_timings: dict | None = None, notes: Sequence[str] = (),
                      progress: Progress = _quiet) -> dict:
     """The paper's protocol, Monte Carlo placements and outage lengths; writes the report."""
+    # The report's plotting, map and table modules (matplotlib, folium) are imported
+    # here: smoothing a flight needs none of them, and they cost seconds of its start-up.
+    from blends.evaluation import plots
+    from blends.evaluation.learning_report import (
+        accuracy_honesty_table,
+        plot_training_curves,
+        zone_kind,
+        zone_kind_summary,
+        zone_kind_table,
+    )
+    from blends.evaluation.map_page import FlightTracks, truth_columns, write_map_page
+    from blends.evaluation.report import write_report
+
     exp = config.experiment
     n_mc = exp.monte_carlo if monte_carlo is None else monte_carlo
     lengths = tuple(exp.outage_lengths_s if outage_lengths is None else outage_lengths)
@@ -528,6 +530,8 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
              quick: bool = False, progress: Progress = _quiet,
              epoch_progress: Callable[[int, int, float, float], None] | None = None) -> dict:
     """Simulate (or reuse) the campaign and its oracle twin, train, evaluate, report."""
+    from blends.evaluation.learning_report import zone_kind_lines
+
     out = Path(out_dir)
     if quick:
         config = quick_config(config)

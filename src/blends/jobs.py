@@ -57,25 +57,30 @@ def flight_summary(flight: Flight, classical: ClassicalResult, timings: dict[str
 def process_flight(flight: Flight, config: Config, out_dir: str | Path,
                    outages: Sequence[tuple[float, float]] = (),
                    methods: Sequence[str] = ("ekf", "tfs", "rtss"), model=None,
-                   imu_rate: bool = False, progress=None) -> JobResult:
+                   imu_rate: bool = False, progress=None, warm_up: bool = True) -> JobResult:
     """Check the input, run the classical ``methods`` (and BLENDS with a ``model``), write
     the CSVs and summary.json into ``out_dir`` as one set (nothing is written when the
     input is refused or the run fails); ``outages`` are absolute (start, end) times.
 
     Raises PlausibilityError for input that cannot be navigated; the verdict of a result
-    that was computed is ``summary["quality"]["verdict"]``.
+    that was computed is ``summary["quality"]["verdict"]``. ``warm_up=False`` skips the
+    kernel warm-up of a classical run, for a process that has loaded them already (a
+    batch worker, warmed once); the summary then has no ``warm_up_s``.
     """
     from blends.evaluation.metrics import evaluate_methods
 
     findings = require_plausible(flight)
     report = progress or (lambda _msg: None)
-    report("warming up (numba kernels)")
+    warm_up_s = None
     if model is None:
-        warm_up_s = warm_up_kernels(config.filter)
+        if warm_up:
+            report("warming up (numba kernels)")
+            warm_up_s = warm_up_kernels(config.filter)
     else:
-        from blends.experiment import warm_up
+        report("warming up (numba kernels)")
+        from blends.experiment import warm_up as warm_up_blends
 
-        warm_up_s = warm_up(model, config)
+        warm_up_s = warm_up_blends(model, config)
     out = Path(out_dir)
     # The set is staged from the start, so an interruption at any point leaves the
     # previous set as it was and nothing else behind.
@@ -90,7 +95,8 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
             smoothed = smooth_flight(flight, model, config, outages, progress=progress)
             classical, trajectories = smoothed.classical, smoothed.trajectories
             timings = smoothed.timings
-        timings["warm_up_s"] = warm_up_s  # compile or cache load, charged to no method
+        if warm_up_s is not None:  # compile or cache load, charged to no method
+            timings["warm_up_s"] = warm_up_s
         trajectories.update(flight.peers)  # the source's own estimate (ULog: px4), beside ours
         metrics = None
         if flight.truth is not None:
