@@ -116,8 +116,10 @@ def make_run(duration: float, data: Path) -> Path:
 
 
 def make_model(data: Path, run: Path) -> Path:
-    """An untrained checkpoint of the default architecture, normalized on ``run``."""
-    from blends.config import Config
+    """An untrained checkpoint of the default architecture, normalized on ``run``, with
+    the training.json record of the (default) filter configuration that ``blends smooth``
+    checks."""
+    from blends.config import Config, to_dict
     from blends.data.insane import load_insane
     from blends.learning.checkpoint import save_checkpoint
     from blends.learning.features import FeatureNormalizer, compute_features, feature_names
@@ -134,6 +136,9 @@ def make_model(data: Path, run: Path) -> Path:
         model = BlendsModel(config.blends, feature_names(config.blends.feature_set),
                             FeatureNormalizer.fit([feats], config.blends.feature_clip))
         save_checkpoint(model, model_dir)
+    record = model_dir / "training.json"
+    if not record.exists():
+        record.write_text(json.dumps({"filter": to_dict(Config().filter)}, indent=2))
     return model_dir
 
 
