@@ -15,7 +15,8 @@ process on one core (``taskset -c 0`` where available; BLAS, OpenMP and numba th
 * cold: an empty NUMBA_CACHE_DIR, so the kernels compile;
 * warm: the same cache afterwards, ``--repeats`` runs, median (min in brackets);
 * split: one more warm run under cProfile, cumulative seconds of the stages (imports:
-  every import statement; reading: ``load_insane``; chain: ``run_classical`` /
+  every import statement; reading: ``load_insane``; checks: the input plausibility
+  checks, ``require_plausible``; chain: ``run_classical`` /
   ``smooth_flight`` with numba dispatch and cache loading; metrics: ``evaluate_methods``;
   writing: ``write_trajectory_csvs`` and summary.json). The profiler adds overhead to
   Python-heavy stages, and an import made lazily inside a stage counts in both.
@@ -61,6 +62,7 @@ def cumulative(file_end, name):
 split = {
     "imports": cumulative("<frozen importlib._bootstrap>", "_find_and_load"),
     "reading": cumulative("insane.py", "load_insane"),
+    "checks": cumulative("plausibility.py", "require_plausible"),
     "chain": cumulative("pipeline.py", "run_classical"),
     "blends": cumulative("training.py", "predict"),
     "metrics": cumulative("metrics.py", "evaluate_methods"),
