@@ -64,7 +64,8 @@ split = {
     "reading": cumulative("insane.py", "load_insane"),
     "checks": cumulative("plausibility.py", "require_plausible"),
     "chain": cumulative("pipeline.py", "run_classical"),
-    "blends": cumulative("training.py", "predict"),
+    # a checkpoint loads as an ensemble (of one member or more)
+    "blends": cumulative("ensemble.py", "predict") or cumulative("training.py", "predict"),
     "metrics": cumulative("metrics.py", "evaluate_methods"),
     "writing": cumulative("trajectory_io.py", "write_trajectory_csvs")
                + cumulative("trajectory_io.py", "atomic_open"),
