@@ -15,7 +15,8 @@ process on one core (``taskset -c 0`` where available; BLAS, OpenMP and numba th
 * cold: an empty NUMBA_CACHE_DIR, so the kernels compile;
 * warm: the same cache afterwards, ``--repeats`` runs, median (min in brackets);
 * split: one more warm run under cProfile, cumulative seconds of the stages (imports:
-  every import statement; reading: ``load_insane``; chain: ``run_classical`` /
+  every import statement; reading: ``load_insane``; checks: the input plausibility
+  checks, ``require_plausible``; chain: ``run_classical`` /
   ``smooth_flight`` with numba dispatch and cache loading; metrics: ``evaluate_methods``;
   writing: ``write_trajectory_csvs`` and summary.json). The profiler adds overhead to
   Python-heavy stages, and an import made lazily inside a stage counts in both.
@@ -61,8 +62,10 @@ def cumulative(file_end, name):
 split = {
     "imports": cumulative("<frozen importlib._bootstrap>", "_find_and_load"),
     "reading": cumulative("insane.py", "load_insane"),
+    "checks": cumulative("plausibility.py", "require_plausible"),
     "chain": cumulative("pipeline.py", "run_classical"),
-    "blends": cumulative("training.py", "predict"),
+    # a checkpoint loads as an ensemble (of one member or more)
+    "blends": cumulative("ensemble.py", "predict") or cumulative("training.py", "predict"),
     "metrics": cumulative("metrics.py", "evaluate_methods"),
     "writing": cumulative("trajectory_io.py", "write_trajectory_csvs")
                + cumulative("trajectory_io.py", "atomic_open"),
@@ -116,8 +119,10 @@ def make_run(duration: float, data: Path) -> Path:
 
 
 def make_model(data: Path, run: Path) -> Path:
-    """An untrained checkpoint of the default architecture, normalized on ``run``."""
-    from blends.config import Config
+    """An untrained checkpoint of the default architecture, normalized on ``run``, with
+    the training.json record of the (default) filter configuration that ``blends smooth``
+    checks."""
+    from blends.config import Config, to_dict
     from blends.data.insane import load_insane
     from blends.learning.checkpoint import save_checkpoint
     from blends.learning.features import FeatureNormalizer, compute_features, feature_names
@@ -134,6 +139,9 @@ def make_model(data: Path, run: Path) -> Path:
         model = BlendsModel(config.blends, feature_names(config.blends.feature_set),
                             FeatureNormalizer.fit([feats], config.blends.feature_clip))
         save_checkpoint(model, model_dir)
+    record = model_dir / "training.json"
+    if not record.exists():
+        record.write_text(json.dumps({"filter": to_dict(Config().filter)}, indent=2))
     return model_dir
 
 
