@@ -45,21 +45,16 @@ def _fixes_rms(flight, t_from):
 
 
 def _error_ratio(flight, out):
-    """EKF 3-D RMS error once aligned (in every segment), over the fixes' own RMS in the
-    same span."""
-    quality = json.loads((out / "summary.json").read_text())["quality"]
-    t_aligned = flight.t0 + quality["alignment"]["t_aligned"]
+    """EKF 3-D RMS error over the whole trajectory written (every segment from its first
+    sample: the post-processed output covers them all, navigated with the alignment
+    chosen in hindsight), over the fixes' own RMS in the same span."""
     cols = read_trajectory_csv(out / "ekf.csv")
     tr = flight.truth
-    sel = (cols["t"] >= t_aligned) & (cols["t"] <= tr.t[-1])
-    for seg in quality["segments"][1:]:  # each later segment aligns on its own
-        if "alignment" in seg:
-            sel &= ~((cols["t"] >= flight.t0 + seg["start"])
-                     & (cols["t"] < flight.t0 + seg["alignment"]["t_aligned"]))
+    sel = cols["t"] <= tr.t[-1]
     p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])[sel]
     p_true = np.column_stack([np.interp(cols["t"][sel], tr.t, tr.p_ned[:, j]) for j in range(3)])
-    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1)))) / _fixes_rms(flight,
-                                                                                   t_aligned)
+    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1)))) / _fixes_rms(
+        flight, float(cols["t"][0]))
 
 
 def _gnss_file_of_another_place(base, run, scratch):
@@ -76,8 +71,9 @@ REFUSE, NAVIGATE, EITHER = "refuse", "navigate", "either"
 SCENARIOS = {
     # name: (fault, expected outcome, words the output must contain)
     "clean": (lambda f: f, NAVIGATE, ()),
-    "imu drop 1 s": (lambda f: faults.imu_drop(f, 1.0, start_s=35.0), EITHER, ()),
-    "imu drop 5 s": (lambda f: faults.imu_drop(f, 5.0, start_s=35.0), EITHER, ("segments",)),
+    "imu drop 1 s": (lambda f: faults.imu_drop(f, 1.0, start_s=35.0), NAVIGATE, ()),
+    # The second segment starts in the air and then hovers: aligned from its motion.
+    "imu drop 5 s": (lambda f: faults.imu_drop(f, 5.0, start_s=35.0), NAVIGATE, ("segments",)),
     "imu drop 30 s": (lambda f: faults.imu_drop(f, 30.0, start_s=15.0), EITHER, ("segments",)),
     "accel in g": (lambda f: faults.accel_units(f, "g"), REFUSE, ("px4_imu.csv", "in g")),
     "accel in mg": (lambda f: faults.accel_units(f, "mg"), REFUSE, ("px4_imu.csv", "in mg")),
@@ -93,14 +89,7 @@ SCENARIOS = {
 }
 
 
-# Known (issue 10 left open): the segment after a 5 s IMU drop in the air aligns on a hover
-# with its heading unknown and navigates at about 2x the fixes' error, verdict ok.
-KNOWN_WRONG = {"imu drop 5 s"}
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="see KNOWN_WRONG"))
-    if n in KNOWN_WRONG else n for n in SCENARIOS])
+@pytest.mark.parametrize("name", list(SCENARIOS))
 def test_a_faulty_log_navigates_or_is_refused_with_a_reason(base, tmp_path, name):
     fault, expected, words = SCENARIOS[name]
     run = tmp_path / "run"

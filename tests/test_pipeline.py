@@ -70,3 +70,56 @@ def test_a_segment_that_cannot_be_aligned_is_dropped_with_its_reason(flight, mon
     assert result.segments[1].dropped == "cannot be aligned: too short to align"
     assert result.segments[0].forward is not None
     assert any("too short to align" in w for w in result.warnings)
+
+
+@pytest.fixture(scope="module")
+def airborne_gap():
+    """A 5 s IMU drop in flight: the second segment starts in the air, slows to a hover
+    (which passes for rest) and only climbs or descends after it."""
+    from blends.data.simulator import FlightPlan, simulate_flight
+
+    flight = simulate_flight(FlightPlan("gap", 1, 60.0, ("figure8",)), None, 1)
+    return faults.imu_drop(flight, 5.0, start_s=35.0)
+
+
+def _heading_error_deg(flight, segment):
+    from blends.navigation.rotation import dcm_to_euler, quat_to_dcm
+    from blends.navigation.state import boxplus
+
+    rec = segment.forward.records
+    x = boxplus(rec.x_post[0], rec.dx_post[0])
+    j = int(np.argmin(np.abs(flight.truth.t - rec.t[0])))
+    yaw = [dcm_to_euler(quat_to_dcm(q))[2] for q in (x[6:10], flight.truth.q_nb[j])]
+    return abs(np.degrees(np.angle(np.exp(1j * (yaw[0] - yaw[1])))))
+
+
+def test_a_segment_starting_in_the_air_takes_its_heading_from_the_motion_before_a_hover(
+        airborne_gap):
+    from blends.quality import assemble_quality
+
+    result = run_classical(airborne_gap, FilterConfig(), methods=("ekf",))
+    second = result.segments[1]
+    assert second.forward.alignment.method == "in_motion"
+    assert any("aligned in motion from the start" in w
+               for w in second.forward.alignment.warnings)
+    assert _heading_error_deg(airborne_gap, second) < 5.0
+    assert assemble_quality(result)["verdict"] == "ok"
+
+
+def test_a_heading_left_unknown_on_a_moving_vehicle_fails_the_verdict(airborne_gap,
+                                                                      monkeypatch):
+    from blends.navigation import alignment
+    from blends.navigation.alignment import AlignmentError
+    from blends.quality import assemble_quality
+
+    def unavailable(*args, **kwargs):
+        raise AlignmentError("no in-motion alignment")
+
+    monkeypatch.setattr(alignment, "align_in_motion", unavailable)
+    result = run_classical(airborne_gap, FilterConfig(), methods=("ekf",))
+    second = result.segments[1].forward
+    assert second.alignment.heading_source == "none"
+    assert second.heading_unknown_travel_m > 10.0  # it flew from 40 s to the hover at 47 s
+    assert result.segments[0].forward.heading_unknown_travel_m == 0.0
+    verdict = assemble_quality(result)["verdict"]
+    assert verdict != "ok" and any("segment 2: the heading is unknown" in r for r in verdict)

@@ -13,7 +13,8 @@ innovations follow its own covariance (DESIGN.md, "Verdict"):
   chi-square band; a window whose mean is more than NIS_FAR_FACTOR times the band's upper
   edge (innovations twice as large as allowed) is far outside it, and more than
   NIS_MAX_FAR_FRACTION of such windows fails the verdict;
-* a divergence the filter did not resolve, and every non-fatal plausibility finding.
+* a divergence the filter did not resolve, a heading left unknown on a vehicle that
+  moves horizontally, and every non-fatal plausibility finding.
 """
 
 from __future__ import annotations
@@ -116,6 +117,11 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
         warnings += q["warnings"] + q["noise"].get("warnings", [])
         if q["divergence_unresolved"]:
             reasons.append(f"segment {n}: the filter diverged and did not recover")
+        if q["heading_unknown_travel_m"]:
+            reasons.append(
+                f"segment {n}: the heading is unknown (no horizontal acceleration to align "
+                f"it with) while the fixes move {q['heading_unknown_travel_m']:.0f} m "
+                "horizontally; the inertial solution between the fixes cannot be trusted")
     if fixes["used"] == 0:
         reasons.append("no GNSS fix was used: the trajectory is purely inertial")
     limit = rejection_limit(gating_probability)

@@ -79,12 +79,36 @@ def leave_time(fixes: PositionFixes, t_rest_end: float, distance_m: float = 3.0,
     at_rest = (fixes.t >= t_rest_start) & (fixes.t <= t_rest_end)
     p_pad = (p_fix[at_rest].mean(axis=0) if np.any(at_rest)
              else p_fix[np.argmin(np.abs(fixes.t - t_rest_end))])
+    away = (fixes.t > t_rest_end) & _away_from(fixes, p_fix, p_pad, distance_m)
+    first = _first_run(away, n_consecutive)
+    return float(fixes.t[first]) if first is not None else None
+
+
+def _away_from(fixes: PositionFixes, p_fix: np.ndarray, p_pad: np.ndarray,
+               distance_m: float) -> np.ndarray:
+    """Fixes farther than ``distance_m`` or four times their own horizontal sigma from
+    ``p_pad`` (horizontal NED, as ``p_fix``)."""
     sigma_h = np.sqrt(np.median(fixes.var_ned[:, 0] + fixes.var_ned[:, 1]))
-    limit = max(distance_m, 4.0 * sigma_h)
-    away = (fixes.t > t_rest_end) & (np.linalg.norm(p_fix - p_pad, axis=1) > limit)
-    run = np.convolve(away.astype(int), np.ones(n_consecutive, dtype=int), mode="valid")
-    first = np.flatnonzero(run == n_consecutive)
-    return float(fixes.t[first[0]]) if first.size else None
+    return np.linalg.norm(p_fix - p_pad, axis=1) > max(distance_m, 4.0 * sigma_h)
+
+
+def _first_run(flags: np.ndarray, n: int) -> int | None:
+    """Index of the first of ``n`` consecutive True flags, or None."""
+    run = np.convolve(flags.astype(int), np.ones(n, dtype=int), mode="valid")
+    first = np.flatnonzero(run == n)
+    return int(first[0]) if first.size else None
+
+
+def horizontal_travel(fixes: PositionFixes, pad: tuple[float, float, float],
+                      distance_m: float = 3.0, n_consecutive: int = 5) -> float:
+    """Largest horizontal distance (m) of the fixes from ``pad`` (lat, lon, h), when they
+    are away from it as :func:`leave_time` counts a departure (anywhere in the log,
+    before the pad as after it); 0.0 when the fixes never leave it."""
+    p_fix = earth.geodetic_to_ned(fixes.lat, fixes.lon, fixes.alt, pad)[:, :2]
+    away = _away_from(fixes, p_fix, np.zeros(2), distance_m)
+    if _first_run(away, n_consecutive) is None:
+        return 0.0
+    return float(np.max(np.linalg.norm(p_fix[away], axis=1)))
 
 
 # Rest: per-axis standard deviations within this many times the sensor's own white noise
@@ -207,7 +231,21 @@ def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
         rest = find_rest(imu, config)
     if rest is None:
         return align_in_motion(imu, fixes, config)
-    return _align_at_rest(imu, fixes, config, rest)
+    at_rest = _align_at_rest(imu, fixes, config, rest)
+    if at_rest.heading_source != "none":
+        return at_rest
+    # No motion after the rest window shows the heading; the motion before it may (a log
+    # or an IMU segment that starts in the air and then hovers, a carried start).
+    try:
+        moving = align_in_motion(imu, fixes, config)
+    except AlignmentError:
+        return at_rest
+    if moving.sigma0[8] > FALLBACK_MAX_HEADING_SIGMA:
+        return at_rest
+    moving.warnings.append(
+        f"no horizontal motion after the rest at {at_rest.t0 - imu.t[0]:.1f} s to find the "
+        "heading: aligned in motion from the start of the log instead")
+    return moving
 
 
 def _align_at_rest(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
@@ -265,6 +303,10 @@ def _align_at_rest(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
 # most) while the heading's sigma is above this.
 MOTION_MIN_FIXES = 10
 MOTION_MAX_HEADING_SIGMA = 10.0 * DEG
+# A heading from the motion before a rest window replaces an unknown one up to this
+# sigma: a 2-sigma error of 40 deg keeps the small-angle error model within 10 %
+# (1 - sin(x)/x), and the bank and the check that follow refine and verify it.
+FALLBACK_MAX_HEADING_SIGMA = 20.0 * DEG
 _GN_ITERATIONS = 6
 _BIAS_STEP = 1e-4  # rad/s, finite-difference step of the gyro-bias Jacobian
 

@@ -24,6 +24,7 @@ from blends.navigation.alignment import (
     align,
     align_in_motion,
     find_rest,
+    horizontal_travel,
 )
 from blends.navigation.engine import run_kernel
 from blends.navigation.noise import (
@@ -287,6 +288,9 @@ class ForwardResult:
     warnings: list[str] = dataclasses.field(default_factory=list)
     diverged: np.ndarray | None = None  # (K,) epochs of the rejected stretches before resets
     t_first_imu: float | None = None  # the log's first IMU sample (quality times from it)
+    # Horizontal distance the fixes travel while the heading stayed unknown (0: known, or
+    # the vehicle never moved, when the heading does not matter to the position).
+    heading_unknown_travel_m: float = 0.0
 
     def quality(self, t_ref: float | None = None) -> dict:
         """JSON-ready verdict material (the ``quality`` object of summary.json).
@@ -327,6 +331,7 @@ class ForwardResult:
             "imu_gaps_bridged": [{"t": float(t - t0), "length_s": float(d)}
                                  for t, d in self.imu_gaps],
             "divergence_unresolved": bool(self.divergence_unresolved),
+            "heading_unknown_travel_m": float(self.heading_unknown_travel_m),
             "warnings": list(self.warnings),
         }
 
@@ -636,6 +641,11 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
                         f"{cfg.imu_bridge_max_s:g} s bridged (longest {longest:.1f} s)")
     for r in resets:
         warnings.append(f"filter reset at t = {r['t'] - imu.t[0]:.1f} s: {r['cause']}")
+    travel = (horizontal_travel(fix_view, alignment.pad)
+              if alignment.heading_source == "none" else 0.0)
+    if travel:
+        warnings.append(f"the heading stayed unknown while the fixes moved {travel:.0f} m "
+                        "horizontally")
     unresolved = _divergence_unresolved(records, cfg, alignment.t_aligned)
     if unresolved:
         warnings.append("fixes are still rejected for longer than "
@@ -644,7 +654,8 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     return ForwardResult(records, alignment, fixes, epochs, gaps, time.perf_counter() - start,
                          noise=noise, config=cfg, resets=resets,
                          divergence_unresolved=unresolved, alignment_check=check,
-                         warnings=warnings, diverged=diverged, t_first_imu=float(imu.t[0]))
+                         warnings=warnings, diverged=diverged, t_first_imu=float(imu.t[0]),
+                         heading_unknown_travel_m=travel)
 
 
 def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
