@@ -2,10 +2,10 @@
 
     python benchmarks/scenario_table.py [--seeds 5] [--scenarios carried_start,...]
 
-Per scenario and seed: the 3-D RMS error of the forward filter once aligned and of the
-TFS over the whole log against the truth, as a ratio to the fixes' own 3-D RMS error
-(pass: < 1.25), the resets, the fixes rejected after alignment and whether the filter
-refused (AlignmentError). Prints a Markdown table.
+Per scenario and seed: the 3-D RMS error of the forward filter once aligned (and from
+its last reset on, if any) and of the TFS over the whole log against the truth, as a
+ratio to the fixes' own 3-D RMS error (pass: < 1.25), the resets, the fixes rejected
+after alignment and whether the filter refused (AlignmentError). Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -44,7 +44,12 @@ def run(name: str, seed: int) -> dict:
     ekf = _rms_error(f, rec.t, boxplus(rec.x_post, rec.dx_post), rec.t > fwd.alignment.t_aligned)
     sm = tfs(rec, backward_filter(f.imu, fwd, sc.config))
     q = fwd.quality()
+    after_reset = None
+    if fwd.resets:
+        last = rec.t >= fwd.resets[-1]["t"]
+        after_reset = _rms_error(f, rec.t, boxplus(rec.x_post, rec.dx_post), last) / sc.fix_rms_m
     return {"ekf": ekf / sc.fix_rms_m, "tfs": _rms_error(f, sm.t, sm.x) / sc.fix_rms_m,
+            "ekf_after_reset": after_reset,
             "fix_rms": sc.fix_rms_m, "resets": len(q["resets"]),
             "rejected_after": q["fixes"]["rejected_after_alignment"],
             "method": q["alignment"]["method"], "unresolved": q["divergence_unresolved"]}
@@ -55,16 +60,18 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--scenarios", default=",".join(scenarios.SCENARIOS))
     args = parser.parse_args()
-    print("| scenario | seed | alignment | EKF / fixes RMS | TFS / fixes RMS | fixes RMS [m] "
-          "| resets | rejected after alignment | refused |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| scenario | seed | alignment | EKF / fixes RMS | EKF after last reset "
+          "| TFS / fixes RMS | fixes RMS [m] | resets | rejected after alignment | refused |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.scenarios.split(","):
         for seed in range(args.seeds):
             r = run(name, 100 + seed)
             if "refused" in r:
-                print(f"| {name} | {100 + seed} | | | | | | | {r['refused']} |")
+                print(f"| {name} | {100 + seed} | | | | | | | | {r['refused']} |")
                 continue
-            print(f"| {name} | {100 + seed} | {r['method']} | {r['ekf']:.2f} | {r['tfs']:.2f} "
+            after = "-" if r["ekf_after_reset"] is None else f"{r['ekf_after_reset']:.2f}"
+            print(f"| {name} | {100 + seed} | {r['method']} | {r['ekf']:.2f} | {after} "
+                  f"| {r['tfs']:.2f} "
                   f"| {r['fix_rms']:.2f} | {r['resets']} | {r['rejected_after']} "
                   f"| no{' (divergence unresolved)' if r['unresolved'] else ''} |", flush=True)
 

@@ -12,7 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from blends.cli import cli
-from blends.data import faults
+from blends.data import faults, scenarios
 from blends.data.insane import write_insane
 from blends.data.simulator import FlightPlan, simulate_flight
 from blends.evaluation.trajectory_io import read_trajectory_csv
@@ -116,3 +116,43 @@ def test_a_faulty_log_navigates_or_is_refused_with_a_reason(base, tmp_path, name
     else:  # outputs written, summary says why
         verdict = json.loads((out / "summary.json").read_text())["quality"]["verdict"]
         assert verdict != "ok" and "not trustworthy" in text.lower(), res.output
+
+
+def test_a_heading_glitch_mid_flight_is_reset_with_attitude_realigned(tmp_path):
+    """The gyro reports a 90 deg yaw the vehicle never made, past the alignment and its
+    check: the fixes are rejected for the reset time, the reset re-aligns attitude, it is
+    reported with its time and cause, and the filter navigates as well as the fixes allow
+    afterwards."""
+    sc = scenarios.heading_glitch(1, duration_s=140.0)
+    run, out = tmp_path / "run", tmp_path / "out"
+    write_insane(_log(sc.flight), run)
+    config = tmp_path / "filter.json"
+    config.write_text(json.dumps({"filter": {  # the consistent flight's sensors
+        "gnss_noise": "fixed", "gnss_sigma_horizontal_m": sc.config.gnss_sigma_horizontal_m,
+        "gnss_sigma_vertical_m": sc.config.gnss_sigma_vertical_m, "gnss_latency_s": 0.0}}))
+    res = CliRunner().invoke(cli, ["filter", str(run), "--out", str(out), "--config",
+                                   str(config), "--methods", "ekf,rtss"])
+    assert res.exit_code in (0, 3) and "Traceback" not in res.output, res.output
+    quality = json.loads((out / "summary.json").read_text())["quality"]
+    t_glitch = sc.meta["glitch_s"]
+    (reset,) = quality["resets"]
+    assert t_glitch < reset["t"] < t_glitch + sc.config.divergence_reset_after_s + 10.0
+    assert "attitude re-aligned" in reset["cause"]
+    text = " ".join(res.output.split())
+    assert f"filter reset at t = {reset['t']:.1f} s" in text and "attitude re-aligned" in text
+    assert f"resets: {reset['t']:.1f} s" in text
+    tr = sc.flight.truth
+    for method in ("ekf", "rtss"):
+        cols = read_trajectory_csv(out / f"{method}.csv")
+        t = cols["t"] - sc.flight.t0
+        p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])
+        p_true = np.column_stack([np.interp(cols["t"], tr.t, tr.p_ned[:, j]) for j in range(3)])
+        err = np.linalg.norm(p - p_true, axis=1)
+        after = t >= reset["t"]
+        assert np.sqrt(np.mean(err[after] ** 2)) < 1.25 * sc.fix_rms_m, method
+        # The stretch of rejected fixes before the reset is written with a sigma that
+        # covers its error, not as a confident track.
+        sigma = np.linalg.norm(np.column_stack([cols["sigma_n"], cols["sigma_e"],
+                                                cols["sigma_d"]]), axis=1)
+        rejected = (t > reset["t"] - sc.config.divergence_reset_after_s) & (t < reset["t"])
+        assert np.all(err[rejected] < 3.0 * sigma[rejected]), method

@@ -114,7 +114,7 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
         for key in fixes:
             fixes[key] += entry["fixes"][key]
         resets += q["resets"]
-        warnings += q["warnings"] + q["noise"].get("warnings", [])
+        warnings += q["warnings"]  # the noise model's warnings among them
         if q["divergence_unresolved"]:
             reasons.append(f"segment {n}: the filter diverged and did not recover")
         if q["heading_unknown_travel_m"]:

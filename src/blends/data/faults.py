@@ -1,8 +1,8 @@
 """Faults of real logs, applied to a Flight: for tests of the input checks and the verdict.
 
 Each function returns a new Flight with one mistake a real log can carry (IMU drops, a
-GNSS clock offset, wrong units, a flipped axis, IMU times in ns or us, a GNSS track of
-another place); the ground truth stays as it was, on the IMU clock, so a test can tell
+gyro glitch, a GNSS clock offset, wrong units, a flipped axis, IMU times in ns or us, a
+GNSS track of another place); the ground truth stays as it was, on the IMU clock, so a test can tell
 a result that navigates from one that does not. Where the fault has a place in the
 flight (an IMU drop), it is drawn from a generator unless given. ``meta["faults"]``
 lists what was applied.
@@ -60,6 +60,21 @@ def imu_drop(flight: Flight, duration_s: float, rng: np.random.Generator | None 
     imu = flight.imu
     return _with(flight, f"imu_drop {start_s:.3f}:{duration_s:g}",
                  imu=ImuData(imu.t[keep], imu.gyro[keep], imu.accel[keep]))
+
+
+def gyro_glitch(flight: Flight, start_s: float, angle_deg: float, duration_s: float = 0.5,
+                axis: int = 2) -> Flight:
+    """The gyro reports a turn of ``angle_deg`` about body ``axis`` (default z: a heading
+    jump in level flight) over ``duration_s`` from ``start_s`` (seconds after the first
+    sample) that the vehicle never made: a glitch or a saturated burst of the sensor."""
+    if duration_s <= 0:
+        raise ValueError(f"duration_s: expected > 0, got {duration_s}")
+    t = flight.imu.t - flight.t0
+    inside = (t >= start_s) & (t < start_s + duration_s)
+    gyro = flight.imu.gyro.copy()
+    gyro[inside, axis] += math.radians(angle_deg) / duration_s
+    return _with(flight, f"gyro_glitch {start_s:g}:{angle_deg:g}deg:{duration_s:g}s",
+                 imu=_imu(flight, gyro=gyro))
 
 
 def gnss_clock_offset(flight: Flight, offset_s: float) -> Flight:

@@ -10,7 +10,8 @@ configuration that matches its sensors and the RMS error of its fixes against th
 - :func:`inflight_start`: the log starts in the air (a logger restarted in flight);
 - :func:`vibration`: airframe vibration several times the configured noise;
 - :func:`gnss_jumps`: the fixes jump 20 m for 5 s;
-- :func:`early_outage`: a 10 s outage right after alignment, the heading still loose.
+- :func:`early_outage`: a 10 s outage right after alignment, the heading still loose;
+- :func:`heading_glitch`: the gyro reports a 90 deg turn that never happened, mid-flight.
 
 IMU drops, clock offsets and unit mistakes live in :mod:`blends.data.faults`.
 """
@@ -22,6 +23,7 @@ import dataclasses
 import numpy as np
 
 from blends.config import DEG, FilterConfig
+from blends.data import faults
 from blends.data.flight import Flight, GroundTruth
 from blends.data.simulator import consistent_flight
 from blends.navigation import earth, rotation
@@ -236,5 +238,17 @@ def early_outage(seed, duration_s: float = 90.0, outage_s: float = 10.0) -> Scen
                     outages=((start, start + outage_s),))
 
 
+def heading_glitch(seed, duration_s: float = 170.0, angle_deg: float = 90.0,
+                   after_liftoff_s: float = 100.0) -> Scenario:
+    """The gyro reports a turn of ``angle_deg`` about the body z axis in half a second
+    that the vehicle never made, ``after_liftoff_s`` after take-off (past the heading
+    alignment and its check): the filter's heading is suddenly that far off."""
+    flight, _ = _base(seed, duration_s)
+    t_glitch = flight.meta["events"]["liftoff"] + after_liftoff_s
+    flight = faults.gyro_glitch(flight, t_glitch, angle_deg)
+    return Scenario("heading_glitch", flight, SCENARIO_CONFIG, _fix_rms(flight),
+                    meta={"glitch_s": t_glitch, "angle_deg": angle_deg})
+
+
 SCENARIOS = {f.__name__: f for f in (carried_start, inflight_start, vibration, gnss_jumps,
-                                     early_outage)}
+                                     early_outage, heading_glitch)}

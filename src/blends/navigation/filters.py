@@ -540,13 +540,27 @@ def _reset_state(imu, fixes, records, k, config):
     return x, P, cause
 
 
+# Innovations are back to normal where two fixes in a row have a NIS below this quantile.
+_ONSET_NIS_PROBABILITY = 0.99
+
+
+def _divergence_onset(records: FilterRecords, stop: int) -> int:
+    """First epoch of the divergence that ends in a reset at ``stop``: after the last two
+    fixes in a row whose NIS is normal (a divergence grows through fixes still accepted
+    with large innovations before the gate rejects them all), 0 when there are none."""
+    offered = np.flatnonzero(records.has_fix[:stop])
+    normal = normalized_innovations(records)[offered] <= chi2_ppf(_ONSET_NIS_PROBABILITY, 3)
+    pairs = np.flatnonzero(normal[1:] & normal[:-1])
+    return int(offered[pairs[-1] + 1]) + 1 if pairs.size else 0
+
+
 def _run_with_resets(imu, fixes, epochs, x_start, P_start, config):
     """The forward pass, reset from the fixes whenever they are rejected for too long.
 
     A reset at epoch k starts a new pass there: the records from k on are the new pass's,
     ``Phi[k] = 0`` and ``Qd[k] = P-_k`` (no dynamic link across the jump: the RTSS does not
-    smooth across it), and the forward covariances of the rejected stretch before it are
-    scaled by ``DIVERGED_COVARIANCE_SCALE``.
+    smooth across it), and the forward covariances of the divergence before it (from its
+    onset, :func:`_divergence_onset`) are scaled by ``DIVERGED_COVARIANCE_SCALE``.
     """
     t_end = float(imu.t[-1])
     records, stop = run_pass(imu, fixes, epochs, x_start, P_start, config, float(imu.t[0]),
@@ -556,9 +570,7 @@ def _run_with_resets(imu, fixes, epochs, x_start, P_start, config):
     while stop >= 0:
         x, P, cause = _reset_state(imu, fixes, records, stop, config)
         resets.append({"t": float(records.t[stop]), "epoch": int(stop), "cause": cause})
-        # The rejected stretch: back from the stop to the last accepted fix.
-        accepted = np.flatnonzero(records.has_fix[:stop] & ~records.rejected[:stop])
-        first_bad = int(accepted[-1]) + 1 if accepted.size else 0
+        first_bad = _divergence_onset(records, stop)
         for name in ("P_prior", "P_post"):
             getattr(records, name)[first_bad:stop] *= DIVERGED_COVARIANCE_SCALE
         diverged[first_bad:stop + 1] = True

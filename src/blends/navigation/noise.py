@@ -6,9 +6,10 @@ above the vehicle's motion band: the samples of up to ``MAX_WINDOWS`` windows of
 ``WINDOW_S`` spread over the log are high-pass filtered (zero phase, fourth-order
 Butterworth at a tenth of the sampling rate, above a quadrotor's manoeuvres); the
 residual power divided by the filter's white-noise power gain is the per-sample
-variance. The log's louder half of windows is kept (the motors-on part of a log that
-starts or ends on the ground), the largest axis is taken (an isotropic model must not be
-optimistic on any axis) and the per-sample sigma becomes a density, sigma * sqrt(dt).
+variance. The median of the log's louder half of windows is taken (the motors-on part
+of a log that starts or ends on the ground; a glitch in a few windows does not count),
+the largest axis is taken (an isotropic model must not be optimistic on any axis) and
+the per-sample sigma becomes a density, sigma * sqrt(dt).
 Narrow-band rotor harmonics are counted as white noise of the same power: conservative,
 since a vibration that oscillates integrates to less than white noise does.
 """
@@ -100,7 +101,9 @@ def white_noise_sigma(t: np.ndarray, data: np.ndarray) -> float:
     power = np.mean(residual[:, width // 8: width - width // 8] ** 2, axis=1)  # (w, 3)
     gain = float(np.mean(response**2))  # white-noise power gain of the high-pass
     loud = np.sort(power, axis=0)[power.shape[0] // 2:]
-    return float(np.sqrt(np.max(np.mean(loud, axis=0)) / gain))
+    # The median of the louder half: a glitch (a burst of a few samples) is not noise,
+    # and one window holding it would otherwise dominate the mean.
+    return float(np.sqrt(np.max(np.median(loud, axis=0)) / gain))
 
 
 def rest_bias_figures(gyro_rest_bias: np.ndarray | None, accel_rest_mean: np.ndarray | None,
