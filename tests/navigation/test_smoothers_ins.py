@@ -108,20 +108,49 @@ def test_rts_residual_must_use_the_prior_nominal(runs):
     assert np.sqrt(np.mean(d**2)) > 0.05
 
 
-def test_smoothers_nees_next_to_the_outage_ends_in_the_chi_square_band(runs):
-    # Position NEES at the last epoch inside the outage and the first fix after it, and
-    # at the last fix before it: where a smoother's two sides meet the outage.
-    hi = chi2.ppf(0.99, 3 * N_RUNS) / N_RUNS
+# Two more outages on the same flights, both sides of the first one and after the heading
+# has settled: 15 outages in all, so the band is narrow enough that a smoother whose
+# covariance is 2x too small fails at every epoch below, 2x too large at the outage end.
+MORE_OUTAGES = ((52.0, 60.0), (98.0, 106.0))
+
+
+@pytest.fixture(scope="module")
+def outage_runs(runs):
+    """(flight, forward records, {method: trajectory}, outages) per flight and outage set."""
+    out = []
+    for flight, fwd, _, traj, _ in runs:
+        out.append((flight, fwd.records, traj, (OUTAGE,)))
+        t0 = flight.t0
+        more = forward_filter(flight.imu, flight.gnss, CONFIG,
+                              outages=tuple((t0 + a, t0 + b) for a, b in MORE_OUTAGES))
+        bwd = backward_filter(flight.imu, more, CONFIG)
+        out.append((flight, more.records, {"tfs": tfs(more.records, bwd),
+                                           "rtss": rtss(more.records)}, MORE_OUTAGES))
+    return out
+
+
+def _outage_end_epochs(records, t0, start, end):
+    """Where a smoother's two sides meet an outage: the last fix before it, its first and
+    last epochs, the first fix after it."""
+    t = records.t - t0
+    return {"last_before": np.flatnonzero(records.has_fix & (t < start))[-1],
+            "first_inside": np.flatnonzero(t >= start)[0],
+            "last_inside": np.flatnonzero(t < end)[-1],
+            "first_after": np.flatnonzero(records.has_fix & (t >= end))[0]}
+
+
+def test_smoothers_nees_next_to_the_outage_ends_in_the_chi_square_band(outage_runs):
+    # Position NEES at the epochs on both sides of both ends of every outage, per epoch
+    # kind, against the two-sided 98 % band of its mean.
+    n = sum(len(outages) for *_, outages in outage_runs)
+    lo, hi = chi2.ppf([0.01, 0.99], 3 * n) / n
     for m in ("tfs", "rtss"):
-        at = {"last_before": [], "last_inside": [], "first_after": []}
-        for flight, fwd, _, traj, errors in runs:
-            r = fwd.records
-            t = r.t - flight.t0
-            ks = {"last_before": np.flatnonzero(r.has_fix & (t < OUTAGE[0]))[-1],
-                  "last_inside": np.flatnonzero(t < OUTAGE[1])[-1],
-                  "first_after": np.flatnonzero(r.has_fix & (t >= OUTAGE[1]))[0]}
-            for key, k in ks.items():
-                e = errors[m][k, :3]
-                at[key].append(e @ np.linalg.solve(traj[m].P[k, :3, :3], e))
+        at: dict[str, list[float]] = {}
+        for flight, rec, traj, outages in outage_runs:
+            truth = truth_states(flight, rec.t, with_biases=False)
+            for start, end in outages:
+                for key, k in _outage_end_epochs(rec, flight.t0, start, end).items():
+                    e = boxminus(truth[k:k + 1], traj[m].x[k:k + 1])[0, :3]
+                    at.setdefault(key, []).append(e @ np.linalg.solve(traj[m].P[k, :3, :3], e))
         for key, values in at.items():
-            assert np.mean(values) < hi, (m, key, values)
+            assert len(values) == n and lo < np.mean(values) < hi, (m, key, values)
