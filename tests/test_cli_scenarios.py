@@ -131,7 +131,7 @@ def test_a_heading_glitch_mid_flight_is_reset_with_attitude_realigned(tmp_path):
         "gnss_noise": "fixed", "gnss_sigma_horizontal_m": sc.config.gnss_sigma_horizontal_m,
         "gnss_sigma_vertical_m": sc.config.gnss_sigma_vertical_m, "gnss_latency_s": 0.0}}))
     res = CliRunner().invoke(cli, ["filter", str(run), "--out", str(out), "--config",
-                                   str(config), "--methods", "ekf,rtss"])
+                                   str(config)])
     assert res.exit_code in (0, 3) and "Traceback" not in res.output, res.output
     quality = json.loads((out / "summary.json").read_text())["quality"]
     t_glitch = sc.meta["glitch_s"]
@@ -142,12 +142,15 @@ def test_a_heading_glitch_mid_flight_is_reset_with_attitude_realigned(tmp_path):
     assert f"filter reset at t = {reset['t']:.1f} s" in text and "attitude re-aligned" in text
     assert f"resets: {reset['t']:.1f} s" in text
     tr = sc.flight.truth
-    for method in ("ekf", "rtss"):
+    for method in ("ekf", "tfs", "rtss"):
         cols = read_trajectory_csv(out / f"{method}.csv")
         t = cols["t"] - sc.flight.t0
         p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])
         p_true = np.column_stack([np.interp(cols["t"], tr.t, tr.p_ned[:, j]) for j in range(3)])
         err = np.linalg.norm(p - p_true, axis=1)
+        if method == "tfs":  # the backward filter, restarted past the glitch, covers it
+            assert np.sqrt(np.mean(err**2)) < 1.25 * sc.fix_rms_m
+            continue
         after = t >= reset["t"]
         assert np.sqrt(np.mean(err[after] ** 2)) < 1.25 * sc.fix_rms_m, method
         # The stretch of rejected fixes before the reset is written with a sigma that

@@ -554,6 +554,14 @@ def _divergence_onset(records: FilterRecords, stop: int) -> int:
     return int(offered[pairs[-1] + 1]) + 1 if pairs.size else 0
 
 
+def _divergence_onset_backward(records: FilterRecords, stop: int) -> int:
+    """:func:`_divergence_onset` of a backward pass (epochs processed from the end): the
+    last epoch of the divergence that ends at ``stop``, counted from the end."""
+    rev = dataclasses.replace(records, **{
+        name: getattr(records, name)[::-1] for name in ("t", "has_fix", "innovation", "S")})
+    return len(records) - 1 - _divergence_onset(rev, len(records) - 1 - stop)
+
+
 def _run_with_resets(imu, fixes, epochs, x_start, P_start, config):
     """The forward pass, reset from the fixes whenever they are rejected for too long.
 
@@ -688,5 +696,37 @@ def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
     keep = ~np.isin(fx.t, rec.t[outliers])
     fixes = PreparedFixes(fx.t[keep], fx.lat[keep], fx.lon[keep], fx.alt[keep],
                           fx.var_ned[keep], fx.n_withheld)
-    return run_filter(imu, fixes, forward.epochs, x_end, P0, config,
-                      float(forward.epochs[-1]), float(forward.epochs[0]))
+    return _backward_with_resets(imu, fixes, forward, x_end, P0, config)
+
+
+def _backward_with_resets(imu, fixes, forward, x_end, P0, config) -> FilterRecords:
+    """The backward pass, restarted where its fixes are rejected for the reset time.
+
+    A fault in the IMU data (a gyro glitch) throws off every filter that integrates
+    across it, the backward one too once it has passed it in reverse. The forward
+    filter, reset and re-aligned after the fault, is good before it: the backward filter
+    restarts there on the forward estimate, with the diffuse covariance of its start, and
+    its covariances over the divergence before the restart are scaled by
+    ``DIVERGED_COVARIANCE_SCALE`` (the TFS leans on the forward filter there).
+    """
+    epochs = forward.epochs
+    t_start = float(epochs[0])
+    fwd = forward.records
+    records, stop = run_pass(imu, fixes, epochs, x_end, P0, config, float(epochs[-1]),
+                             t_start, reset_after_s=config.divergence_reset_after_s)
+    n_resets = 0
+    while stop >= 0:
+        onset = _divergence_onset_backward(records, stop)
+        for name in ("P_prior", "P_post"):
+            getattr(records, name)[stop + 1:onset + 1] *= DIVERGED_COVARIANCE_SCALE
+        n_resets += 1
+        budget = np.inf if n_resets >= config.max_resets else config.divergence_reset_after_s
+        x = boxplus(fwd.x_post[stop], fwd.dx_post[stop])
+        new, stop_new = run_pass(imu, fixes, epochs, x, P0, config, float(epochs[stop]),
+                                 t_start, reset_after_s=budget)
+        for field in dataclasses.fields(FilterRecords):
+            value = getattr(records, field.name)
+            if isinstance(value, np.ndarray) and value.shape[:1] == (len(records),):
+                value[:stop + 1] = getattr(new, field.name)[:stop + 1]
+        stop = stop_new
+    return records
