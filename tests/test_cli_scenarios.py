@@ -16,8 +16,6 @@ from blends.data import faults, scenarios
 from blends.data.insane import write_insane
 from blends.data.simulator import FlightPlan, simulate_flight
 from blends.evaluation.trajectory_io import read_trajectory_csv
-from blends.navigation import earth
-from blends.navigation.rotation import quat_to_dcm
 
 
 @pytest.fixture(scope="module")
@@ -31,29 +29,16 @@ def _log(flight):
     return dataclasses.replace(flight, truth=None, rtk=None)
 
 
-def _fixes_rms(flight, t_from):
-    """3-D RMS of the fixes against the truth antenna position at the time they report."""
-    g, tr = flight.gnss, flight.truth
-    t = g.t - flight.meta["gnss_latency_s"]
-    sel = (t >= t_from) & (t <= tr.t[-1])
-    p = earth.geodetic_to_ned(g.lat[sel], g.lon[sel], g.alt[sel], flight.ref)
-    p_true = np.column_stack([np.interp(t[sel], tr.t, tr.p_ned[:, j]) for j in range(3)])
-    q = np.column_stack([np.interp(t[sel], tr.t, tr.q_nb[:, j]) for j in range(4)])
-    q /= np.linalg.norm(q, axis=1)[:, None]
-    p_true += quat_to_dcm(q) @ np.asarray(flight.meta["gnss_lever_arm_m"])
-    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1))))
-
-
-def _error_ratio(flight, out):
-    """EKF 3-D RMS error over the whole trajectory written (every segment from its first
+def error_ratio(flight, out, method="ekf"):
+    """The method's 3-D RMS error over the whole trajectory written (every segment from its first
     sample: the post-processed output covers them all, navigated with the alignment
     chosen in hindsight), over the fixes' own RMS in the same span."""
-    cols = read_trajectory_csv(out / "ekf.csv")
+    cols = read_trajectory_csv(out / f"{method}.csv")
     tr = flight.truth
     sel = cols["t"] <= tr.t[-1]
     p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])[sel]
     p_true = np.column_stack([np.interp(cols["t"][sel], tr.t, tr.p_ned[:, j]) for j in range(3)])
-    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1)))) / _fixes_rms(
+    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1)))) / faults.fixes_rms(
         flight, float(cols["t"][0]))
 
 
@@ -106,7 +91,7 @@ def test_a_faulty_log_navigates_or_is_refused_with_a_reason(base, tmp_path, name
         assert word in text, f"{name}: {word!r} not in\n{res.output}"
     if res.exit_code == 0:
         assert expected != REFUSE, f"{name}: expected a refusal\n{res.output}"
-        ratio = _error_ratio(base, out)
+        ratio = error_ratio(base, out)
         assert ratio <= 1.25, f"{name}: exit 0 with {ratio:.2f}x the fixes' error"
         return
     assert expected != NAVIGATE, f"{name}: refused a clean flight:\n{res.output}"

@@ -17,6 +17,8 @@ import numpy as np
 
 from blends.config import G0
 from blends.data.flight import Flight
+from blends.navigation import earth
+from blends.navigation.rotation import quat_to_dcm
 from blends.navigation.sensors import ImuData, PositionFixes
 
 ACCEL_UNITS = {"g": 1.0 / G0, "mg": 1000.0 / G0}
@@ -125,3 +127,17 @@ def gnss_elsewhere(flight: Flight, dlat_deg: float = 15.0, dlon_deg: float = 0.0
     return _with(flight, f"gnss_elsewhere {dlat_deg:g},{dlon_deg:g}",
                  gnss=PositionFixes(g.t, lat, g.lon + math.radians(dlon_deg), g.alt, g.var_ned,
                                     g.status))
+
+
+def fixes_rms(flight: Flight, t_from: float) -> float:
+    """3-D RMS error of the fixes from ``t_from`` (absolute) against the truth antenna
+    position at the time they report: the yardstick a faulty log's result is held to."""
+    g, tr = flight.gnss, flight.truth
+    t = g.t - flight.meta["gnss_latency_s"]
+    sel = (t >= t_from) & (t <= tr.t[-1])
+    p = earth.geodetic_to_ned(g.lat[sel], g.lon[sel], g.alt[sel], flight.ref)
+    p_true = np.column_stack([np.interp(t[sel], tr.t, tr.p_ned[:, j]) for j in range(3)])
+    q = np.column_stack([np.interp(t[sel], tr.t, tr.q_nb[:, j]) for j in range(4)])
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    p_true += quat_to_dcm(q) @ np.asarray(flight.meta["gnss_lever_arm_m"])
+    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1))))
