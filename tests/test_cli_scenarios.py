@@ -12,12 +12,10 @@ import pytest
 from click.testing import CliRunner
 
 from blends.cli import cli
-from blends.data import faults
+from blends.data import faults, scenarios
 from blends.data.insane import write_insane
 from blends.data.simulator import FlightPlan, simulate_flight
 from blends.evaluation.trajectory_io import read_trajectory_csv
-from blends.navigation import earth
-from blends.navigation.rotation import quat_to_dcm
 
 
 @pytest.fixture(scope="module")
@@ -31,35 +29,17 @@ def _log(flight):
     return dataclasses.replace(flight, truth=None, rtk=None)
 
 
-def _fixes_rms(flight, t_from):
-    """3-D RMS of the fixes against the truth antenna position at the time they report."""
-    g, tr = flight.gnss, flight.truth
-    t = g.t - flight.meta["gnss_latency_s"]
-    sel = (t >= t_from) & (t <= tr.t[-1])
-    p = earth.geodetic_to_ned(g.lat[sel], g.lon[sel], g.alt[sel], flight.ref)
-    p_true = np.column_stack([np.interp(t[sel], tr.t, tr.p_ned[:, j]) for j in range(3)])
-    q = np.column_stack([np.interp(t[sel], tr.t, tr.q_nb[:, j]) for j in range(4)])
-    q /= np.linalg.norm(q, axis=1)[:, None]
-    p_true += quat_to_dcm(q) @ np.asarray(flight.meta["gnss_lever_arm_m"])
-    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1))))
-
-
-def _error_ratio(flight, out):
-    """EKF 3-D RMS error once aligned (in every segment), over the fixes' own RMS in the
-    same span."""
-    quality = json.loads((out / "summary.json").read_text())["quality"]
-    t_aligned = flight.t0 + quality["alignment"]["t_aligned"]
-    cols = read_trajectory_csv(out / "ekf.csv")
+def error_ratio(flight, out, method="ekf"):
+    """The method's 3-D RMS error over the whole trajectory written (every segment from its first
+    sample: the post-processed output covers them all, navigated with the alignment
+    chosen in hindsight), over the fixes' own RMS in the same span."""
+    cols = read_trajectory_csv(out / f"{method}.csv")
     tr = flight.truth
-    sel = (cols["t"] >= t_aligned) & (cols["t"] <= tr.t[-1])
-    for seg in quality["segments"][1:]:  # each later segment aligns on its own
-        if "alignment" in seg:
-            sel &= ~((cols["t"] >= flight.t0 + seg["start"])
-                     & (cols["t"] < flight.t0 + seg["alignment"]["t_aligned"]))
+    sel = cols["t"] <= tr.t[-1]
     p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])[sel]
     p_true = np.column_stack([np.interp(cols["t"][sel], tr.t, tr.p_ned[:, j]) for j in range(3)])
-    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1)))) / _fixes_rms(flight,
-                                                                                   t_aligned)
+    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1)))) / faults.fixes_rms(
+        flight, float(cols["t"][0]))
 
 
 def _gnss_file_of_another_place(base, run, scratch):
@@ -76,8 +56,9 @@ REFUSE, NAVIGATE, EITHER = "refuse", "navigate", "either"
 SCENARIOS = {
     # name: (fault, expected outcome, words the output must contain)
     "clean": (lambda f: f, NAVIGATE, ()),
-    "imu drop 1 s": (lambda f: faults.imu_drop(f, 1.0, start_s=35.0), EITHER, ()),
-    "imu drop 5 s": (lambda f: faults.imu_drop(f, 5.0, start_s=35.0), EITHER, ("segments",)),
+    "imu drop 1 s": (lambda f: faults.imu_drop(f, 1.0, start_s=35.0), NAVIGATE, ()),
+    # The second segment starts in the air and then hovers: aligned from its motion.
+    "imu drop 5 s": (lambda f: faults.imu_drop(f, 5.0, start_s=35.0), NAVIGATE, ("segments",)),
     "imu drop 30 s": (lambda f: faults.imu_drop(f, 30.0, start_s=15.0), EITHER, ("segments",)),
     "accel in g": (lambda f: faults.accel_units(f, "g"), REFUSE, ("px4_imu.csv", "in g")),
     "accel in mg": (lambda f: faults.accel_units(f, "mg"), REFUSE, ("px4_imu.csv", "in mg")),
@@ -93,14 +74,7 @@ SCENARIOS = {
 }
 
 
-# Known (issue 10 left open): the segment after a 5 s IMU drop in the air aligns on a hover
-# with its heading unknown and navigates at about 2x the fixes' error, verdict ok.
-KNOWN_WRONG = {"imu drop 5 s"}
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="see KNOWN_WRONG"))
-    if n in KNOWN_WRONG else n for n in SCENARIOS])
+@pytest.mark.parametrize("name", list(SCENARIOS))
 def test_a_faulty_log_navigates_or_is_refused_with_a_reason(base, tmp_path, name):
     fault, expected, words = SCENARIOS[name]
     run = tmp_path / "run"
@@ -117,7 +91,7 @@ def test_a_faulty_log_navigates_or_is_refused_with_a_reason(base, tmp_path, name
         assert word in text, f"{name}: {word!r} not in\n{res.output}"
     if res.exit_code == 0:
         assert expected != REFUSE, f"{name}: expected a refusal\n{res.output}"
-        ratio = _error_ratio(base, out)
+        ratio = error_ratio(base, out)
         assert ratio <= 1.25, f"{name}: exit 0 with {ratio:.2f}x the fixes' error"
         return
     assert expected != NAVIGATE, f"{name}: refused a clean flight:\n{res.output}"
@@ -127,3 +101,46 @@ def test_a_faulty_log_navigates_or_is_refused_with_a_reason(base, tmp_path, name
     else:  # outputs written, summary says why
         verdict = json.loads((out / "summary.json").read_text())["quality"]["verdict"]
         assert verdict != "ok" and "not trustworthy" in text.lower(), res.output
+
+
+def test_a_heading_glitch_mid_flight_is_reset_with_attitude_realigned(tmp_path):
+    """The gyro reports a 90 deg yaw the vehicle never made, past the alignment and its
+    check: the fixes are rejected for the reset time, the reset re-aligns attitude, it is
+    reported with its time and cause, and the filter navigates as well as the fixes allow
+    afterwards."""
+    sc = scenarios.heading_glitch(1, duration_s=140.0)
+    run, out = tmp_path / "run", tmp_path / "out"
+    write_insane(_log(sc.flight), run)
+    config = tmp_path / "filter.json"
+    config.write_text(json.dumps({"filter": {  # the consistent flight's sensors
+        "gnss_noise": "fixed", "gnss_sigma_horizontal_m": sc.config.gnss_sigma_horizontal_m,
+        "gnss_sigma_vertical_m": sc.config.gnss_sigma_vertical_m, "gnss_latency_s": 0.0}}))
+    res = CliRunner().invoke(cli, ["filter", str(run), "--out", str(out), "--config",
+                                   str(config)])
+    assert res.exit_code in (0, 3) and "Traceback" not in res.output, res.output
+    quality = json.loads((out / "summary.json").read_text())["quality"]
+    t_glitch = sc.meta["glitch_s"]
+    (reset,) = quality["resets"]
+    assert t_glitch < reset["t"] < t_glitch + sc.config.divergence_reset_after_s + 10.0
+    assert "attitude re-aligned" in reset["cause"]
+    text = " ".join(res.output.split())
+    assert f"filter reset at t = {reset['t']:.1f} s" in text and "attitude re-aligned" in text
+    assert f"resets: {reset['t']:.1f} s" in text
+    tr = sc.flight.truth
+    for method in ("ekf", "tfs", "rtss"):
+        cols = read_trajectory_csv(out / f"{method}.csv")
+        t = cols["t"] - sc.flight.t0
+        p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])
+        p_true = np.column_stack([np.interp(cols["t"], tr.t, tr.p_ned[:, j]) for j in range(3)])
+        err = np.linalg.norm(p - p_true, axis=1)
+        if method == "tfs":  # the backward filter, restarted past the glitch, covers it
+            assert np.sqrt(np.mean(err**2)) < 1.25 * sc.fix_rms_m
+            continue
+        after = t >= reset["t"]
+        assert np.sqrt(np.mean(err[after] ** 2)) < 1.25 * sc.fix_rms_m, method
+        # The stretch of rejected fixes before the reset is written with a sigma that
+        # covers its error, not as a confident track.
+        sigma = np.linalg.norm(np.column_stack([cols["sigma_n"], cols["sigma_e"],
+                                                cols["sigma_d"]]), axis=1)
+        rejected = (t > reset["t"] - sc.config.divergence_reset_after_s) & (t < reset["t"])
+        assert np.all(err[rejected] < 3.0 * sigma[rejected]), method

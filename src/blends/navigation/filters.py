@@ -24,6 +24,7 @@ from blends.navigation.alignment import (
     align,
     align_in_motion,
     find_rest,
+    horizontal_travel,
 )
 from blends.navigation.engine import run_kernel
 from blends.navigation.noise import (
@@ -298,6 +299,9 @@ class ForwardResult:
     warnings: list[str] = dataclasses.field(default_factory=list)
     diverged: np.ndarray | None = None  # (K,) epochs of the rejected stretches before resets
     t_first_imu: float | None = None  # the log's first IMU sample (quality times from it)
+    # Horizontal distance the fixes travel while the heading stayed unknown (0: known, or
+    # the vehicle never moved, when the heading does not matter to the position).
+    heading_unknown_travel_m: float = 0.0
 
     def quality(self, t_ref: float | None = None) -> dict:
         """JSON-ready verdict material (the ``quality`` object of summary.json).
@@ -338,6 +342,7 @@ class ForwardResult:
             "imu_gaps_bridged": [{"t": float(t - t0), "length_s": float(d)}
                                  for t, d in self.imu_gaps],
             "divergence_unresolved": bool(self.divergence_unresolved),
+            "heading_unknown_travel_m": float(self.heading_unknown_travel_m),
             "warnings": list(self.warnings),
         }
 
@@ -546,13 +551,35 @@ def _reset_state(imu, fixes, records, k, config):
     return x, P, cause
 
 
+# Innovations are back to normal where two fixes in a row have a NIS below this quantile.
+_ONSET_NIS_PROBABILITY = 0.99
+
+
+def _divergence_onset(records: FilterRecords, stop: int) -> int:
+    """First epoch of the divergence that ends in a reset at ``stop``: after the last two
+    fixes in a row whose NIS is normal (a divergence grows through fixes still accepted
+    with large innovations before the gate rejects them all), 0 when there are none."""
+    offered = np.flatnonzero(records.has_fix[:stop])
+    normal = normalized_innovations(records)[offered] <= chi2_ppf(_ONSET_NIS_PROBABILITY, 3)
+    pairs = np.flatnonzero(normal[1:] & normal[:-1])
+    return int(offered[pairs[-1] + 1]) + 1 if pairs.size else 0
+
+
+def _divergence_onset_backward(records: FilterRecords, stop: int) -> int:
+    """:func:`_divergence_onset` of a backward pass (epochs processed from the end): the
+    last epoch of the divergence that ends at ``stop``, counted from the end."""
+    rev = dataclasses.replace(records, **{
+        name: getattr(records, name)[::-1] for name in ("t", "has_fix", "innovation", "S")})
+    return len(records) - 1 - _divergence_onset(rev, len(records) - 1 - stop)
+
+
 def _run_with_resets(imu, fixes, epochs, x_start, P_start, config):
     """The forward pass, reset from the fixes whenever they are rejected for too long.
 
     A reset at epoch k starts a new pass there: the records from k on are the new pass's,
     ``Phi[k] = 0`` and ``Qd[k] = P-_k`` (no dynamic link across the jump: the RTSS does not
-    smooth across it), and the forward covariances of the rejected stretch before it are
-    scaled by ``DIVERGED_COVARIANCE_SCALE``.
+    smooth across it), and the forward covariances of the divergence before it (from its
+    onset, :func:`_divergence_onset`) are scaled by ``DIVERGED_COVARIANCE_SCALE``.
     """
     t_end = float(imu.t[-1])
     records, stop = run_pass(imu, fixes, epochs, x_start, P_start, config, float(imu.t[0]),
@@ -562,9 +589,7 @@ def _run_with_resets(imu, fixes, epochs, x_start, P_start, config):
     while stop >= 0:
         x, P, cause = _reset_state(imu, fixes, records, stop, config)
         resets.append({"t": float(records.t[stop]), "epoch": int(stop), "cause": cause})
-        # The rejected stretch: back from the stop to the last accepted fix.
-        accepted = np.flatnonzero(records.has_fix[:stop] & ~records.rejected[:stop])
-        first_bad = int(accepted[-1]) + 1 if accepted.size else 0
+        first_bad = _divergence_onset(records, stop)
         for name in ("P_prior", "P_post"):
             getattr(records, name)[first_bad:stop] *= DIVERGED_COVARIANCE_SCALE
         diverged[first_bad:stop + 1] = True
@@ -647,6 +672,11 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
                         f"{cfg.imu_bridge_max_s:g} s bridged (longest {longest:.1f} s)")
     for r in resets:
         warnings.append(f"filter reset at t = {r['t'] - imu.t[0]:.1f} s: {r['cause']}")
+    travel = (horizontal_travel(fix_view, alignment.pad)
+              if alignment.heading_source == "none" else 0.0)
+    if travel:
+        warnings.append(f"the heading stayed unknown while the fixes moved {travel:.0f} m "
+                        "horizontally")
     unresolved = _divergence_unresolved(records, cfg, alignment.t_aligned)
     if unresolved:
         warnings.append("fixes are still rejected for longer than "
@@ -655,7 +685,8 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     return ForwardResult(records, alignment, fixes, epochs, gaps, time.perf_counter() - start,
                          noise=noise, config=cfg, resets=resets,
                          divergence_unresolved=unresolved, alignment_check=check,
-                         warnings=warnings, diverged=diverged, t_first_imu=float(imu.t[0]))
+                         warnings=warnings, diverged=diverged, t_first_imu=float(imu.t[0]),
+                         heading_unknown_travel_m=travel)
 
 
 def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
@@ -676,5 +707,37 @@ def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
     keep = ~np.isin(fx.t, rec.t[outliers])
     fixes = PreparedFixes(fx.t[keep], fx.lat[keep], fx.lon[keep], fx.alt[keep],
                           fx.var_ned[keep], fx.n_withheld)
-    return run_filter(imu, fixes, forward.epochs, x_end, P0, config,
-                      float(forward.epochs[-1]), float(forward.epochs[0]))
+    return _backward_with_resets(imu, fixes, forward, x_end, P0, config)
+
+
+def _backward_with_resets(imu, fixes, forward, x_end, P0, config) -> FilterRecords:
+    """The backward pass, restarted where its fixes are rejected for the reset time.
+
+    A fault in the IMU data (a gyro glitch) throws off every filter that integrates
+    across it, the backward one too once it has passed it in reverse. The forward
+    filter, reset and re-aligned after the fault, is good before it: the backward filter
+    restarts there on the forward estimate, with the diffuse covariance of its start, and
+    its covariances over the divergence before the restart are scaled by
+    ``DIVERGED_COVARIANCE_SCALE`` (the TFS leans on the forward filter there).
+    """
+    epochs = forward.epochs
+    t_start = float(epochs[0])
+    fwd = forward.records
+    records, stop = run_pass(imu, fixes, epochs, x_end, P0, config, float(epochs[-1]),
+                             t_start, reset_after_s=config.divergence_reset_after_s)
+    n_resets = 0
+    while stop >= 0:
+        onset = _divergence_onset_backward(records, stop)
+        for name in ("P_prior", "P_post"):
+            getattr(records, name)[stop + 1:onset + 1] *= DIVERGED_COVARIANCE_SCALE
+        n_resets += 1
+        budget = np.inf if n_resets >= config.max_resets else config.divergence_reset_after_s
+        x = boxplus(fwd.x_post[stop], fwd.dx_post[stop])
+        new, stop_new = run_pass(imu, fixes, epochs, x, P0, config, float(epochs[stop]),
+                                 t_start, reset_after_s=budget)
+        for field in dataclasses.fields(FilterRecords):
+            value = getattr(records, field.name)
+            if isinstance(value, np.ndarray) and value.shape[:1] == (len(records),):
+                value[:stop + 1] = getattr(new, field.name)[:stop + 1]
+        stop = stop_new
+    return records
