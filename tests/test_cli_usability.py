@@ -65,8 +65,12 @@ class _NoFigures:
 
 def test_the_evaluation_outage_does_not_depend_on_the_monte_carlo_count(tmp_path,
                                                                         monkeypatch):
-    monkeypatch.setattr(experiment, "plots", _NoFigures())
-    monkeypatch.setattr(experiment, "write_map_page", lambda *args, **kwargs: None)
+    # evaluate_flights imports the report modules when it runs: patch them where they live.
+    import blends.evaluation
+    import blends.evaluation.map_page
+
+    monkeypatch.setattr(blends.evaluation, "plots", _NoFigures())
+    monkeypatch.setattr(blends.evaluation.map_page, "write_map_page", lambda *a, **k: None)
     base = load_insane(INSANE_FIXTURE / "mars_fx")
     flights = [base, dataclasses.replace(base, name="mars_fy")]
     config = Config()
