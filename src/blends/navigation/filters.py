@@ -573,6 +573,15 @@ def _divergence_onset_backward(records: FilterRecords, stop: int) -> int:
     return len(records) - 1 - _divergence_onset(rev, len(records) - 1 - stop)
 
 
+def _splice_records(records: FilterRecords, new: FilterRecords, epochs: slice) -> None:
+    """Overwrite the per-epoch arrays of ``records`` at ``epochs`` with those of ``new``
+    (a pass restarted there)."""
+    for field in dataclasses.fields(FilterRecords):
+        value = getattr(records, field.name)
+        if isinstance(value, np.ndarray) and value.shape[:1] == (len(records),):
+            value[epochs] = getattr(new, field.name)[epochs]
+
+
 def _run_with_resets(imu, fixes, epochs, x_start, P_start, config):
     """The forward pass, reset from the fixes whenever they are rejected for too long.
 
@@ -597,10 +606,7 @@ def _run_with_resets(imu, fixes, epochs, x_start, P_start, config):
         new, stop = run_pass(imu, fixes, epochs, x, P, config, float(records.t[stop]), t_end,
                              reset_after_s=budget)
         k = resets[-1]["epoch"]
-        for field in dataclasses.fields(FilterRecords):
-            value = getattr(records, field.name)
-            if isinstance(value, np.ndarray) and value.shape[:1] == (len(records),):
-                value[k:] = getattr(new, field.name)[k:]
+        _splice_records(records, new, slice(k, None))
         records.Phi[k] = 0.0
         records.Qd[k] = records.P_prior[k]
     return records, resets, diverged
@@ -735,9 +741,6 @@ def _backward_with_resets(imu, fixes, forward, x_end, P0, config) -> FilterRecor
         x = boxplus(fwd.x_post[stop], fwd.dx_post[stop])
         new, stop_new = run_pass(imu, fixes, epochs, x, P0, config, float(epochs[stop]),
                                  t_start, reset_after_s=budget)
-        for field in dataclasses.fields(FilterRecords):
-            value = getattr(records, field.name)
-            if isinstance(value, np.ndarray) and value.shape[:1] == (len(records),):
-                value[:stop + 1] = getattr(new, field.name)[:stop + 1]
+        _splice_records(records, new, slice(None, stop + 1))
         stop = stop_new
     return records

@@ -155,16 +155,14 @@ def widen_bias_priors(model: ImuErrorModel, gyro_bias_deg_h: float | None,
                          accel_bias_mg: float | None, warnings: list[str]) -> ImuErrorModel:
     """Random-constant sigmas raised to the turn-on bias the data show, when they exceed
     the prior by more than ``BIAS_PRIOR_SIGMAS`` sigmas."""
-    sig_g = np.hypot(model.gyro_bias_constant_deg_h, model.gyro_bias_gm_sigma_deg_h)
-    if gyro_bias_deg_h is not None and gyro_bias_deg_h > BIAS_PRIOR_SIGMAS * sig_g:
-        warnings.append(f"gyro turn-on bias {gyro_bias_deg_h:.0f} deg/h is beyond "
-                        f"{BIAS_PRIOR_SIGMAS:g} sigma of the prior ({sig_g:.0f} deg/h): "
-                        "prior widened to it")
-        model = dataclasses.replace(model, gyro_bias_constant_deg_h=float(gyro_bias_deg_h))
-    sig_a = np.hypot(model.accel_bias_constant_mg, model.accel_bias_gm_sigma_mg)
-    if accel_bias_mg is not None and accel_bias_mg > BIAS_PRIOR_SIGMAS * sig_a:
-        warnings.append(f"accelerometer bias of at least {accel_bias_mg:.0f} mg is beyond "
-                        f"{BIAS_PRIOR_SIGMAS:g} sigma of the prior ({sig_a:.0f} mg): prior "
-                        "widened to it")
-        model = dataclasses.replace(model, accel_bias_constant_mg=float(accel_bias_mg))
+    for seen, field, gm_field, unit, what in (
+            (gyro_bias_deg_h, "gyro_bias_constant_deg_h", "gyro_bias_gm_sigma_deg_h", "deg/h",
+             "gyro turn-on bias {:.0f} deg/h"),
+            (accel_bias_mg, "accel_bias_constant_mg", "accel_bias_gm_sigma_mg", "mg",
+             "accelerometer bias of at least {:.0f} mg")):
+        sig = np.hypot(getattr(model, field), getattr(model, gm_field))
+        if seen is not None and seen > BIAS_PRIOR_SIGMAS * sig:
+            warnings.append(f"{what.format(seen)} is beyond {BIAS_PRIOR_SIGMAS:g} sigma of "
+                            f"the prior ({sig:.0f} {unit}): prior widened to it")
+            model = dataclasses.replace(model, **{field: float(seen)})
     return model
