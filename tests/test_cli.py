@@ -71,8 +71,9 @@ def test_filter_shows_the_dropped_truncated_line_on_the_console(insane_run, tmp_
     assert f"warning: px4_imu.csv, line {lines}: the last line was cut off" in res.output
 
 
-def test_filter_command_imports_neither_torch_nor_scipy_stats(tmp_path):
-    """The whole-process cost: blends filter must not pay for torch or scipy.stats."""
+def test_filter_command_imports_neither_torch_nor_scipy_submodules(tmp_path):
+    """The whole-process cost: blends filter must not pay for torch or scipy's special
+    functions and statistics (numba itself imports scipy and its BLAS bindings)."""
     import subprocess
     import sys
 
@@ -81,7 +82,8 @@ def test_filter_command_imports_neither_torch_nor_scipy_stats(tmp_path):
             f"sys.argv = ['blends', 'filter', {str(INSANE_FIXTURE / 'mars_fx')!r}, '--out', "
             f"{str(tmp_path)!r}]\n"
             "try:\n    cli()\nexcept SystemExit as exc:\n    assert not exc.code, exc.code\n"
-            "print(sorted(m for m in ('torch', 'scipy.stats', 'matplotlib') "
+            "print(sorted(m for m in ('torch', 'scipy.special', 'scipy.stats', "
+            "'matplotlib') "
             "if m in sys.modules))\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=600)
