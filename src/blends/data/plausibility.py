@@ -359,7 +359,9 @@ def _track_finding(flight: Flight) -> Finding | None:
     lags = np.arange(-MAX_LAG_S, MAX_LAG_S + 1e-9, GRID_S / 2)
     results = track_consistency(flight, lags)
     tc = results[int(np.argmin(np.abs(lags)))]
-    n = tc["n_independent"]
+    # An effective count of independent pairs; its integer part gives the chi-square a
+    # slightly higher limit per pair (fewer false alarms).
+    n = int(tc["n_independent"])
     if n < 3:
         return None
     limit = float(chi2_ppf(1.0 - TRACK_FALSE_ALARM, n) / n)
