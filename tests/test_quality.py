@@ -57,3 +57,18 @@ def test_a_plausibility_finding_is_a_reason(result):
     finding = Finding("gnss_track", "log/px4_gps.csv", "the track disagrees", False)
     q = assemble_quality(result, [finding])
     assert q["verdict"] == ["log/px4_gps.csv: the track disagrees"]
+
+
+def test_pessimistic_accuracies_are_explained_on_the_console(flight, result):
+    good = format_quality(assemble_quality(result))
+    assert not any("look pessimistic" in x for x in good)
+    # The receiver claims 5x the noise it has: the windows fall below the band.
+    g = flight.gnss
+    claims = dataclasses.replace(flight, gnss=PositionFixes(g.t, g.lat, g.lon, g.alt,
+                                                             g.var_ned * 25.0))
+    q = assemble_quality(run_classical(claims, CONFIG, methods=("ekf",)))
+    assert q["nis"]["fraction_windows_below_band"] > 0.5
+    assert q["nis"]["fraction_windows_above_band"] == 0.0
+    lines = format_quality(q)
+    assert any("% below the 99 % band" in x for x in lines)
+    assert any("look pessimistic" in x for x in lines)

@@ -74,6 +74,8 @@ def nis_summary(windows: list[tuple[float, int, float]]) -> dict:
             "window_mean_max": float(mean.max()),
             "band_probability": NIS_BAND_PROBABILITY,
             "fraction_windows_outside_band": float(np.mean((mean < lo) | (mean > hi))),
+            "fraction_windows_above_band": float(np.mean(mean > hi)),
+            "fraction_windows_below_band": float(np.mean(mean < lo)),
             "fraction_windows_far_above": float(np.mean(mean > NIS_FAR_FACTOR * hi)),
             "far_factor": NIS_FAR_FACTOR}
 
@@ -172,9 +174,15 @@ def format_quality(quality: dict) -> list[str]:
     nis = quality["nis"]
     if nis.get("n_windows"):
         lines.append(f"  NIS: mean {nis['mean']:.2f} (expected 3) over {nis['n_windows']} "
-                     f"windows of {nis['window_s']:g} s, "
-                     f"{100 * nis['fraction_windows_outside_band']:.0f} % outside the "
+                     f"windows of {nis['window_s']:g} s; "
+                     f"{100 * nis['fraction_windows_above_band']:.0f} % above and "
+                     f"{100 * nis['fraction_windows_below_band']:.0f} % below the "
                      f"{100 * nis['band_probability']:.0f} % band")
+        if nis["fraction_windows_below_band"] > 0.5:
+            # Harmless for the trajectory, but every sigma in the output is too large.
+            lines.append("    (the fixes agree with the inertial prediction better than their "
+                         "reported accuracy says: the receiver's accuracies look pessimistic, "
+                         "or its errors are correlated in time)")
     resets = quality["resets"]
     lines.append("  resets: " + (", ".join(f"{r['t']:.1f} s ({r['cause']})" for r in resets)
                                  if resets else "none"))
