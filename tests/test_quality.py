@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 from scipy.stats import chi2
 
@@ -54,9 +55,9 @@ def test_a_consistent_filter_gets_ok_and_an_overconfident_one_does_not(flight, r
 
 
 def test_a_plausibility_finding_is_a_reason(result):
-    finding = Finding("gnss_track", "log/px4_gps.csv", "the track disagrees", False)
+    finding = Finding("gnss_rtk", "log/px4_gps.csv", "the fixes lie far from RTK", False)
     q = assemble_quality(result, [finding])
-    assert q["verdict"] == ["log/px4_gps.csv: the track disagrees"]
+    assert q["verdict"] == ["log/px4_gps.csv: the fixes lie far from RTK"]
 
 
 def test_pessimistic_accuracies_are_explained_on_the_console(flight, result):
@@ -72,3 +73,19 @@ def test_pessimistic_accuracies_are_explained_on_the_console(flight, result):
     lines = format_quality(q)
     assert any("% below the 99 % band" in x for x in lines)
     assert any("look pessimistic" in x for x in lines)
+
+
+def test_the_track_finding_of_a_large_turn_on_bias_goes_once_the_filter_estimates_it():
+    from blends.data.plausibility import check_flight
+    from blends.data.simulator import FlightPlan, simulate_flight
+    from blends.navigation.sensors import ImuData
+
+    f = simulate_flight(FlightPlan("p", 2, 50.0, ("figure8",)), None, 6)
+    imu = f.imu  # about 2500 deg/h on every axis, as on a vibrating MEMS gyro, and 40 mg
+    f = dataclasses.replace(f, imu=ImuData(imu.t, imu.gyro + np.radians([0.7, -0.6, 0.5]),
+                                           imu.accel + np.array([0.4, -0.3, 0.2])))
+    findings = check_flight(f)
+    assert [x.check for x in findings] == ["gnss_track"]
+    q = assemble_quality(run_classical(f, FilterConfig(), methods=("ekf",)), findings)
+    assert q["verdict"] == "ok", q["verdict"]
+    assert any("agrees with the IMU once the estimated biases" in w for w in q["warnings"])

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from blends.chisquare import chi2_ppf, chi2_sf
-from blends.data.plausibility import Finding
+from blends.data.plausibility import Finding, recheck_track
 from blends.navigation.filters import normalized_innovations
 from blends.navigation.records import FilterRecords
 from blends.pipeline import ClassicalResult
@@ -98,11 +98,27 @@ def _segment_entry(n: int, segment, t0: float) -> tuple[dict, list, dict]:
     return entry, windows, q
 
 
+def _segment_biases(classical: ClassicalResult) -> list[tuple[float, float, np.ndarray]]:
+    """(start, end, [ba, bg]) per navigated segment: the forward filter's last estimate,
+    when its biases have had the whole segment to converge."""
+    out = []
+    for segment in classical.segments:
+        if segment.forward is None:
+            continue
+        x = segment.forward.records.x_post
+        finite = np.flatnonzero(np.isfinite(x).all(axis=1))
+        if finite.size:
+            out.append((segment.start, segment.end, x[finite[-1], 10:16].copy()))
+    return out
+
+
 def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
                      gating_probability: float = 0.9999) -> dict:
     """The ``quality`` object of summary.json (see the module docstring)."""
+    findings, bias_notes = recheck_track(list(findings), classical.flight,
+                                         _segment_biases(classical))
     segments, all_windows, reasons = [], [], [str(f) for f in findings]
-    warnings = list(classical.warnings)  # the findings are reasons, listed once
+    warnings = list(classical.warnings) + bias_notes  # the findings are reasons, listed once
     fixes = {"used": 0, "rejected": 0, "rejected_after_alignment": 0,
              "offered_after_alignment": 0}
     resets, first = [], None

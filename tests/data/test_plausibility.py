@@ -10,6 +10,7 @@ from blends.data import faults
 from blends.data.plausibility import (
     PlausibilityError,
     check_flight,
+    recheck_track,
     require_plausible,
     track_consistency,
 )
@@ -76,3 +77,33 @@ def test_the_track_check_sees_a_gyro_scale_and_a_clock_offset(figure8):
                                 np.arange(-5.0, 5.01, 0.25))
     best = np.arange(-5.0, 5.01, 0.25)[int(np.nanargmin([r["chi2"] for r in results]))]
     assert best == pytest.approx(-3.0, abs=0.75)
+
+
+def _with_biases(flight, gyro_deg_s, accel_mg):
+    imu = flight.imu
+    return dataclasses.replace(flight, imu=ImuData(
+        imu.t, imu.gyro + np.radians(gyro_deg_s), imu.accel + np.asarray(accel_mg) * 9.80665e-3))
+
+
+# A MEMS gyro's turn-on bias of about 2500 deg/h per axis and a 40 mg accelerometer bias.
+GYRO_BIAS_DEG_S = np.array([0.7, -0.6, 0.5])
+ACCEL_BIAS_MG = np.array([40.0, -30.0, 20.0])
+
+
+def test_a_track_that_agrees_once_the_biases_are_removed_loses_its_finding(figure8):
+    biased = _with_biases(figure8, GYRO_BIAS_DEG_S, ACCEL_BIAS_MG)
+    findings = check_flight(biased)
+    assert [f.check for f in findings] == ["gnss_track"]  # the raw readings disagree
+    bias = np.r_[ACCEL_BIAS_MG * 9.80665e-3, np.radians(GYRO_BIAS_DEG_S)]
+    kept, notes = recheck_track(findings, biased, [(biased.t0, biased.imu.t[-1], bias)])
+    assert kept == []
+    assert len(notes) == 1 and "once the estimated biases" in notes[0]
+    assert "2520 deg/h" in notes[0] and "40 mg" in notes[0]
+
+
+def test_no_bias_explains_a_clock_offset(figure8):
+    late = faults.gnss_clock_offset(_with_biases(figure8, GYRO_BIAS_DEG_S, ACCEL_BIAS_MG), 3.0)
+    findings = check_flight(late)
+    bias = np.r_[ACCEL_BIAS_MG * 9.80665e-3, np.radians(GYRO_BIAS_DEG_S)]
+    kept, notes = recheck_track(findings, late, [(late.t0, late.imu.t[-1], bias)])
+    assert [f.check for f in kept] == ["gnss_track"] and notes == []

@@ -393,6 +393,40 @@ def _track_finding(flight: Flight) -> Finding | None:
         "wrong file, or a gyro scale error)", False, tc["chi2"])
 
 
+def recheck_track(findings: list[Finding], flight: Flight,
+                  segments: list[tuple[float, float, np.ndarray]]
+                  ) -> tuple[list[Finding], list[str]]:
+    """The findings, with a failed track comparison tried again on the IMU corrected by the
+    navigation's own bias estimates; and the warnings that say so.
+
+    The comparison integrates the raw gyro: a turn-on bias of a few thousand deg/h (common
+    in MEMS gyros on vibrating airframes) or an accelerometer bias of tens of mg turns the
+    specific force by a degree or two over PAIR_S, which is the size of what it tests. No
+    constant bias explains a clock offset, another flight's file or a scale error, so a
+    track that still disagrees keeps its finding. ``segments``: (start, end, bias) with
+    bias the 6-vector [ba, bg] (SI, body) estimated over [start, end].
+    """
+    track = [f for f in findings if f.check == "gnss_track"]
+    if not track or not segments:
+        return findings, []
+    imu = flight.imu
+    accel, gyro = imu.accel.copy(), imu.gyro.copy()
+    for start, end, bias in segments:
+        sel = (imu.t >= start) & (imu.t <= end)
+        accel[sel] -= bias[:3]
+        gyro[sel] -= bias[3:]
+    corrected = dataclasses.replace(flight, imu=ImuData(imu.t, gyro, accel))
+    if _track_finding(corrected) is not None:
+        return findings, []
+    biases = np.array([b for _, _, b in segments])
+    gyro_deg_h = float(np.max(np.abs(biases[:, 3:]))) / math.radians(1.0) * 3600.0
+    accel_mg = float(np.max(np.abs(biases[:, :3]))) / G0 * 1000.0
+    return [f for f in findings if f.check != "gnss_track"], [
+        f"{track[0].file}: the GNSS track agrees with the IMU once the estimated biases (gyro "
+        f"up to {gyro_deg_h:.0f} deg/h, accelerometer up to {accel_mg:.0f} mg) are removed; "
+        "the raw readings disagreed with it"]
+
+
 def check_flight(flight: Flight) -> list[Finding]:
     """Every plausibility finding of the flight (empty when it all looks right)."""
     findings = [f for f in (_interval_finding(flight, "imu", flight.imu.t, IMU_INTERVAL_S),
