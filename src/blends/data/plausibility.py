@@ -17,7 +17,9 @@ file the data came from, says what looks wrong and what was expected.
   in NED) and by the IMU (body specific force carried by the gyro-integrated rotation);
   the two agree on one clock and one vehicle. This needs no attitude, so it holds from
   any start. It catches gyro scale errors, a GNSS clock offset (and estimates it) and a
-  fixes file of another flight.
+  fixes file of another flight. The raw gyro carries its turn-on bias into the
+  comparison, so a failed one is tried again once the flight is navigated, on readings
+  corrected by the filter's bias estimates (:func:`recheck_track`).
 * The GNSS track near the run's reference point (and near the RTK track where there is
   one); the loader's own ENU mismatch figure is shown beside it.
 
