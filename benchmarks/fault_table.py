@@ -1,12 +1,15 @@
-"""Faults of real logs through ``blends filter``, over several simulated flights.
+"""Faults of real logs, and sensors unlike the simulator's, through ``blends filter``.
 
     python benchmarks/fault_table.py [--seeds 3] [--faults "imu drop 5 s,..."]
 
 Per fault and seed: the exit code, the 3-D RMS error of the EKF and of the TFS over the
-whole trajectory written against the truth, as a ratio to the fixes' own 3-D RMS error
-in the same span (pass: at most 1.25 with exit 0; a refusal is exit 2 or 3), the resets
-and the verdict's first reason. The flights are the simulator's 60 s figure-8 with its
-default sensors (the faults of tests/test_cli_scenarios.py). Prints a Markdown table.
+whole trajectory written against the truth, as a ratio to the 3-D RMS error of the
+unfaulted fixes in the same span (pass: at most 1.25 with exit 0; a refusal is exit 2
+or 3), the resets and the verdict's first reason. The flights are the simulator's 60 s
+figure-8 with its default sensors (the faults of tests/test_cli_scenarios.py and
+:mod:`blends.data.faults`), or, for the sensor kinds, with one simulator setting changed
+(IMU and GNSS rates, IMU noise, turn-on biases, speed, latency, receiver noise).
+Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 from click.testing import CliRunner
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -25,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_cli_scenarios import error_ratio  # noqa: E402  (the tests' own yardstick)
 
 from blends.cli import cli  # noqa: E402
+from blends.config import SimulatorConfig  # noqa: E402
 from blends.data import faults  # noqa: E402
 from blends.data.insane import write_insane  # noqa: E402
 from blends.data.simulator import FlightPlan, simulate_flight  # noqa: E402
@@ -42,13 +47,54 @@ FAULTS = {
     "IMU time in us": lambda f: faults.imu_time_units(f, "us"),
     "GNSS clock +1000 s": lambda f: faults.gnss_clock_offset(f, 1000.0),
     "GNSS clock +3 s": lambda f: faults.gnss_clock_offset(f, 3.0),
+    # The way real sensors and logs differ from the simulator's defaults.
+    "starts in flight + gyro bias 2900 deg/h + vibration 2 m/s^2": lambda f, rng: (
+        faults.white_vibration(faults.gyro_bias(faults.cut_start(
+            f, f.t0 + f.meta["events"]["liftoff"] + 15.0), 2900.0, rng), 2.0, 0.04, rng)),
+    "gyro bias 2900 deg/h": lambda f, rng: faults.gyro_bias(f, 2900.0, rng),
+    "IMU stamp jitter 2 ms": lambda f, rng: faults.imu_stamp_jitter(f, 2e-3, rng),
+    "GNSS cold start 25 m (reported)": lambda f, rng: faults.gnss_cold_start(f, 25.0, rng),
+    "GNSS cold start 25 m (unreported)": lambda f, rng: faults.gnss_cold_start(
+        f, 25.0, rng, reported=False),
+    "GNSS altitude steps +6/-9 m": lambda f: faults.gnss_altitude_steps(f, ((20.0, 6.0),
+                                                                            (40.0, -9.0))),
+    "40 % of fixes dropped": lambda f, rng: faults.drop_fixes(f, 0.4, rng),
 }
 
 
+def _sim(**groups) -> SimulatorConfig:
+    base = SimulatorConfig()
+    return dataclasses.replace(base, **{g: dataclasses.replace(getattr(base, g), **changes)
+                                        for g, changes in groups.items()})
+
+
+# Sensor kinds: one simulator setting changed, no fault.
+KINDS = {
+    "IMU 100 Hz": _sim(imu={"rate_min_hz": 98.0, "rate_max_hz": 100.0}),
+    "IMU 400 Hz": _sim(imu={"rate_min_hz": 395.0, "rate_max_hz": 400.0}),
+    "GNSS 1 Hz": _sim(gnss={"rate_hz": 1.0}),
+    "GNSS 10 Hz": _sim(gnss={"rate_hz": 10.0}),
+    "IMU noise x10": _sim(imu={"gyro_arw_deg_rt_h": 4.0, "accel_vrw_m_s_rt_h": 0.6}),
+    "accelerometer bias 50 mg": _sim(imu={"accel_bias_constant_mg": 50.0}),
+    "fast 10-15 m/s": _sim(trajectory={"speed_min_m_s": 10.0, "speed_max_m_s": 15.0,
+                                        "lateral_accel_max_m_s2": 6.0}),
+    "GNSS latency 0.3 s": _sim(gnss={"latency_s": 0.3}),
+    "receiver noise 2 m": _sim(gnss={"white_sigma_m": (2.0, 2.0, 3.0)}),
+}
+
+
+def _faulty(name: str, flight, seed: int):
+    fault = FAULTS.get(name, lambda f: f)
+    if fault.__code__.co_argcount == 2:  # a fault drawn at random
+        return fault(flight, np.random.default_rng(seed))
+    return fault(flight)
+
+
 def run(name: str, seed: int, scratch: Path) -> dict:
-    flight = simulate_flight(FlightPlan("sc", seed, 60.0, ("figure8",)), None, seed)
+    flight = simulate_flight(FlightPlan("sc", seed, 60.0, ("figure8",)), KINDS.get(name), seed)
     run_dir, out = scratch / f"{seed}-run", scratch / f"{seed}-out"
-    write_insane(dataclasses.replace(FAULTS[name](flight), truth=None, rtk=None), run_dir)
+    write_insane(dataclasses.replace(_faulty(name, flight, seed), truth=None, rtk=None),
+                 run_dir)
     res = CliRunner().invoke(cli, ["filter", str(run_dir), "--out", str(out),
                                    "--methods", "ekf,tfs"])
     row = {"exit": res.exit_code}
@@ -66,7 +112,7 @@ def run(name: str, seed: int, scratch: Path) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--faults", default=",".join(FAULTS))
+    parser.add_argument("--faults", default=",".join([*FAULTS, *KINDS]))
     args = parser.parse_args()
     print("| fault | seed | exit | EKF / fixes RMS | TFS / fixes RMS | resets | reason |")
     print("|---|---|---|---|---|---|---|")

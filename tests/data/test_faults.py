@@ -66,3 +66,54 @@ def test_gnss_faults_move_the_fixes_and_keep_the_truth(flight):
     assert f.truth is flight.truth and f.imu is flight.imu
     with pytest.raises(ValueError, match="pole"):
         faults.gnss_elsewhere(flight, 80.0)
+
+
+def test_a_log_cut_in_flight_loses_everything_before_the_cut(flight):
+    t_cut = flight.t0 + 12.0
+    f = faults.cut_start(flight, t_cut)
+    assert f.imu.t[0] >= t_cut and f.gnss.t[0] >= t_cut and f.truth.t[0] >= t_cut
+    assert f.rtk.t[0] >= t_cut and f.imu.t[-1] == flight.imu.t[-1]
+    assert len(f.meta["gnss_error_ned"]) == len(f.gnss)
+    assert f.meta["faults"] == ["cut_start 12"]
+
+
+def test_sensor_faults_change_what_they_name(flight):
+    rng = np.random.default_rng(0)
+    f = faults.gyro_bias(flight, 2900.0, rng)
+    bias = (f.imu.gyro - flight.imu.gyro)[0]
+    assert np.allclose(f.imu.gyro - flight.imu.gyro, bias)
+    assert np.linalg.norm(bias) == pytest.approx(math.radians(2900.0 / 3600.0))
+    f = faults.white_vibration(flight, 2.0, 0.04, np.random.default_rng(1))
+    rms = np.sqrt(np.mean(np.sum((f.imu.accel - flight.imu.accel) ** 2, axis=1)))
+    assert rms == pytest.approx(2.0, rel=0.02)
+    f = faults.imu_stamp_jitter(flight, 2e-3, np.random.default_rng(2))
+    assert np.all(np.diff(f.imu.t) > 0)
+    assert np.std(f.imu.t - flight.imu.t) == pytest.approx(2e-3, rel=0.1)
+
+
+def test_receiver_faults_move_the_fixes_as_they_say(flight):
+    from blends.navigation import earth
+
+    def ned(fl):
+        return earth.geodetic_to_ned(fl.gnss.lat, fl.gnss.lon, fl.gnss.alt, flight.ref)
+
+    rng = np.random.default_rng(3)
+    for reported in (True, False):
+        f = faults.gnss_cold_start(flight, 25.0, rng, reported=reported)
+        err = np.linalg.norm(ned(f) - ned(flight), axis=1)
+        tau = flight.gnss.t - flight.gnss.t[0]
+        assert err[0] == pytest.approx(25.0, rel=1e-6) and np.all(err[tau >= 40.0] < 1e-6)
+        assert np.all(np.diff(err[tau < 40.0]) < 0)  # decaying
+        extra = f.gnss.var_ned[0] - flight.gnss.var_ned[0]
+        assert np.allclose(extra, 625.0 if reported else 0.0)
+    f = faults.gnss_altitude_steps(flight, ((10.0, 6.0), (20.0, -9.0)))
+    t = flight.gnss.t - flight.t0
+    up = flight.gnss.alt
+    assert np.allclose(f.gnss.alt[t < 10] - up[t < 10], 0.0, atol=1e-6)
+    assert np.allclose(f.gnss.alt[(t >= 10) & (t < 20)] - up[(t >= 10) & (t < 20)], 6.0,
+                       atol=1e-6)
+    assert np.allclose(f.gnss.alt[t >= 20] - up[t >= 20], -3.0, atol=1e-6)
+    f = faults.drop_fixes(flight, 0.4, np.random.default_rng(4))
+    assert len(f.gnss) / len(flight.gnss) == pytest.approx(0.6, abs=0.08)
+    with pytest.raises(ValueError, match="fraction"):
+        faults.drop_fixes(flight, 1.0, rng)

@@ -2,8 +2,11 @@
 
 Each function returns a new Flight with one mistake a real log can carry (IMU drops, a
 gyro glitch, a GNSS clock offset, wrong units, a flipped axis, IMU times in ns or us, a
-GNSS track of another place); the ground truth stays as it was, on the IMU clock, so a test can tell
-a result that navigates from one that does not. Where the fault has a place in the
+GNSS track of another place) or one way a real sensor or log differs from the
+simulator's (a log that starts in flight, a large gyro turn-on bias, vibration, jittered
+IMU stamps, a receiver's cold start, dropped fixes, altitude steps); the ground truth
+stays as it was, on the IMU clock, so a test can tell a result that navigates from one
+that does not. Where the fault has a place in the
 flight (an IMU drop), it is drawn from a generator unless given. ``meta["faults"]``
 lists what was applied.
 """
@@ -16,7 +19,7 @@ import math
 import numpy as np
 
 from blends.config import G0
-from blends.data.flight import Flight
+from blends.data.flight import Flight, GroundTruth
 from blends.navigation import earth
 from blends.navigation.rotation import quat_to_dcm
 from blends.navigation.sensors import ImuData, PositionFixes
@@ -127,6 +130,97 @@ def gnss_elsewhere(flight: Flight, dlat_deg: float = 15.0, dlon_deg: float = 0.0
     return _with(flight, f"gnss_elsewhere {dlat_deg:g},{dlon_deg:g}",
                  gnss=PositionFixes(g.t, lat, g.lon + math.radians(dlon_deg), g.alt, g.var_ned,
                                     g.status))
+
+
+def cut_start(flight: Flight, t_cut: float) -> Flight:
+    """The log of a logger started at ``t_cut`` (absolute): IMU, fixes, RTK and truth
+    before it are gone (and the per-fix ``meta["gnss_error_ned"]`` with them)."""
+    keep = flight.imu.t >= t_cut
+    tr = flight.truth
+    truth = tr if tr is None else GroundTruth(
+        tr.t[tr.t >= t_cut], tr.p_ned[tr.t >= t_cut], tr.q_nb[tr.t >= t_cut],
+        None if tr.v_ned is None else tr.v_ned[tr.t >= t_cut])
+    fix_keep = flight.gnss.t >= t_cut
+    changes = {}
+    if "gnss_error_ned" in flight.meta:
+        changes["meta"] = {**flight.meta,
+                           "gnss_error_ned": flight.meta["gnss_error_ned"][fix_keep]}
+    cut = dataclasses.replace(flight, **changes)
+    return _with(cut, f"cut_start {t_cut - flight.t0:g}",
+                 imu=ImuData(flight.imu.t[keep], flight.imu.gyro[keep], flight.imu.accel[keep]),
+                 gnss=flight.gnss.select(fix_keep), truth=truth,
+                 rtk=None if flight.rtk is None else flight.rtk.select(flight.rtk.t >= t_cut))
+
+
+def gyro_bias(flight: Flight, bias_deg_h: float, rng: np.random.Generator) -> Flight:
+    """A turn-on gyro bias of ``bias_deg_h`` in a random direction (low-cost MEMS gyros on
+    vibrating airframes reach thousands of deg/h)."""
+    d = rng.normal(size=3)
+    bias = math.radians(bias_deg_h / 3600.0) * d / np.linalg.norm(d)
+    return _with(flight, f"gyro_bias {bias_deg_h:g}deg/h",
+                 imu=_imu(flight, gyro=flight.imu.gyro + bias))
+
+
+def white_vibration(flight: Flight, accel_rms: float, gyro_rms: float,
+                    rng: np.random.Generator) -> Flight:
+    """White vibration of the given 3-D RMS on every sample [m/s^2, rad/s]."""
+    shape = flight.imu.accel.shape
+    return _with(flight, f"white_vibration {accel_rms:g}m/s2:{gyro_rms:g}rad/s",
+                 imu=_imu(flight, accel=flight.imu.accel
+                          + rng.normal(0.0, accel_rms / math.sqrt(3.0), shape),
+                          gyro=flight.imu.gyro + rng.normal(0.0, gyro_rms / math.sqrt(3.0),
+                                                            shape)))
+
+
+def imu_stamp_jitter(flight: Flight, sigma_s: float, rng: np.random.Generator) -> Flight:
+    """IMU stamps with white jitter of ``sigma_s`` (software stamping on a busy autopilot),
+    kept increasing."""
+    t = flight.imu.t + rng.normal(0.0, sigma_s, flight.imu.t.size)
+    t = np.maximum.accumulate(t) + np.arange(t.size) * 1e-9
+    return _with(flight, f"imu_stamp_jitter {sigma_s:g}", imu=_imu(flight, t=t))
+
+
+def _moved_fixes(flight: Flight, offset_ned: np.ndarray, var_ned: np.ndarray,
+                 description: str) -> Flight:
+    g = flight.gnss
+    ned = earth.geodetic_to_ned(g.lat, g.lon, g.alt, flight.ref) + offset_ned
+    lat, lon, alt = earth.ned_to_geodetic(ned, flight.ref)
+    return _with(flight, description, gnss=PositionFixes(g.t, lat, lon, alt, var_ned, g.status))
+
+
+def gnss_cold_start(flight: Flight, error_m: float, rng: np.random.Generator,
+                    decay_s: float = 12.0, length_s: float = 40.0,
+                    reported: bool = True) -> Flight:
+    """A receiver's cold start: the first ``length_s`` of fixes off by ``error_m`` in a
+    random direction, decaying with ``decay_s``; with ``reported`` the reported accuracy
+    grows by the same amount (as receivers report it), else it stays as it was."""
+    g = flight.gnss
+    tau = g.t - g.t[0]
+    amp = error_m * np.exp(-tau / decay_s) * (tau < length_s)
+    d = rng.normal(size=3)
+    offset = amp[:, None] * d / np.linalg.norm(d)
+    var = g.var_ned + (amp[:, None] ** 2 if reported else 0.0)
+    return _moved_fixes(flight, offset, var, f"gnss_cold_start {error_m:g}m:"
+                        f"{'reported' if reported else 'unreported'}")
+
+
+def gnss_altitude_steps(flight: Flight, steps: tuple[tuple[float, float], ...]) -> Flight:
+    """The fixes' altitude steps by dh [m] at each (t [s after the first sample], dh) and
+    stays there (a satellite set change), with the reported accuracy unchanged."""
+    g = flight.gnss
+    offset = np.zeros((len(g), 3))
+    for t_s, dh in steps:
+        offset[g.t - flight.t0 >= t_s, 2] -= dh  # NED: up is -D
+    return _moved_fixes(flight, offset, g.var_ned,
+                        "gnss_altitude_steps " + ",".join(f"{t:g}:{dh:+g}" for t, dh in steps))
+
+
+def drop_fixes(flight: Flight, fraction: float, rng: np.random.Generator) -> Flight:
+    """A ``fraction`` of the fixes missing at random (a lossy telemetry or logging link)."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"fraction: expected in [0, 1), got {fraction}")
+    return _with(flight, f"drop_fixes {fraction:g}",
+                 gnss=flight.gnss.select(rng.random(len(flight.gnss)) >= fraction))
 
 
 def fixes_rms(flight: Flight, t_from: float) -> float:

@@ -186,15 +186,7 @@ def inflight_start(seed, duration_s: float = 60.0) -> Scenario:
     flight, rng = _base(rng, duration_s + cut + 15.0)
     flight = _add_vibration(flight, rng, float(rng.uniform(8.0, 12.0)))
     t_cut = flight.t0 + flight.meta["events"]["liftoff"] + cut
-    keep = flight.imu.t >= t_cut
-    fix_keep = flight.gnss.t >= t_cut
-    imu = ImuData(flight.imu.t[keep], flight.imu.gyro[keep], flight.imu.accel[keep])
-    truth = GroundTruth(flight.truth.t[keep], flight.truth.p_ned[keep], flight.truth.q_nb[keep],
-                        flight.truth.v_ned[keep])
-    meta = dict(flight.meta)
-    meta["gnss_error_ned"] = flight.meta["gnss_error_ned"][fix_keep]
-    cut_flight = dataclasses.replace(flight, imu=imu, gnss=flight.gnss.select(fix_keep),
-                                     truth=truth, meta=meta, name="inflight_start")
+    cut_flight = dataclasses.replace(faults.cut_start(flight, t_cut), name="inflight_start")
     return Scenario("inflight_start", cut_flight, SCENARIO_CONFIG, _fix_rms(cut_flight),
                     meta={"cut_after_liftoff_s": cut})
 
