@@ -79,6 +79,9 @@ KINDS = {
     "fast 10-15 m/s": _sim(trajectory={"speed_min_m_s": 10.0, "speed_max_m_s": 15.0,
                                         "lateral_accel_max_m_s2": 6.0}),
     "GNSS latency 0.3 s": _sim(gnss={"latency_s": 0.3}),
+    "fast 10-15 m/s + GNSS latency 0.5 s": _sim(
+        trajectory={"speed_min_m_s": 10.0, "speed_max_m_s": 15.0,
+                    "lateral_accel_max_m_s2": 6.0}, gnss={"latency_s": 0.5}),
     "receiver noise 2 m": _sim(gnss={"white_sigma_m": (2.0, 2.0, 3.0)}),
 }
 

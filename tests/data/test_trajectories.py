@@ -1,5 +1,7 @@
 """Trajectory primitives: exact IMU synthesis, rests, quadrotor attitude, envelopes."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -148,3 +150,15 @@ def test_same_seed_same_trajectory():
 def test_too_short_duration_is_refused():
     with pytest.raises(ValueError, match="too short"):
         _traj(("circle",), duration=15.0)
+
+
+def test_fast_flight_gets_turns_wide_enough():
+    """At 14-15 m/s with 6 m/s^2 of lateral acceleration a turn needs more than the usual
+    25 m: the pattern grows instead of failing, and keeps the lateral limit."""
+    cfg = dataclasses.replace(CFG, speed_min_m_s=14.0, speed_max_m_s=15.0,
+                              lateral_accel_max_m_s2=6.0)
+    for pattern in ("figure8", "circle"):
+        traj = build_trajectory(60.0, (pattern,), cfg, ORIGIN, np.random.default_rng(1))
+        st = traj.evaluate(np.arange(0.0, traj.duration, 0.05))
+        horizontal = np.linalg.norm(st.a_n[:, :2], axis=1)
+        assert np.isfinite(horizontal).all() and horizontal.max() < 1.5 * 6.0

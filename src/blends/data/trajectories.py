@@ -508,10 +508,13 @@ def _pattern_path(name: str, length: float, b: _Builder, centre_ne: np.ndarray,
     head = rng.uniform(-np.pi, np.pi)
     lat_max = cfg.lateral_accel_max_m_s2
     if name == "circle":
-        radius = rng.uniform(max(8.0, speed**2 / lat_max), 25.0)
+        # Fast flight needs a wider turn than the usual sizes (25 m at most).
+        lo = max(8.0, speed**2 / lat_max)
+        radius = rng.uniform(lo, max(25.0, lo))
         path = circle_path(length, radius, int(rng.choice([-1, 1])), head)
     elif name == "figure8":
-        size = rng.uniform(max(10.0, speed**2 / lat_max), 25.0)
+        lo = max(10.0, speed**2 / lat_max)
+        size = rng.uniform(lo, max(25.0, lo))
         path = figure8_path(length, size, int(rng.choice([-1, 1])), head)
     elif name == "lawnmower":
         leg = rng.uniform(30.0, 70.0)
