@@ -1,5 +1,7 @@
 """The forward filter on seeded simulations that follow the filter's own noise model."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from motion import truth_states
@@ -7,6 +9,7 @@ from scipy.stats import chi2
 
 from blends.config import FilterConfig
 from blends.data.simulator import consistent_flight
+from blends.navigation import earth
 from blends.navigation.alignment import align
 from blends.navigation.filters import forward_filter, prepare_fixes, record_epochs
 from blends.navigation.state import boxminus, boxplus
@@ -122,6 +125,41 @@ def test_heading_alignment_from_motion_at_any_true_heading(yaw_deg):
     psi = boxminus(x_true, a.x0)[6:9]
     assert abs(np.degrees(psi[2])) < 2.0 * np.degrees(a.sigma0[8])
     assert np.degrees(np.hypot(psi[0], psi[1])) < 2.0
+
+
+def test_the_pad_is_as_uncertain_as_the_fixes_it_is_averaged_from():
+    """A receiver's first fixes after a cold start claim 20 m, or wander while the vehicle
+    stands still: the initial position sigma says so (the configured 3 m would be a
+    claim the fixes do not support)."""
+    from blends.data import faults
+    from blends.navigation.sensors import PositionFixes
+
+    reported = dataclasses.replace(CONFIG, gnss_noise="reported", gnss_reported_scale=1.0,
+                                   gnss_sigma_floor_m=0.0)
+    flight = consistent_flight(60.0, CONFIG, 7, motion="figure8")
+
+    def pad_alignment(f, config):
+        fixes = prepare_fixes(f.gnss, config)
+        a = align(f.imu, PositionFixes(fixes.t, fixes.lat, fixes.lon, fixes.alt,
+                                       fixes.var_ned), config)
+        error = np.linalg.norm(earth.geodetic_to_ned(*a.x0[:3], flight.ref)
+                               - flight.truth.p_ned[0], axis=-1)
+        return float(error), float(np.linalg.norm(a.sigma0[:3]))
+
+    # Claimed: 20 m decaying over 30 s.
+    error, sigma = pad_alignment(faults.gnss_cold_start(
+        flight, 20.0, np.random.default_rng(1), decay_s=30.0), reported)
+    assert sigma > 15.0 and error < 3.0 * sigma
+    # Unclaimed, but the fixes jump 6 m to and fro while the vehicle stands on the pad.
+    g = flight.gnss
+    ned = earth.geodetic_to_ned(g.lat, g.lon, g.alt, flight.ref)
+    ned[g.t - flight.t0 < 3.0, 0] += 6.0 * (-1.0) ** np.arange(np.sum(g.t - flight.t0 < 3.0))
+    jumpy = dataclasses.replace(flight, gnss=PositionFixes(
+        g.t, *earth.ned_to_geodetic(ned, flight.ref), g.var_ned))
+    _, sigma = pad_alignment(jumpy, CONFIG)
+    assert sigma > np.sqrt(3.0) * 3.0
+    _, sigma = pad_alignment(flight, CONFIG)
+    assert sigma == pytest.approx(np.sqrt(3.0) * CONFIG.initial_sigma_position_m)
 
 
 @pytest.mark.parametrize("yaw_deg", [-120.0, 30.0, 160.0])

@@ -284,8 +284,14 @@ def _align_at_rest(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
                              imu_model.gyro_bias_gm_sigma_si)
     sigma_ba = np.hypot(imu_model.accel_bias_constant_si, imu_model.accel_bias_gm_sigma_si)
     sig_tilt = config.initial_sigma_tilt_deg * DEG
+    # The pad is known only as well as the fixes it is averaged from: their accuracy (a
+    # receiver's first fixes after a cold start claim tens of metres) and their spread
+    # while the vehicle stood still. Their errors are correlated, so they do not average
+    # out.
+    pad = earth.geodetic_to_ned(fixes.lat[at_pad], fixes.lon[at_pad], fixes.alt[at_pad], ref)
+    sigma_pad = np.maximum(np.sqrt(np.median(fixes.var_ned[at_pad], axis=0)), pad.std(axis=0))
     sigma0 = np.r_[
-        [config.initial_sigma_position_m] * 3,
+        np.maximum(config.initial_sigma_position_m, sigma_pad),
         [config.initial_sigma_velocity_m_s] * 3,
         [sig_tilt, sig_tilt, sigma_heading],
         [sigma_ba] * 3,
@@ -473,8 +479,13 @@ def align_in_motion(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
     # The fit's formal sigmas, floored: the model leaves out the horizontal accelerometer
     # bias (it aliases into tilt) and the attitude's small Earth-rate terms.
     sig_tilt_floor = np.hypot(m.accel_bias_constant_si, m.accel_bias_gm_sigma_si) / 9.8
+    # The fit's formal position sigma treats the fixes' errors as independent; they are
+    # not (a receiver's error wanders for minutes), so the start is never known better
+    # than the fix there claims.
+    first = int(np.argmin(np.abs(fixes.t - t_start)))
     sigma0 = np.r_[
-        np.maximum(sig[3:6], config.gnss_sigma_floor_m),
+        np.maximum(sig[3:6], np.maximum(np.sqrt(fixes.var_ned[first]),
+                                        config.gnss_sigma_floor_m)),
         # The fit's velocity is the least certain part (accelerometer bias, neglected
         # rates): never tighter than the configured initial sigma.
         np.maximum(sig[6:9], config.initial_sigma_velocity_m_s),
