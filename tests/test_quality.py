@@ -62,7 +62,7 @@ def test_a_plausibility_finding_is_a_reason(result):
 
 def test_pessimistic_accuracies_are_explained_on_the_console(flight, result):
     good = format_quality(assemble_quality(result))
-    assert not any("look pessimistic" in x for x in good)
+    assert not any("pessimistic" in x for x in good)
     # The receiver claims 5x the noise it has: the windows fall below the band.
     g = flight.gnss
     claims = dataclasses.replace(flight, gnss=PositionFixes(g.t, g.lat, g.lon, g.alt,
@@ -72,7 +72,7 @@ def test_pessimistic_accuracies_are_explained_on_the_console(flight, result):
     assert q["nis"]["fraction_windows_above_band"] == 0.0
     lines = format_quality(q)
     assert any("% below the 99 % band" in x for x in lines)
-    assert any("look pessimistic" in x for x in lines)
+    assert any("pessimistic" in x for x in lines)
 
 
 def test_the_track_finding_of_a_large_turn_on_bias_goes_once_the_filter_estimates_it():

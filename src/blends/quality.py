@@ -196,9 +196,10 @@ def format_quality(quality: dict) -> list[str]:
                      f"{100 * nis['band_probability']:.0f} % band")
         if nis["fraction_windows_below_band"] > 0.5:
             # Harmless for the trajectory, but every sigma in the output is too large.
-            lines.append("    (the fixes agree with the inertial prediction better than their "
-                         "reported accuracy says: the receiver's accuracies look pessimistic, "
-                         "or its errors are correlated in time)")
+            lines.append("    (the fixes agree with the inertial prediction better than the "
+                         "variances the filter gives them, the reported accuracy times "
+                         "filter.gnss_reported_scale or filter.gnss_sigma_*: those look "
+                         "pessimistic, or the fixes' errors are correlated in time)")
     resets = quality["resets"]
     lines.append("  resets: " + (", ".join(f"{r['t']:.1f} s ({r['cause']})" for r in resets)
                                  if resets else "none"))
