@@ -5,7 +5,10 @@
 Per fault and seed: the exit code, the 3-D RMS error of the EKF and of the TFS over the
 whole trajectory written against the truth, as a ratio to the 3-D RMS error of the
 unfaulted fixes in the same span (pass: at most 1.25 with exit 0; a refusal is exit 2
-or 3), the resets and the verdict's first reason. The flights are the simulator's 60 s
+or 3), the same errors in metres once the unfaulted fixes' mean error over the span is
+taken off (a flight's fixes share a slowly varying offset that every method inherits
+and that dominates the ratios; what remains is the navigation's own error), the resets
+and the verdict's first reason. The flights are the simulator's 60 s
 figure-8 with its default sensors (the faults of tests/test_cli_scenarios.py and
 :mod:`blends.data.faults`), or, for the sensor kinds, with one simulator setting changed
 (IMU and GNSS rates, IMU noise, turn-on biases, speed, latency, receiver noise).
@@ -33,6 +36,7 @@ from blends.config import SimulatorConfig  # noqa: E402
 from blends.data import faults  # noqa: E402
 from blends.data.insane import write_insane  # noqa: E402
 from blends.data.simulator import FlightPlan, simulate_flight  # noqa: E402
+from blends.evaluation.trajectory_io import read_trajectory_csv  # noqa: E402
 
 FAULTS = {
     "clean": lambda f: f,
@@ -86,6 +90,18 @@ KINDS = {
 }
 
 
+def own_error_m(flight, out: Path, method: str) -> float:
+    """3-D RMS error of the method over its whole output, less the fixes' mean error."""
+    cols = read_trajectory_csv(out / f"{method}.csv")
+    tr = flight.truth
+    sel = cols["t"] <= tr.t[-1]
+    p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])[sel]
+    p_true = np.column_stack([np.interp(cols["t"][sel], tr.t, tr.p_ned[:, j])
+                              for j in range(3)])
+    offset = faults.fixes_errors(flight, float(cols["t"][0])).mean(axis=0)
+    return float(np.sqrt(np.mean(np.sum((p - p_true - offset) ** 2, axis=1))))
+
+
 def _faulty(name: str, flight, seed: int):
     fault = FAULTS.get(name, lambda f: f)
     if fault.__code__.co_argcount == 2:  # a fault drawn at random
@@ -104,6 +120,7 @@ def run(name: str, seed: int, scratch: Path) -> dict:
     if (out / "summary.json").exists():
         q = json.loads((out / "summary.json").read_text())["quality"]
         row.update(ekf=error_ratio(flight, out), tfs=error_ratio(flight, out, "tfs"),
+                   ekf_m=own_error_m(flight, out, "ekf"), tfs_m=own_error_m(flight, out, "tfs"),
                    resets=len(q["resets"]),
                    reason="" if q["verdict"] == "ok" else q["verdict"][0])
     else:
@@ -117,14 +134,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--faults", default=",".join([*FAULTS, *KINDS]))
     args = parser.parse_args()
-    print("| fault | seed | exit | EKF / fixes RMS | TFS / fixes RMS | resets | reason |")
-    print("|---|---|---|---|---|---|---|")
+    print("| fault | seed | exit | EKF / fixes RMS | TFS / fixes RMS | EKF, offset off [m] | "
+          "TFS, offset off [m] | resets | reason |")
+    print("|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.faults.split(","):
             for seed in range(1, args.seeds + 1):
                 r = run(name, seed, Path(tmp) / f"{len(name)}-{hash(name) & 0xffff}")
-                fig = (f"{r['ekf']:.2f} | {r['tfs']:.2f} | {r['resets']}" if "ekf" in r
-                       else "- | - | -")
+                fig = (f"{r['ekf']:.2f} | {r['tfs']:.2f} | {r['ekf_m']:.2f} | {r['tfs_m']:.2f} | "
+                       f"{r['resets']}" if "ekf" in r else "- | - | - | - | -")
                 print(f"| {name} | {seed} | {r['exit']} | {fig} | {r['reason'][:90]} |",
                       flush=True)
 

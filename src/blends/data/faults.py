@@ -223,9 +223,9 @@ def drop_fixes(flight: Flight, fraction: float, rng: np.random.Generator) -> Fli
                  gnss=flight.gnss.select(rng.random(len(flight.gnss)) >= fraction))
 
 
-def fixes_rms(flight: Flight, t_from: float) -> float:
-    """3-D RMS error of the fixes from ``t_from`` (absolute) against the truth antenna
-    position at the time they report: the yardstick a faulty log's result is held to."""
+def fixes_errors(flight: Flight, t_from: float) -> np.ndarray:
+    """NED errors (N, 3) of the fixes from ``t_from`` (absolute) against the truth antenna
+    position at the time they report."""
     g, tr = flight.gnss, flight.truth
     t = g.t - flight.meta["gnss_latency_s"]
     sel = (t >= t_from) & (t <= tr.t[-1])
@@ -234,4 +234,10 @@ def fixes_rms(flight: Flight, t_from: float) -> float:
     q = np.column_stack([np.interp(t[sel], tr.t, tr.q_nb[:, j]) for j in range(4)])
     q /= np.linalg.norm(q, axis=1)[:, None]
     p_true += quat_to_dcm(q) @ np.asarray(flight.meta["gnss_lever_arm_m"])
-    return float(np.sqrt(np.mean(np.sum((p - p_true) ** 2, axis=1))))
+    return p - p_true
+
+
+def fixes_rms(flight: Flight, t_from: float) -> float:
+    """3-D RMS error of the fixes from ``t_from`` (absolute) against the truth antenna
+    position at the time they report: the yardstick a faulty log's result is held to."""
+    return float(np.sqrt(np.mean(np.sum(fixes_errors(flight, t_from) ** 2, axis=1))))
