@@ -144,3 +144,57 @@ def test_a_heading_glitch_mid_flight_is_reset_with_attitude_realigned(tmp_path):
                                                 cols["sigma_d"]]), axis=1)
         rejected = (t > reset["t"] - sc.config.divergence_reset_after_s) & (t < reset["t"])
         assert np.all(err[rejected] < 3.0 * sigma[rejected]), method
+
+
+def _outage_arg(flight, start, end):
+    return f"{start - flight.t0:.3f}:{end - start:.3f}"
+
+
+def _hidden_manoeuvre():
+    sc = scenarios.hidden_manoeuvre(4)
+    return sc.flight, sc.config, sc.outages[0]
+
+
+def _default_simulator_early_outage():
+    """A default-simulator flight (its own GNSS errors, the default filter configuration)
+    that moves horizontally for a few seconds after take-off and then loses GNSS for 54 s,
+    11 s after take-off: the heading bank has no clear winner when the outage starts."""
+    flight = simulate_flight(FlightPlan("early", 1, 130.0, ("waypoints", "hover")), None, 7)
+    rng = np.random.default_rng(1007)
+    start = flight.t0 + flight.meta["events"]["liftoff"] + rng.uniform(10.0, 25.0)
+    return flight, None, (start, start + rng.uniform(30.0, 60.0))
+
+
+@pytest.mark.parametrize("make", [_hidden_manoeuvre, _default_simulator_early_outage])
+def test_an_outage_while_the_heading_is_unresolved_navigates_or_is_refused(tmp_path, make):
+    """The fixes never resolve the heading before an outage that hides the motion (the
+    mars_36 class): the outputs hold within the fixes' error and the EKF's sigma, or the
+    command exits 3 and says the heading was never resolved (console and summary.json)."""
+    flight, config, (start, end) = make()
+    run, out = tmp_path / "run", tmp_path / "out"
+    write_insane(_log(flight), run)
+    args = ["filter", str(run), "--out", str(out), "--outage", _outage_arg(flight, start, end)]
+    if config is not None:
+        config_file = tmp_path / "filter.json"
+        config_file.write_text(json.dumps({"filter": {
+            "gnss_noise": "fixed", "gnss_sigma_horizontal_m": config.gnss_sigma_horizontal_m,
+            "gnss_sigma_vertical_m": config.gnss_sigma_vertical_m, "gnss_latency_s": 0.0}}))
+        args += ["--config", str(config_file)]
+    res = CliRunner().invoke(cli, args)
+    assert isinstance(res.exception, SystemExit) or res.exception is None, res.exception
+    quality = json.loads((out / "summary.json").read_text())["quality"]
+    if res.exit_code == 0:
+        assert error_ratio(flight, out, "tfs") <= 1.25, res.output
+        cols = read_trajectory_csv(out / "ekf.csv")
+        tr = flight.truth
+        p = np.column_stack([cols["p_n"], cols["p_e"], cols["p_d"]])
+        p_true = np.column_stack([np.interp(cols["t"], tr.t, tr.p_ned[:, j]) for j in range(3)])
+        sigma = np.linalg.norm(np.column_stack([cols["sigma_n"], cols["sigma_e"],
+                                                cols["sigma_d"]]), axis=1)
+        assert np.mean(np.linalg.norm(p - p_true, axis=1) <= 3.0 * sigma) >= 0.95
+        return
+    assert res.exit_code == 3, res.output
+    text = " ".join(res.output.split())
+    assert "NOT TRUSTWORTHY" in text and "the heading was never resolved" in text, res.output
+    assert any("the heading was never resolved" in r for r in quality["verdict"])
+    assert quality["segments"][0]["alignment"]["heading_resolved"] is False

@@ -14,7 +14,13 @@ innovations follow its own covariance (DESIGN.md, "Verdict"):
   edge (innovations twice as large as allowed) is far outside it, and more than
   NIS_MAX_FAR_FRACTION of such windows fails the verdict;
 * a divergence the filter did not resolve, a heading left unknown on a vehicle that
-  moves horizontally, and every non-fatal plausibility finding.
+  moves horizontally, and every non-fatal plausibility finding;
+* a heading never resolved (no motion to align it with, or a bank with no clear winner)
+  on which the solution depends: somewhere (an outage, typically) one radian of heading
+  error moves the position, by the filter's own covariance, farther than the distance
+  that counts as leaving the pad (:func:`blends.navigation.filters.heading_sensitivity`).
+  The error-state filters are linear in the attitude error: a heading tens of degrees
+  off is outside that, and the fixes after such a stretch "resolve" it wrongly.
 """
 
 from __future__ import annotations
@@ -96,6 +102,22 @@ def _segment_entry(n: int, segment, t0: float) -> tuple[dict, list, dict]:
     return entry, windows, q
 
 
+def _heading_matters_unresolved(q: dict) -> bool:
+    sens = q["heading_sensitivity"]
+    return (not q["alignment"]["heading_resolved"]
+            and sens["m_per_rad"] > sens["limit_m_per_rad"])
+
+
+def _heading_reason(n: int, q: dict) -> str:
+    sens = q["heading_sensitivity"]
+    why = q["alignment"]["heading_unresolved_why"]
+    return (f"segment {n}: the heading was never resolved ({why}), yet the solution depends "
+            f"on it: at {sens['t']:.1f} s, after a stretch without fixes, one radian of "
+            f"heading error moves the position {sens['m_per_rad']:.0f} m (more than the "
+            f"{sens['limit_m_per_rad']:.0f} m that count as leaving the pad); the positions "
+            "between the fixes and the attitude cannot be trusted")
+
+
 def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
                      gating_probability: float = 0.9999) -> dict:
     """The ``quality`` object of summary.json (see the module docstring)."""
@@ -122,6 +144,8 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
                 f"segment {n}: the heading is unknown (no horizontal acceleration to align "
                 f"it with) while the fixes move {q['heading_unknown_travel_m']:.0f} m "
                 "horizontally; the inertial solution between the fixes cannot be trusted")
+        elif _heading_matters_unresolved(q):
+            reasons.append(_heading_reason(n, q))
     if fixes["used"] == 0:
         reasons.append("no GNSS fix was used: the trajectory is purely inertial")
     limit = rejection_limit(gating_probability)

@@ -11,6 +11,7 @@ configuration that matches its sensors and the RMS error of its fixes against th
 - :func:`vibration`: airframe vibration several times the configured noise;
 - :func:`gnss_jumps`: the fixes jump 20 m for 5 s;
 - :func:`early_outage`: a 10 s outage right after alignment, the heading still loose;
+- :func:`hidden_manoeuvre`: an outage soon after take-off hides the only horizontal motion;
 - :func:`heading_glitch`: the gyro reports a 90 deg turn that never happened, mid-flight.
 
 IMU drops, clock offsets and unit mistakes live in :mod:`blends.data.faults`.
@@ -238,6 +239,30 @@ def early_outage(seed, duration_s: float = 90.0, outage_s: float = 10.0) -> Scen
                     outages=((start, start + outage_s),))
 
 
+# Segment kinds of the trajectory builder that move the vehicle vertically or not at all.
+_STATIONARY_KINDS = ("rest", "spinup", "takeoff", "hover", "climb", "landing")
+
+
+def hidden_manoeuvre(seed, duration_s: float = 110.0) -> Scenario:
+    """Take-off and hover, one horizontal pattern, hover and landing, with an outage from
+    10-25 s after take-off until 3 s after the pattern ends: the fixes never see the vehicle
+    move before it, so nothing aligns the heading before the motion that depends on it
+    (a real log's outage while the drone manoeuvres; 30-60 s long here)."""
+    rng = np.random.default_rng(seed)
+    pattern = str(rng.choice(_MOTIONS))
+    flight = consistent_flight(duration_s, SCENARIO_CONFIG, rng, motion=f"hover+{pattern}+hover",
+                               initial_yaw_deg=float(rng.uniform(-180.0, 180.0)))
+    moving = [(start, start + length) for kind, start, length in flight.meta["segments"]
+              if kind not in _STATIONARY_KINDS]
+    liftoff = flight.meta["events"]["liftoff"]
+    start = flight.t0 + liftoff + float(rng.uniform(10.0, 25.0))
+    # The trajectory is a smoothing spline over the segments: 3 s covers its spread.
+    end = flight.t0 + max(b for _, b in moving) + 3.0
+    flight = dataclasses.replace(flight, name="hidden_manoeuvre")
+    return Scenario("hidden_manoeuvre", flight, SCENARIO_CONFIG, _fix_rms(flight),
+                    outages=((start, end),), meta={"pattern": pattern})
+
+
 def heading_glitch(seed, duration_s: float = 170.0, angle_deg: float = 90.0,
                    after_liftoff_s: float = 100.0) -> Scenario:
     """The gyro reports a turn of ``angle_deg`` about the body z axis in half a second
@@ -251,4 +276,4 @@ def heading_glitch(seed, duration_s: float = 170.0, angle_deg: float = 90.0,
 
 
 SCENARIOS = {f.__name__: f for f in (carried_start, inflight_start, vibration, gnss_jumps,
-                                     early_outage, heading_glitch)}
+                                     early_outage, hidden_manoeuvre, heading_glitch)}

@@ -42,6 +42,10 @@ class Alignment:
     method: str = "rest"  # "rest" (gravity at rest) or "in_motion" (GNSS-aided)
     window: tuple[float, float] = (0.0, 0.0)  # data the alignment used (absolute times)
     t_aligned: float = 0.0  # end of the data that chose the heading (the bank's window)
+    # False when nothing settled the heading: no horizontal motion to align it with, or a
+    # bank with no clear winner (the motion that would show it hidden by an outage, say).
+    heading_resolved: bool = True
+    heading_unresolved_why: str = ""  # what left it unresolved, for the verdict
 
     def with_heading(self, yaw: float, sigma: float, source: str) -> Alignment:
         """The same alignment with another initial heading (rad) and its sigma."""
@@ -84,12 +88,18 @@ def leave_time(fixes: PositionFixes, t_rest_end: float, distance_m: float = 3.0,
     return float(fixes.t[first]) if first is not None else None
 
 
+def departure_distance(fixes: PositionFixes, distance_m: float = 3.0) -> float:
+    """Horizontal distance that counts as off the pad: ``distance_m`` or four times the
+    fixes' own horizontal sigma, whichever is larger (a noisy receiver fakes no departure)."""
+    sigma_h = np.sqrt(np.median(fixes.var_ned[:, 0] + fixes.var_ned[:, 1]))
+    return float(max(distance_m, 4.0 * sigma_h))
+
+
 def _away_from(fixes: PositionFixes, p_fix: np.ndarray, p_pad: np.ndarray,
                distance_m: float) -> np.ndarray:
-    """Fixes farther than ``distance_m`` or four times their own horizontal sigma from
-    ``p_pad`` (horizontal NED, as ``p_fix``)."""
-    sigma_h = np.sqrt(np.median(fixes.var_ned[:, 0] + fixes.var_ned[:, 1]))
-    return np.linalg.norm(p_fix - p_pad, axis=1) > max(distance_m, 4.0 * sigma_h)
+    """Fixes farther than :func:`departure_distance` from ``p_pad`` (horizontal NED, as
+    ``p_fix``)."""
+    return np.linalg.norm(p_fix - p_pad, axis=1) > departure_distance(fixes, distance_m)
 
 
 def _first_run(flags: np.ndarray, n: int) -> int | None:
@@ -296,7 +306,9 @@ def _align_at_rest(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
                      ref, tuple(config.lever_arm_m),
                      leave_time(fixes, t_rest_end, t_rest_start=t_rest_start),
                      t0=t_rest_start, method="rest", window=(t_rest_start, t_rest_end),
-                     t_aligned=t_rest_end)
+                     t_aligned=t_rest_end, heading_resolved=source != "none",
+                     heading_unresolved_why="" if source != "none" else
+                     "no horizontal motion in the fixes to align it with")
 
 
 # In-motion alignment: fewest fixes in the window, and the window is doubled (twice at
@@ -491,4 +503,7 @@ def align_in_motion(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
     # their own noise, lower when the model leaves more unexplained).
     return Alignment(x0, sigma0, source, float(np.clip(1.0 / rms, 0.0, 1.0)), float("nan"),
                      warnings, roll, pitch, None, None, tuple(config.lever_arm_m), t_start,
-                     t0=t_start, method="in_motion", window=(t_start, t_end), t_aligned=t_end)
+                     t0=t_start, method="in_motion", window=(t_start, t_end), t_aligned=t_end,
+                     heading_resolved=bool(sig[2] <= FALLBACK_MAX_HEADING_SIGMA),
+                     heading_unresolved_why="" if sig[2] <= FALLBACK_MAX_HEADING_SIGMA else
+                     f"the in-motion alignment resolved it only to {sig[2] / DEG:.0f} deg")

@@ -19,10 +19,12 @@ from blends.chisquare import chi2_ppf
 from blends.config import DEG, FilterConfig
 from blends.navigation import earth, rotation
 from blends.navigation.alignment import (
+    MOTION_MAX_HEADING_SIGMA,
     Alignment,
     AlignmentError,
     align,
     align_in_motion,
+    departure_distance,
     find_rest,
     horizontal_travel,
 )
@@ -240,6 +242,26 @@ def imu_gaps(imu: ImuData, limit_s: float) -> list[tuple[float, float]]:
     return [(float(imu.t[i]), float(dt[i])) for i in idx]
 
 
+def heading_sensitivity(records: FilterRecords, min_sigma: float) -> tuple[float, float | None]:
+    """Largest horizontal position change per radian of heading error, and its epoch's time,
+    over the epochs whose heading sigma exceeds ``min_sigma`` (rad); (0.0, None) if none.
+
+    It is the regression of the horizontal position error on the heading error in the
+    filter's own prior covariance, |P_h,psi| / P_psi,psi: small while fixes follow each
+    other, as large as the motion (and drift) since the last fix across an outage. With
+    an unresolved heading it says how far the inertial solution between the fixes can
+    be off: a heading wrong by a radian moves it that far.
+    """
+    P = records.P_prior
+    var_psi = P[:, 8, 8]
+    loose = np.flatnonzero(np.isfinite(var_psi) & (var_psi > min_sigma**2))
+    if loose.size == 0:
+        return 0.0, None
+    per_rad = np.hypot(P[loose, 0, 8], P[loose, 1, 8]) / var_psi[loose]
+    worst = int(np.argmax(per_rad))
+    return float(per_rad[worst]), float(records.t[loose[worst]])
+
+
 def normalized_innovations(records: FilterRecords) -> np.ndarray:
     """NIS of every offered fix (accepted or rejected), NaN elsewhere."""
     nis = np.full(len(records), np.nan)
@@ -302,6 +324,11 @@ class ForwardResult:
     # Horizontal distance the fixes travel while the heading stayed unknown (0: known, or
     # the vehicle never moved, when the heading does not matter to the position).
     heading_unknown_travel_m: float = 0.0
+    # :func:`heading_sensitivity` while the heading sigma is above MOTION_MAX_HEADING_SIGMA
+    # (m/rad, t absolute), and the distance per radian beyond which the heading matters.
+    heading_sensitivity_m_rad: float = 0.0
+    heading_sensitivity_t: float | None = None
+    heading_sensitivity_limit_m: float = 0.0
 
     def quality(self, t_ref: float | None = None) -> dict:
         """JSON-ready verdict material (the ``quality`` object of summary.json).
@@ -328,6 +355,8 @@ class ForwardResult:
                 "window": [float(a.window[0] - t0), float(a.window[1] - t0)],
                 "confidence": float(check.get("accepted_fraction", 1.0)),
                 "heading_source": a.heading_source,
+                "heading_resolved": bool(a.heading_resolved),
+                "heading_unresolved_why": a.heading_unresolved_why,
                 "t_aligned": float(a.t_aligned - t0),
                 "check_window": [float(w - t0) for w in check.get("window", (a.t_aligned,
                                                                                a.t_aligned))],
@@ -343,6 +372,11 @@ class ForwardResult:
                                  for t, d in self.imu_gaps],
             "divergence_unresolved": bool(self.divergence_unresolved),
             "heading_unknown_travel_m": float(self.heading_unknown_travel_m),
+            "heading_sensitivity": {
+                "m_per_rad": float(self.heading_sensitivity_m_rad),
+                "t": (None if self.heading_sensitivity_t is None
+                      else float(self.heading_sensitivity_t - t0)),
+                "limit_m_per_rad": float(self.heading_sensitivity_limit_m)},
             "warnings": list(self.warnings),
         }
 
@@ -415,12 +449,34 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
     # The bank supersedes the closed-form fit, so its quality warning no longer applies.
     out.warnings = [w for w in out.warnings if not w.startswith("heading alignment fit")]
     out.heading_quality = margin
+    # Without a clear winner the bank's best is a guess with the bank's spacing for sigma,
+    # unless the fit or solve it confirms had resolved the heading on its own.
+    out.heading_resolved = bool(margin > BANK_MIN_MARGIN or (
+        source != "bank" and alignment.heading_resolved and sigma <= MOTION_MAX_HEADING_SIGMA))
+    out.heading_unresolved_why = ""
+    if not out.heading_resolved:
+        out.heading_unresolved_why = (f"the heading bank found no clear winner (likelihood "
+                                      f"margin {margin:.1f}, {BANK_MIN_MARGIN:g} needed)")
+        out.warnings.append(f"{out.heading_unresolved_why}: heading not resolved")
+    # A departure first seen after a gap in the fixes happened unseen: the candidates then
+    # differ by where the linearized filters land after the gap (a heading tens of degrees
+    # off is outside their model), which says little about the heading.
+    before = fixes.t[fixes.t < alignment.t_leave]
+    unseen = float(alignment.t_leave - before[-1]) if before.size else 0.0
+    if out.heading_resolved and unseen > OUTAGE_BREAK_S:
+        out.heading_resolved = False
+        out.heading_unresolved_why = (f"the vehicle left the pad unseen, during a "
+                                      f"{unseen:.0f} s gap in the fixes")
+        out.warnings.append(f"{out.heading_unresolved_why}: the heading chosen after it is "
+                            "not resolved")
     out.t_aligned = float(window[-1])
     others = [i for i in np.argsort(scores) if far[i]]
     alternatives = []
     for i in others[:CHECK_ALTERNATIVES]:
         alt = alignment.with_heading(candidates[i][0], half_spacing, "bank")
         alt.t_aligned = out.t_aligned
+        alt.heading_resolved = out.heading_resolved
+        alt.heading_unresolved_why = out.heading_unresolved_why
         alternatives.append(alt)
     return out, alternatives
 
@@ -683,6 +739,7 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     if travel:
         warnings.append(f"the heading stayed unknown while the fixes moved {travel:.0f} m "
                         "horizontally")
+    sensitivity, t_sensitive = heading_sensitivity(records, MOTION_MAX_HEADING_SIGMA)
     unresolved = _divergence_unresolved(records, cfg, alignment.t_aligned)
     if unresolved:
         warnings.append("fixes are still rejected for longer than "
@@ -692,7 +749,10 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
                          noise=noise, config=cfg, resets=resets,
                          divergence_unresolved=unresolved, alignment_check=check,
                          warnings=warnings, diverged=diverged, t_first_imu=float(imu.t[0]),
-                         heading_unknown_travel_m=travel)
+                         heading_unknown_travel_m=travel,
+                         heading_sensitivity_m_rad=sensitivity,
+                         heading_sensitivity_t=t_sensitive,
+                         heading_sensitivity_limit_m=departure_distance(fix_view))
 
 
 def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
