@@ -200,6 +200,10 @@ class FilterConfig:
     divergence_reset_after_s: Positive = 7.0
     max_resets: Annotated[int, Ge(0)] = 5
     nis_window_s: Positive = 10.0  # windowed normalized innovation squared, quality monitor
+    # Fix variances raised by covariance matching of the innovations in the nis_window_s
+    # windows whose NIS is above its 99 % chi-square band (never below the configured or
+    # reported ones), and the forward pass run again with them.
+    adaptive_gnss_noise: bool = False
     initial_heading_deg: float | None = None  # known heading; None aligns in motion
     heading_alignment_window_s: Positive = 30.0  # after the vehicle first leaves the pad
     # candidate headings of the filter bank (0: motion fit only)

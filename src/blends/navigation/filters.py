@@ -305,6 +305,55 @@ def windowed_nis(records: FilterRecords, t_from: float, window_s: float,
     return out
 
 
+# Two-sided probability of the chi-square band a window's NIS is held to before the fix
+# variances in it are raised (the quality object's band).
+ADAPTIVE_NIS_PROBABILITY = 0.99
+ADAPTIVE_MIN_FIXES = 3  # fewest accepted fixes in a window to match covariances over
+ADAPTIVE_PASSES = 3  # forward passes with raised variances, at most
+
+
+def adapted_fix_variances(records: FilterRecords, fixes: PreparedFixes, window_s: float,
+                          skip: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Fix variances raised where the innovations are larger than the filter expects.
+
+    The accepted fixes are grouped in consecutive windows of ``window_s``; when n times a
+    window's mean NIS is above the upper edge of its two-sided chi-square band (3n degrees
+    of freedom, ``ADAPTIVE_NIS_PROBABILITY``), the measurement noise is matched to the
+    innovations (covariance matching): per axis, R_hat = mean(nu^2) - mean(S - R), and
+    every fix's variance in the window is multiplied by max(1, R_hat / mean(R)). A
+    variance never drops below the configured or reported one. Epochs flagged in
+    ``skip`` (a divergence before a reset: the filter is off, not the fixes) are left out.
+    Returns the new variances (same order as ``fixes``) and the windows counted and raised.
+    """
+    var = fixes.var_ned.copy()
+    summary = {"windows": 0, "windows_raised": 0}
+    used = records.has_fix & ~records.rejected & np.isfinite(records.innovation).all(axis=1)
+    if skip is not None:
+        used &= ~skip
+    k = np.flatnonzero(used)
+    if k.size == 0:
+        return var, summary
+    nis = normalized_innovations(records)[k]
+    window = np.floor((records.t[k] - records.t[k[0]]) / window_s).astype(np.int64)
+    fix_index = np.searchsorted(fixes.t, records.t[k])
+    for w in np.unique(window):
+        sel = window == w
+        n = int(np.count_nonzero(sel))
+        if n < ADAPTIVE_MIN_FIXES:
+            continue
+        summary["windows"] += 1
+        if np.sum(nis[sel]) <= chi2_ppf(0.5 * (1.0 + ADAPTIVE_NIS_PROBABILITY), 3 * n):
+            continue
+        rows = fix_index[sel]
+        r = var[rows]
+        predicted = np.diagonal(records.S[k[sel]], axis1=1, axis2=2) - r  # H P- H^T
+        r_hat = np.mean(records.innovation[k[sel]] ** 2, axis=0) - np.mean(predicted, axis=0)
+        factor = np.maximum(1.0, r_hat / np.mean(r, axis=0))
+        var[rows] = r * factor
+        summary["windows_raised"] += 1
+    return var, summary
+
+
 @dataclasses.dataclass
 class ForwardResult:
     records: FilterRecords
@@ -329,6 +378,8 @@ class ForwardResult:
     heading_sensitivity_m_rad: float = 0.0
     heading_sensitivity_t: float | None = None
     heading_sensitivity_limit_m: float = 0.0
+    # windows, fixes_raised, max_sigma_factor of the adaptive GNSS noise (None: off)
+    gnss_noise_adapted: dict | None = None
 
     def quality(self, t_ref: float | None = None) -> dict:
         """JSON-ready verdict material (the ``quality`` object of summary.json).
@@ -371,6 +422,7 @@ class ForwardResult:
             "imu_gaps_bridged": [{"t": float(t - t0), "length_s": float(d)}
                                  for t, d in self.imu_gaps],
             "divergence_unresolved": bool(self.divergence_unresolved),
+            "gnss_noise_adapted": self.gnss_noise_adapted,
             "heading_unknown_travel_m": float(self.heading_unknown_travel_m),
             "heading_sensitivity": {
                 "m_per_rad": float(self.heading_sensitivity_m_rad),
@@ -725,8 +777,30 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     alignment, check = _choose_checked(imu, fixes, epochs, alignment, alternatives, cfg)
     x_start, P_start = _navigate_back(imu, alignment, cfg)
     records, resets, diverged = _run_with_resets(imu, fixes, epochs, x_start, P_start, cfg)
-    gaps = imu_gaps(imu, cfg.max_imu_gap_s)
     warnings = list(noise.warnings)
+    adapted = None
+    if cfg.adaptive_gnss_noise:
+        original = fixes.var_ned
+        # The gate truncates the innovations matched, so one pass under-corrects: again
+        # while a window is still above its band.
+        for _ in range(ADAPTIVE_PASSES):
+            var, step = adapted_fix_variances(records, fixes, cfg.nis_window_s, diverged)
+            adapted = adapted or step
+            if not step["windows_raised"]:
+                break
+            fixes = dataclasses.replace(fixes, var_ned=var)
+            records, resets, diverged = _run_with_resets(imu, fixes, epochs, x_start,
+                                                         P_start, cfg)
+        raised = np.any(fixes.var_ned > original, axis=1)
+        adapted = {"windows": adapted["windows"],
+                   "fixes_raised": int(np.count_nonzero(raised)),
+                   "max_sigma_factor": float(np.sqrt(np.max(fixes.var_ned / original)))}
+        if adapted["fixes_raised"]:
+            warnings.append(
+                f"GNSS fix sigmas raised by covariance matching for {adapted['fixes_raised']} "
+                f"of {fixes.t.size} fixes (windows of {cfg.nis_window_s:g} s, up to "
+                f"{adapted['max_sigma_factor']:.1f}x): the fixes are noisier than reported")
+    gaps = imu_gaps(imu, cfg.max_imu_gap_s)
     long_gaps = [g for g in gaps if g[1] > cfg.imu_bridge_max_s]
     if long_gaps:
         longest = max(g[1] for g in long_gaps)
@@ -752,7 +826,8 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
                          heading_unknown_travel_m=travel,
                          heading_sensitivity_m_rad=sensitivity,
                          heading_sensitivity_t=t_sensitive,
-                         heading_sensitivity_limit_m=departure_distance(fix_view))
+                         heading_sensitivity_limit_m=departure_distance(fix_view),
+                         gnss_noise_adapted=adapted)
 
 
 def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
