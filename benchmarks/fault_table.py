@@ -7,6 +7,7 @@ whole trajectory written against the truth, as a ratio to the fixes' own 3-D RMS
 in the same span (pass: at most 1.25 with exit 0; a refusal is exit 2 or 3), the resets
 and the verdict's first reason. The flights are the simulator's 60 s figure-8 with its
 default sensors (the faults of tests/test_cli_scenarios.py). Prints a Markdown table.
+``--adaptive-gnss-noise`` runs with ``filter.adaptive_gnss_noise`` on.
 """
 
 from __future__ import annotations
@@ -45,12 +46,12 @@ FAULTS = {
 }
 
 
-def run(name: str, seed: int, scratch: Path) -> dict:
+def run(name: str, seed: int, scratch: Path, config_args: tuple[str, ...] = ()) -> dict:
     flight = simulate_flight(FlightPlan("sc", seed, 60.0, ("figure8",)), None, seed)
     run_dir, out = scratch / f"{seed}-run", scratch / f"{seed}-out"
     write_insane(dataclasses.replace(FAULTS[name](flight), truth=None, rtk=None), run_dir)
     res = CliRunner().invoke(cli, ["filter", str(run_dir), "--out", str(out),
-                                   "--methods", "ekf,tfs"])
+                                   "--methods", "ekf,tfs", *config_args])
     row = {"exit": res.exit_code}
     if (out / "summary.json").exists():
         q = json.loads((out / "summary.json").read_text())["quality"]
@@ -67,13 +68,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--faults", default=",".join(FAULTS))
+    parser.add_argument("--adaptive-gnss-noise", action="store_true",
+                        help="filter.adaptive_gnss_noise on")
     args = parser.parse_args()
     print("| fault | seed | exit | EKF / fixes RMS | TFS / fixes RMS | resets | reason |")
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
+        config_args = ()
+        if args.adaptive_gnss_noise:
+            config_file = Path(tmp) / "adaptive.json"
+            config_file.write_text(json.dumps({"filter": {"adaptive_gnss_noise": True}}))
+            config_args = ("--config", str(config_file))
         for name in args.faults.split(","):
             for seed in range(1, args.seeds + 1):
-                r = run(name, seed, Path(tmp) / f"{len(name)}-{hash(name) & 0xffff}")
+                r = run(name, seed, Path(tmp) / f"{len(name)}-{hash(name) & 0xffff}",
+                        config_args)
                 fig = (f"{r['ekf']:.2f} | {r['tfs']:.2f} | {r['resets']}" if "ekf" in r
                        else "- | - | -")
                 print(f"| {name} | {seed} | {r['exit']} | {fig} | {r['reason'][:90]} |",

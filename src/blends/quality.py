@@ -186,7 +186,8 @@ def format_quality(quality: dict) -> list[str]:
     lines = [f"quality: {'ok' if verdict_ok(quality) else 'NOT TRUSTWORTHY'}"]
     al = quality["alignment"]
     if al:
-        lines.append(f"  alignment: {al['method']}, heading from {al['heading_source']}, "
+        lines.append(f"  alignment: {al['method']}, heading from {al['heading_source']}"
+                     f"{'' if al.get('heading_resolved', True) else ' (not resolved)'}, "
                      f"confidence {al['confidence']:.2f}, settled at "
                      f"{al['t_aligned']:.1f} s")
     fx = quality["fixes"]
