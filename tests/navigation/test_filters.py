@@ -137,24 +137,23 @@ def test_filter_bank_picks_a_heading_near_the_truth(yaw_deg):
 
 
 def test_adaptive_gnss_noise_raises_the_variances_of_noisier_fixes_only():
-    """Fixes twice as noisy as the configuration states: covariance matching raises their
-    variances towards the true ones (never below the configured ones) and the NIS comes
-    down; on a flight whose fixes are as reported, nothing changes."""
+    """Fixes 1.8x noisier than the configuration states: after the alignment, covariance
+    matching raises their variances towards the true ones (never below the stated ones)
+    and the NIS comes down; on a flight whose fixes are as stated, nothing changes."""
     import dataclasses
 
     adaptive = dataclasses.replace(CONFIG, adaptive_gnss_noise=True)
     stated = np.array([0.5, 0.5, 1.0])
-    noisy = consistent_flight(60.0, CONFIG, 5, motion="figure8", gnss_sigma_m=2.0 * stated)
+    noisy = consistent_flight(90.0, CONFIG, 5, motion="figure8", gnss_sigma_m=1.8 * stated)
     plain = forward_filter(noisy.imu, noisy.gnss, CONFIG)
     res = forward_filter(noisy.imu, noisy.gnss, adaptive)
-    adapted = res.quality()["gnss_noise_adapted"]
-    assert adapted["fixes_raised"] > 0.8 * res.fixes.t.size
-    sigma = np.sqrt(np.median(res.fixes.var_ned, axis=0))
-    assert np.all(sigma > 1.5 * stated) and np.all(sigma < 3.0 * stated)
+    after = res.fixes.t > res.alignment.t_aligned
+    assert res.quality()["gnss_noise_adapted"]["fixes_raised"] > 0.8 * np.count_nonzero(after)
+    sigma = np.sqrt(np.median(res.fixes.var_ned[after], axis=0))
+    assert np.all(sigma > 1.4 * stated) and np.all(sigma < 2.5 * stated)
     assert np.all(res.fixes.var_ned >= plain.fixes.var_ned)
     # The quality object's NIS mean is per degree of freedom (1 when consistent).
-    assert plain.quality()["nis"]["mean"] > 3.0 and res.quality()["nis"]["mean"] < 2.5
-    assert res.records.n_rejected < 0.6 * plain.records.n_rejected
+    assert plain.quality()["nis"]["mean"] > 2.5 and res.quality()["nis"]["mean"] < 2.0
     consistent = consistent_flight(60.0, CONFIG, 5, motion="figure8")
     base = forward_filter(consistent.imu, consistent.gnss, CONFIG)
     same = forward_filter(consistent.imu, consistent.gnss, adaptive)

@@ -310,24 +310,30 @@ def windowed_nis(records: FilterRecords, t_from: float, window_s: float,
 ADAPTIVE_NIS_PROBABILITY = 0.99
 ADAPTIVE_MIN_FIXES = 3  # fewest accepted fixes in a window to match covariances over
 ADAPTIVE_PASSES = 3  # forward passes with raised variances, at most
+CHI2_1_MEDIAN = 0.454936  # median of the chi-square distribution with 1 degree of freedom
 
 
 def adapted_fix_variances(records: FilterRecords, fixes: PreparedFixes, window_s: float,
-                          skip: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                          t_from: float = -np.inf, skip: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, dict]:
     """Fix variances raised where the innovations are larger than the filter expects.
 
     The accepted fixes are grouped in consecutive windows of ``window_s``; when n times a
     window's mean NIS is above the upper edge of its two-sided chi-square band (3n degrees
     of freedom, ``ADAPTIVE_NIS_PROBABILITY``), the measurement noise is matched to the
-    innovations (covariance matching): per axis, R_hat = mean(nu^2) - mean(S - R), and
-    every fix's variance in the window is multiplied by max(1, R_hat / mean(R)). A
+    innovations (covariance matching, with medians for robustness to outliers): per axis,
+    R_hat = median(nu^2) / CHI2_1_MEDIAN - median(S - R), and every fix's variance in the
+    window is multiplied by max(1, R_hat / median(R)). A
     variance never drops below the configured or reported one. Epochs flagged in
-    ``skip`` (a divergence before a reset: the filter is off, not the fixes) are left out.
+    ``skip`` (a divergence before a reset: the filter is off, not the fixes) and those up
+    to ``t_from`` (the alignment's: a heading still settling makes large innovations
+    that the covariance accounts for only roughly) are left out.
     Returns the new variances (same order as ``fixes``) and the windows counted and raised.
     """
     var = fixes.var_ned.copy()
     summary = {"windows": 0, "windows_raised": 0}
-    used = records.has_fix & ~records.rejected & np.isfinite(records.innovation).all(axis=1)
+    used = (records.has_fix & ~records.rejected & np.isfinite(records.innovation).all(axis=1)
+            & (records.t > t_from))
     if skip is not None:
         used &= ~skip
     k = np.flatnonzero(used)
@@ -347,8 +353,11 @@ def adapted_fix_variances(records: FilterRecords, fixes: PreparedFixes, window_s
         rows = fix_index[sel]
         r = var[rows]
         predicted = np.diagonal(records.S[k[sel]], axis1=1, axis2=2) - r  # H P- H^T
-        r_hat = np.mean(records.innovation[k[sel]] ** 2, axis=0) - np.mean(predicted, axis=0)
-        factor = np.maximum(1.0, r_hat / np.mean(r, axis=0))
+        # Medians, not means: a GNSS jump the gate let through is no receiver noise (the
+        # median of nu^2 / sigma^2 is chi-square(1)'s, CHI2_1_MEDIAN, for Gaussian nu).
+        r_hat = (np.median(records.innovation[k[sel]] ** 2, axis=0) / CHI2_1_MEDIAN
+                 - np.median(predicted, axis=0))
+        factor = np.maximum(1.0, r_hat / np.median(r, axis=0))
         var[rows] = r * factor
         summary["windows_raised"] += 1
     return var, summary
@@ -784,7 +793,8 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
         # The gate truncates the innovations matched, so one pass under-corrects: again
         # while a window is still above its band.
         for _ in range(ADAPTIVE_PASSES):
-            var, step = adapted_fix_variances(records, fixes, cfg.nis_window_s, diverged)
+            var, step = adapted_fix_variances(records, fixes, cfg.nis_window_s,
+                                              alignment.t_aligned, diverged)
             adapted = adapted or step
             if not step["windows_raised"]:
                 break
