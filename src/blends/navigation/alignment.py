@@ -246,6 +246,11 @@ def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
         return at_rest
     # No motion after the rest window shows the heading; the motion before it may (a log
     # or an IMU segment that starts in the air and then hovers, a carried start).
+    # Only where the fixes show the vehicle away from the pad somewhere: a fit whose
+    # window holds no horizontal motion the fixes see (a manoeuvre inside an outage) has
+    # nothing to take the heading from but the drift it does not model.
+    if horizontal_travel(fixes, at_rest.pad) == 0.0:
+        return at_rest
     try:
         moving = align_in_motion(imu, fixes, config)
     except AlignmentError:

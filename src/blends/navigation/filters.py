@@ -27,6 +27,7 @@ from blends.navigation.alignment import (
     departure_distance,
     find_rest,
     horizontal_travel,
+    leave_time,
 )
 from blends.navigation.engine import run_kernel
 from blends.navigation.noise import (
@@ -519,17 +520,6 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
         out.heading_unresolved_why = (f"the heading bank found no clear winner (likelihood "
                                       f"margin {margin:.1f}, {BANK_MIN_MARGIN:g} needed)")
         out.warnings.append(f"{out.heading_unresolved_why}: heading not resolved")
-    # A departure first seen after a gap in the fixes happened unseen: the candidates then
-    # differ by where the linearized filters land after the gap (a heading tens of degrees
-    # off is outside their model), which says little about the heading.
-    before = fixes.t[fixes.t < alignment.t_leave]
-    unseen = float(alignment.t_leave - before[-1]) if before.size else 0.0
-    if out.heading_resolved and unseen > OUTAGE_BREAK_S:
-        out.heading_resolved = False
-        out.heading_unresolved_why = (f"the vehicle left the pad unseen, during a "
-                                      f"{unseen:.0f} s gap in the fixes")
-        out.warnings.append(f"{out.heading_unresolved_why}: the heading chosen after it is "
-                            "not resolved")
     out.t_aligned = float(window[-1])
     others = [i for i in np.argsort(scores) if far[i]]
     alternatives = []
@@ -540,6 +530,38 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
         alt.heading_unresolved_why = out.heading_unresolved_why
         alternatives.append(alt)
     return out, alternatives
+
+
+def _check_departure_seen(alignment: Alignment, fixes: PositionFixes,
+                          rest: np.ndarray | None, window_s: float) -> None:
+    """Mark the heading unresolved when the vehicle left its rest ``rest`` (start, end
+    times) unseen, during a gap of more than OUTAGE_BREAK_S in the fixes, and the fixes
+    after the gap show no horizontal motion (farther than :func:`departure_distance`
+    from the first of them) within ``window_s`` or up to the end of the heading's window.
+
+    The heading then rests on where the fixes find the vehicle after the gap: the bank's
+    candidates differ by where their linearized filters land after it (a heading tens of
+    degrees off is outside their model); that says little about the heading.
+    """
+    if rest is None or not alignment.heading_resolved or alignment.heading_source == "given":
+        return
+    departure = leave_time(fixes, float(rest[1]), t_rest_start=float(rest[0]))
+    if departure is None:
+        return
+    before = fixes.t[fixes.t < departure]
+    unseen = float(departure - before[-1]) if before.size else 0.0
+    # Motion the fixes show after the gap, within the heading's window, resolves it.
+    after = (fixes.t >= departure) & (fixes.t <= max(alignment.t_aligned, departure
+                                                     + window_s))
+    p = earth.geodetic_to_ned(fixes.lat[after], fixes.lon[after], fixes.alt[after],
+                              (fixes.lat[after][0], fixes.lon[after][0], fixes.alt[after][0]))
+    moved = np.max(np.hypot(p[:, 0], p[:, 1])) > departure_distance(fixes)
+    if unseen > OUTAGE_BREAK_S and not moved:
+        alignment.heading_resolved = False
+        alignment.heading_unresolved_why = (f"the vehicle left the pad unseen, during a "
+                                            f"{unseen:.0f} s gap in the fixes")
+        alignment.warnings.append(f"{alignment.heading_unresolved_why}: the heading chosen "
+                                  "after it is not resolved")
 
 
 def check_alignment(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
@@ -784,6 +806,8 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     epochs = record_epochs(fixes.t, imu.t[0], imu.t[-1], cfg.record_interval_s)
     alignment, alternatives = select_heading(imu, fixes, epochs, alignment, cfg)
     alignment, check = _choose_checked(imu, fixes, epochs, alignment, alternatives, cfg)
+    _check_departure_seen(alignment, fix_view, None if rest is None else imu.t[list(rest)],
+                          cfg.heading_alignment_window_s)
     x_start, P_start = _navigate_back(imu, alignment, cfg)
     records, resets, diverged = _run_with_resets(imu, fixes, epochs, x_start, P_start, cfg)
     warnings = list(noise.warnings)
@@ -823,6 +847,9 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     if travel:
         warnings.append(f"the heading stayed unknown while the fixes moved {travel:.0f} m "
                         "horizontally")
+    if not alignment.heading_resolved:
+        warnings.append(f"heading not resolved ({alignment.heading_unresolved_why}): the "
+                        "heading of the attitude written is unreliable, whatever its sigma")
     sensitivity, t_sensitive = heading_sensitivity(records, MOTION_MAX_HEADING_SIGMA)
     unresolved = _divergence_unresolved(records, cfg, alignment.t_aligned)
     if unresolved:
