@@ -246,16 +246,17 @@ def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
         return at_rest
     # No motion after the rest window shows the heading; the motion before it may (a log
     # or an IMU segment that starts in the air and then hovers, a carried start).
-    # Only where the fixes show the vehicle away from the pad somewhere: a fit whose
-    # window holds no horizontal motion the fixes see (a manoeuvre inside an outage) has
-    # nothing to take the heading from but the drift it does not model.
-    if horizontal_travel(fixes, at_rest.pad) == 0.0:
-        return at_rest
     try:
         moving = align_in_motion(imu, fixes, config)
     except AlignmentError:
         return at_rest
     if moving.sigma0[8] > FALLBACK_MAX_HEADING_SIGMA:
+        return at_rest
+    # A gap in the fixes inside the fit's window may hide the motion (a manoeuvre inside
+    # an outage): the fit then takes the heading from where the vehicle reappears, with a
+    # drift it does not model, and its sigma means nothing.
+    inside = fixes.t[(fixes.t >= moving.window[0]) & (fixes.t <= moving.window[1])]
+    if inside.size < 2 or np.max(np.diff(inside)) > FALLBACK_MAX_FIX_GAP_S:
         return at_rest
     moving.warnings.append(
         f"no horizontal motion after the rest at {at_rest.t0 - imu.t[0]:.1f} s to find the "
@@ -324,6 +325,7 @@ MOTION_MAX_HEADING_SIGMA = 10.0 * DEG
 # sigma: a 2-sigma error of 40 deg keeps the small-angle error model within 10 %
 # (1 - sin(x)/x), and the bank and the check that follow refine and verify it.
 FALLBACK_MAX_HEADING_SIGMA = 20.0 * DEG
+FALLBACK_MAX_FIX_GAP_S = 2.0  # ... from a window with no longer gap between its fixes
 _GN_ITERATIONS = 6
 _BIAS_STEP = 1e-4  # rad/s, finite-difference step of the gyro-bias Jacobian
 
