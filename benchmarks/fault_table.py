@@ -13,6 +13,7 @@ figure-8 with its default sensors (the faults of tests/test_cli_scenarios.py and
 :mod:`blends.data.faults`), or, for the sensor kinds, with one simulator setting changed
 (IMU and GNSS rates, IMU noise, turn-on biases, speed, latency, receiver noise).
 Prints a Markdown table.
+``--adaptive-gnss-noise`` runs with ``filter.adaptive_gnss_noise`` on.
 """
 
 from __future__ import annotations
@@ -109,13 +110,13 @@ def _faulty(name: str, flight, seed: int):
     return fault(flight)
 
 
-def run(name: str, seed: int, scratch: Path) -> dict:
+def run(name: str, seed: int, scratch: Path, config_args: tuple[str, ...] = ()) -> dict:
     flight = simulate_flight(FlightPlan("sc", seed, 60.0, ("figure8",)), KINDS.get(name), seed)
     run_dir, out = scratch / f"{seed}-run", scratch / f"{seed}-out"
     write_insane(dataclasses.replace(_faulty(name, flight, seed), truth=None, rtk=None),
                  run_dir)
     res = CliRunner().invoke(cli, ["filter", str(run_dir), "--out", str(out),
-                                   "--methods", "ekf,tfs"])
+                                   "--methods", "ekf,tfs", *config_args])
     row = {"exit": res.exit_code}
     if (out / "summary.json").exists():
         q = json.loads((out / "summary.json").read_text())["quality"]
@@ -133,14 +134,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--faults", default=",".join([*FAULTS, *KINDS]))
+    parser.add_argument("--adaptive-gnss-noise", action="store_true",
+                        help="filter.adaptive_gnss_noise on")
     args = parser.parse_args()
     print("| fault | seed | exit | EKF / fixes RMS | TFS / fixes RMS | EKF, offset off [m] | "
           "TFS, offset off [m] | resets | reason |")
     print("|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
+        config_args = ()
+        if args.adaptive_gnss_noise:
+            config_file = Path(tmp) / "adaptive.json"
+            config_file.write_text(json.dumps({"filter": {"adaptive_gnss_noise": True}}))
+            config_args = ("--config", str(config_file))
         for name in args.faults.split(","):
             for seed in range(1, args.seeds + 1):
-                r = run(name, seed, Path(tmp) / f"{len(name)}-{hash(name) & 0xffff}")
+                r = run(name, seed, Path(tmp) / f"{len(name)}-{hash(name) & 0xffff}",
+                        config_args)
                 fig = (f"{r['ekf']:.2f} | {r['tfs']:.2f} | {r['ekf_m']:.2f} | {r['tfs_m']:.2f} | "
                        f"{r['resets']}" if "ekf" in r else "- | - | - | - | -")
                 print(f"| {name} | {seed} | {r['exit']} | {fig} | {r['reason'][:90]} |",

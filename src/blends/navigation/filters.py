@@ -19,12 +19,15 @@ from blends.chisquare import chi2_ppf
 from blends.config import DEG, FilterConfig
 from blends.navigation import earth, rotation
 from blends.navigation.alignment import (
+    MOTION_MAX_HEADING_SIGMA,
     Alignment,
     AlignmentError,
     align,
     align_in_motion,
+    departure_distance,
     find_rest,
     horizontal_travel,
+    leave_time,
 )
 from blends.navigation.engine import run_kernel
 from blends.navigation.noise import (
@@ -240,6 +243,26 @@ def imu_gaps(imu: ImuData, limit_s: float) -> list[tuple[float, float]]:
     return [(float(imu.t[i]), float(dt[i])) for i in idx]
 
 
+def heading_sensitivity(records: FilterRecords, min_sigma: float) -> tuple[float, float | None]:
+    """Largest horizontal position change per radian of heading error, and its epoch's time,
+    over the epochs whose heading sigma exceeds ``min_sigma`` (rad); (0.0, None) if none.
+
+    It is the regression of the horizontal position error on the heading error in the
+    filter's own prior covariance, |P_h,psi| / P_psi,psi: small while fixes follow each
+    other, as large as the motion (and drift) since the last fix across an outage. With
+    an unresolved heading it says how far the inertial solution between the fixes can
+    be off: a heading wrong by a radian moves it that far.
+    """
+    P = records.P_prior
+    var_psi = P[:, 8, 8]
+    loose = np.flatnonzero(np.isfinite(var_psi) & (var_psi > min_sigma**2))
+    if loose.size == 0:
+        return 0.0, None
+    per_rad = np.hypot(P[loose, 0, 8], P[loose, 1, 8]) / var_psi[loose]
+    worst = int(np.argmax(per_rad))
+    return float(per_rad[worst]), float(records.t[loose[worst]])
+
+
 def normalized_innovations(records: FilterRecords) -> np.ndarray:
     """NIS of every offered fix (accepted or rejected), NaN elsewhere."""
     nis = np.full(len(records), np.nan)
@@ -283,6 +306,64 @@ def windowed_nis(records: FilterRecords, t_from: float, window_s: float,
     return out
 
 
+# Two-sided probability of the chi-square band a window's NIS is held to before the fix
+# variances in it are raised (the quality object's band).
+ADAPTIVE_NIS_PROBABILITY = 0.99
+ADAPTIVE_MIN_FIXES = 3  # fewest accepted fixes in a window to match covariances over
+ADAPTIVE_PASSES = 3  # forward passes with raised variances, at most
+CHI2_1_MEDIAN = 0.454936  # median of the chi-square distribution with 1 degree of freedom
+
+
+def adapted_fix_variances(records: FilterRecords, fixes: PreparedFixes, window_s: float,
+                          t_from: float = -np.inf, skip: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, dict]:
+    """Fix variances raised where the innovations are larger than the filter expects.
+
+    The accepted fixes are grouped in consecutive windows of ``window_s``; when n times a
+    window's mean NIS is above the upper edge of its two-sided chi-square band (3n degrees
+    of freedom, ``ADAPTIVE_NIS_PROBABILITY``), the measurement noise is matched to the
+    innovations (covariance matching, with medians for robustness to outliers): per axis,
+    R_hat = median(nu^2) / CHI2_1_MEDIAN - median(S - R), and every fix's variance in the
+    window is multiplied by max(1, R_hat / median(R)). A
+    variance never drops below the configured or reported one. Epochs flagged in
+    ``skip`` (a divergence before a reset: the filter is off, not the fixes) and those up
+    to ``t_from`` (the alignment's: a heading still settling makes large innovations
+    that the covariance accounts for only roughly) are left out.
+    Returns the new variances (same order as ``fixes``) and the windows counted and raised.
+    """
+    var = fixes.var_ned.copy()
+    summary = {"windows": 0, "windows_raised": 0}
+    used = (records.has_fix & ~records.rejected & np.isfinite(records.innovation).all(axis=1)
+            & (records.t > t_from))
+    if skip is not None:
+        used &= ~skip
+    k = np.flatnonzero(used)
+    if k.size == 0:
+        return var, summary
+    nis = normalized_innovations(records)[k]
+    window = np.floor((records.t[k] - records.t[k[0]]) / window_s).astype(np.int64)
+    fix_index = np.searchsorted(fixes.t, records.t[k])
+    for w in np.unique(window):
+        sel = window == w
+        n = int(np.count_nonzero(sel))
+        if n < ADAPTIVE_MIN_FIXES:
+            continue
+        summary["windows"] += 1
+        if np.sum(nis[sel]) <= chi2_ppf(0.5 * (1.0 + ADAPTIVE_NIS_PROBABILITY), 3 * n):
+            continue
+        rows = fix_index[sel]
+        r = var[rows]
+        predicted = np.diagonal(records.S[k[sel]], axis1=1, axis2=2) - r  # H P- H^T
+        # Medians, not means: a GNSS jump the gate let through is no receiver noise (the
+        # median of nu^2 / sigma^2 is chi-square(1)'s, CHI2_1_MEDIAN, for Gaussian nu).
+        r_hat = (np.median(records.innovation[k[sel]] ** 2, axis=0) / CHI2_1_MEDIAN
+                 - np.median(predicted, axis=0))
+        factor = np.maximum(1.0, r_hat / np.median(r, axis=0))
+        var[rows] = r * factor
+        summary["windows_raised"] += 1
+    return var, summary
+
+
 @dataclasses.dataclass
 class ForwardResult:
     records: FilterRecords
@@ -302,6 +383,13 @@ class ForwardResult:
     # Horizontal distance the fixes travel while the heading stayed unknown (0: known, or
     # the vehicle never moved, when the heading does not matter to the position).
     heading_unknown_travel_m: float = 0.0
+    # :func:`heading_sensitivity` while the heading sigma is above MOTION_MAX_HEADING_SIGMA
+    # (m/rad, t absolute), and the distance per radian beyond which the heading matters.
+    heading_sensitivity_m_rad: float = 0.0
+    heading_sensitivity_t: float | None = None
+    heading_sensitivity_limit_m: float = 0.0
+    # windows, fixes_raised, max_sigma_factor of the adaptive GNSS noise (None: off)
+    gnss_noise_adapted: dict | None = None
 
     def quality(self, t_ref: float | None = None) -> dict:
         """JSON-ready verdict material (the ``quality`` object of summary.json).
@@ -328,6 +416,8 @@ class ForwardResult:
                 "window": [float(a.window[0] - t0), float(a.window[1] - t0)],
                 "confidence": float(check.get("accepted_fraction", 1.0)),
                 "heading_source": a.heading_source,
+                "heading_resolved": bool(a.heading_resolved),
+                "heading_unresolved_why": a.heading_unresolved_why,
                 "t_aligned": float(a.t_aligned - t0),
                 "check_window": [float(w - t0) for w in check.get("window", (a.t_aligned,
                                                                                a.t_aligned))],
@@ -342,7 +432,13 @@ class ForwardResult:
             "imu_gaps_bridged": [{"t": float(t - t0), "length_s": float(d)}
                                  for t, d in self.imu_gaps],
             "divergence_unresolved": bool(self.divergence_unresolved),
+            "gnss_noise_adapted": self.gnss_noise_adapted,
             "heading_unknown_travel_m": float(self.heading_unknown_travel_m),
+            "heading_sensitivity": {
+                "m_per_rad": float(self.heading_sensitivity_m_rad),
+                "t": (None if self.heading_sensitivity_t is None
+                      else float(self.heading_sensitivity_t - t0)),
+                "limit_m_per_rad": float(self.heading_sensitivity_limit_m)},
             "warnings": list(self.warnings),
         }
 
@@ -415,14 +511,57 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
     # The bank supersedes the closed-form fit, so its quality warning no longer applies.
     out.warnings = [w for w in out.warnings if not w.startswith("heading alignment fit")]
     out.heading_quality = margin
+    # Without a clear winner the bank's best is a guess with the bank's spacing for sigma,
+    # unless the fit or solve it confirms had resolved the heading on its own.
+    out.heading_resolved = bool(margin > BANK_MIN_MARGIN or (
+        source != "bank" and alignment.heading_resolved and sigma <= MOTION_MAX_HEADING_SIGMA))
+    out.heading_unresolved_why = ""
+    if not out.heading_resolved:
+        out.heading_unresolved_why = (f"the heading bank found no clear winner (likelihood "
+                                      f"margin {margin:.1f}, {BANK_MIN_MARGIN:g} needed)")
+        out.warnings.append(f"{out.heading_unresolved_why}: heading not resolved")
     out.t_aligned = float(window[-1])
     others = [i for i in np.argsort(scores) if far[i]]
     alternatives = []
     for i in others[:CHECK_ALTERNATIVES]:
         alt = alignment.with_heading(candidates[i][0], half_spacing, "bank")
         alt.t_aligned = out.t_aligned
+        alt.heading_resolved = out.heading_resolved
+        alt.heading_unresolved_why = out.heading_unresolved_why
         alternatives.append(alt)
     return out, alternatives
+
+
+def _check_departure_seen(alignment: Alignment, fixes: PositionFixes,
+                          rest: np.ndarray | None, window_s: float) -> None:
+    """Mark the heading unresolved when the vehicle left its rest ``rest`` (start, end
+    times) unseen, during a gap of more than OUTAGE_BREAK_S in the fixes, and the fixes
+    after the gap show no horizontal motion (farther than :func:`departure_distance`
+    from the first of them) within ``window_s`` or up to the end of the heading's window.
+
+    The heading then rests on where the fixes find the vehicle after the gap: the bank's
+    candidates differ by where their linearized filters land after it (a heading tens of
+    degrees off is outside their model); that says little about the heading.
+    """
+    if rest is None or not alignment.heading_resolved or alignment.heading_source == "given":
+        return
+    departure = leave_time(fixes, float(rest[1]), t_rest_start=float(rest[0]))
+    if departure is None:
+        return
+    before = fixes.t[fixes.t < departure]
+    unseen = float(departure - before[-1]) if before.size else 0.0
+    # Motion the fixes show after the gap, within the heading's window, resolves it.
+    after = (fixes.t >= departure) & (fixes.t <= max(alignment.t_aligned, departure
+                                                     + window_s))
+    p = earth.geodetic_to_ned(fixes.lat[after], fixes.lon[after], fixes.alt[after],
+                              (fixes.lat[after][0], fixes.lon[after][0], fixes.alt[after][0]))
+    moved = np.max(np.hypot(p[:, 0], p[:, 1])) > departure_distance(fixes)
+    if unseen > OUTAGE_BREAK_S and not moved:
+        alignment.heading_resolved = False
+        alignment.heading_unresolved_why = (f"the vehicle left the pad unseen, during a "
+                                            f"{unseen:.0f} s gap in the fixes")
+        alignment.warnings.append(f"{alignment.heading_unresolved_why}: the heading chosen "
+                                  "after it is not resolved")
 
 
 def check_alignment(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
@@ -667,10 +806,35 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     epochs = record_epochs(fixes.t, imu.t[0], imu.t[-1], cfg.record_interval_s)
     alignment, alternatives = select_heading(imu, fixes, epochs, alignment, cfg)
     alignment, check = _choose_checked(imu, fixes, epochs, alignment, alternatives, cfg)
+    _check_departure_seen(alignment, fix_view, None if rest is None else imu.t[list(rest)],
+                          cfg.heading_alignment_window_s)
     x_start, P_start = _navigate_back(imu, alignment, cfg)
     records, resets, diverged = _run_with_resets(imu, fixes, epochs, x_start, P_start, cfg)
-    gaps = imu_gaps(imu, cfg.max_imu_gap_s)
     warnings = list(noise.warnings)
+    adapted = None
+    if cfg.adaptive_gnss_noise:
+        original = fixes.var_ned
+        # The gate truncates the innovations matched, so one pass under-corrects: again
+        # while a window is still above its band.
+        for _ in range(ADAPTIVE_PASSES):
+            var, step = adapted_fix_variances(records, fixes, cfg.nis_window_s,
+                                              alignment.t_aligned, diverged)
+            adapted = adapted or step
+            if not step["windows_raised"]:
+                break
+            fixes = dataclasses.replace(fixes, var_ned=var)
+            records, resets, diverged = _run_with_resets(imu, fixes, epochs, x_start,
+                                                         P_start, cfg)
+        raised = np.any(fixes.var_ned > original, axis=1)
+        adapted = {"windows": adapted["windows"],
+                   "fixes_raised": int(np.count_nonzero(raised)),
+                   "max_sigma_factor": float(np.sqrt(np.max(fixes.var_ned / original)))}
+        if adapted["fixes_raised"]:
+            warnings.append(
+                f"GNSS fix sigmas raised by covariance matching for {adapted['fixes_raised']} "
+                f"of {fixes.t.size} fixes (windows of {cfg.nis_window_s:g} s, up to "
+                f"{adapted['max_sigma_factor']:.1f}x): the fixes are noisier than reported")
+    gaps = imu_gaps(imu, cfg.max_imu_gap_s)
     long_gaps = [g for g in gaps if g[1] > cfg.imu_bridge_max_s]
     if long_gaps:
         longest = max(g[1] for g in long_gaps)
@@ -683,6 +847,10 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     if travel:
         warnings.append(f"the heading stayed unknown while the fixes moved {travel:.0f} m "
                         "horizontally")
+    if not alignment.heading_resolved:
+        warnings.append(f"heading not resolved ({alignment.heading_unresolved_why}): the "
+                        "heading of the attitude written is unreliable, whatever its sigma")
+    sensitivity, t_sensitive = heading_sensitivity(records, MOTION_MAX_HEADING_SIGMA)
     unresolved = _divergence_unresolved(records, cfg, alignment.t_aligned)
     if unresolved:
         warnings.append("fixes are still rejected for longer than "
@@ -692,7 +860,11 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
                          noise=noise, config=cfg, resets=resets,
                          divergence_unresolved=unresolved, alignment_check=check,
                          warnings=warnings, diverged=diverged, t_first_imu=float(imu.t[0]),
-                         heading_unknown_travel_m=travel)
+                         heading_unknown_travel_m=travel,
+                         heading_sensitivity_m_rad=sensitivity,
+                         heading_sensitivity_t=t_sensitive,
+                         heading_sensitivity_limit_m=departure_distance(fix_view),
+                         gnss_noise_adapted=adapted)
 
 
 def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
