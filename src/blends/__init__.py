@@ -34,6 +34,14 @@ Error state, 15, in the seed paper's order
     ``R_nb_true = Exp(psi) @ R_nb_est``. ``boxminus(x1, x2)`` is the inverse:
     ``boxplus(x2, boxminus(x1, x2)) == x1``.
 
+GNSS error states, optional (``filter.gnss_error_state: gauss_markov``, default off)
+    3 more error states after the 15: the GNSS position error b (NED, m), first-order
+    Gauss-Markov, with its estimate as 3 more nominal values after the 16 (19 / 18 in
+    all); additive in boxplus/boxminus. The fix is antenna position + b + white noise.
+    The filters and smoothers carry 18 states; every output (trajectories, CSV columns
+    ``gnss_error_*``, summary.json ``gnss_error``) sees the 15 navigation states and b
+    apart (:mod:`blends.navigation.gnss_error`).
+
 IMU measurement model
     gyro = w_ib_b + bg + noise, accel = f_ib_b + ba + noise (specific force, FRD).
 """

@@ -23,11 +23,17 @@ def cli() -> None:
     """BLENDS: post-processing INS/GNSS navigation with EKF, TFS, RTSS and learned smoothing."""
 
 
-def _load_config(path):
+def _load_config(path, blends: bool = False):
+    """The configuration; ``blends``: the command runs BLENDS, which refuses some bases."""
     from blends.config import Config, ConfigError
 
     try:
-        return Config.from_file(path) if path else Config()
+        config = Config.from_file(path) if path else Config()
+        if blends:
+            from blends.learning.samples import require_navigation_base
+
+            require_navigation_base(config.filter)
+        return config
     except ConfigError as exc:
         raise UserError(str(exc)) from exc
 
@@ -216,7 +222,7 @@ def batch_command(root, out_dir, jobs, scheduler, methods, model_dir, config_fil
     from blends.data.validation import InputFormatError
 
     console = Console(stderr=True)
-    config = _load_config(config_file)
+    config = _load_config(config_file, blends=model_dir is not None)
     wanted = _parse_methods(methods)
     try:
         with _batch_progress(console) as progress:
@@ -389,7 +395,7 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
-    config = _load_config(config_file)
+    config = _load_config(config_file, blends=True)
     _check_out(model_dir, data_dir, overwrite=overwrite)
     # torch: only once the options are right
     from blends.experiment import train_campaign, training_lines
@@ -438,7 +444,7 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate, 
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
-    config = _load_config(config_file)
+    config = _load_config(config_file, blends=True)
     _check_out(out_dir, run_dir)
     differing = filter_config_mismatch(model_dir, config.filter)
     if differing and not any_filter_config:
@@ -508,7 +514,7 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
-    config = _load_config(config_file)
+    config = _load_config(config_file, blends=model_dir is not None)
     _check_out(report_dir, data_dir)
     try:
         model = load_model(model_dir) if model_dir else None
@@ -575,7 +581,7 @@ def demo_command(out_dir, seed, quick, config_file):
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
-    config = _load_config(config_file)
+    config = _load_config(config_file, blends=True)
     with StageProgress(console, "demo") as progress:
         result = run_demo(out_dir, config, seed=seed, quick=quick, progress=progress,
                           epoch_progress=_epoch_printer(console))

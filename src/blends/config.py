@@ -176,6 +176,17 @@ class FilterConfig:
     gnss_sigma_horizontal_m: Positive = 1.5
     gnss_sigma_vertical_m: Positive = 3.0
     gnss_sigma_floor_m: NonNegative = 0.3
+    # The fix error's slowly varying part (atmosphere, orbits, geometry) as 3 more states,
+    # first-order Gauss-Markov with these steady-state sigmas per axis and correlation time;
+    # "off" (the seed paper's protocol) treats the fix error as white. Defaults: a standard
+    # single-frequency receiver, u-blox M8's 2.5 m CEP (GPS) as a per-axis sigma
+    # (CEP / 1.177); vertical from the GPS SPS Performance Standard's 95 % figures
+    # (15 m vertical vs 9 m horizontal: per-axis sigma ratio 2.08); 30 min, the correlation
+    # time of the residual ionosphere, troposphere and ephemeris errors (Groves 2013, 9.3).
+    gnss_error_state: Annotated[str, OneOf(("off", "gauss_markov"))] = "off"
+    gnss_error_sigma_horizontal_m: Positive = 2.1
+    gnss_error_sigma_vertical_m: Positive = 4.4
+    gnss_error_tau_s: Positive = 1800.0
     # Defaults of the INSANE PX4 platform: EKF2_GPS_DELAY 110 ms, and the antenna 0.21 m
     # above the IMU as the dataset authors assume (insane-format.md 4.1, 2.8).
     gnss_latency_s: NonNegative = 0.11
@@ -218,6 +229,14 @@ class FilterConfig:
     # IMU gaps up to this long are bridged inside the filters; a longer gap splits the
     # flight into segments, each aligned and smoothed on its own.
     imu_bridge_max_s: Positive = 1.0
+
+    @property
+    def gnss_error_si(self) -> tuple[float, float, float, float] | None:
+        """(sigma_n, sigma_e, sigma_d, tau) of the GNSS error states in SI; None when off."""
+        if self.gnss_error_state == "off":
+            return None
+        h, v = self.gnss_error_sigma_horizontal_m, self.gnss_error_sigma_vertical_m
+        return (h, h, v, self.gnss_error_tau_s)
 
     @property
     def gating_threshold(self) -> float:

@@ -18,6 +18,7 @@ from blends.data.flight import Flight
 from blends.data.plausibility import Finding, require_plausible
 from blends.evaluation.separation import forward_backward_separation, separation_summary
 from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
+from blends.navigation import gnss_error
 from blends.navigation.records import Trajectory
 from blends.outputs import output_set
 from blends.pipeline import ClassicalResult, run_classical, warm_up_kernels
@@ -49,6 +50,9 @@ def flight_summary(flight: Flight, classical: ClassicalResult, timings: dict[str
                "imu_gaps": forward.imu_gaps, "config": to_dict(config.filter),
                "quality": assemble_quality(classical, list(findings),
                                            config.filter.gating_probability)}
+    estimated = gnss_error.summary(classical.trajectories)
+    if estimated is not None:
+        summary["gnss_error"] = estimated
     if metrics is not None:
         summary["metrics"] = metrics
     return summary

@@ -16,6 +16,7 @@ import numpy as np
 from blends.config import FilterConfig
 from blends.data.flight import Flight
 from blends.data.runs import flight_filter_config
+from blends.navigation import gnss_error
 from blends.navigation.alignment import AlignmentError
 from blends.navigation.filters import (
     ForwardResult,
@@ -109,9 +110,11 @@ def _concat_trajectories(parts: Sequence[Trajectory]) -> Trajectory:
     meta = dict(parts[0].meta)
     if "rejected_fixes" in meta:
         meta["rejected_fixes"] = sum(p.meta["rejected_fixes"] for p in parts)
+    extra = {name: np.concatenate([getattr(p, name) for p in parts])
+             for name in ("gnss_error", "gnss_error_sigma") if getattr(parts[0], name) is not None}
     return Trajectory(parts[0].method, np.concatenate([p.t for p in parts]),
                       np.concatenate([p.x for p in parts]), np.concatenate([p.P for p in parts]),
-                      meta=meta)
+                      meta=meta, **extra)
 
 
 def ekf_trajectory(forward: FilterRecords) -> Trajectory:
@@ -216,7 +219,9 @@ def _run_segment(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
         start = time.perf_counter()
         trajectories["rtss"] = rtss(forward.records)
         timings["rtss"] = time.perf_counter() - start
-    trajectories = {m: trajectories[m] for m in CLASSICAL_METHODS if m in methods}
+    # With the GNSS error states, every output sees the navigation states and b apart.
+    trajectories = {m: gnss_error.navigation_part(trajectories[m])
+                    for m in CLASSICAL_METHODS if m in methods}
     return forward, backward, trajectories, timings
 
 

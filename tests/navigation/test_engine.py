@@ -57,13 +57,14 @@ def test_gate_rejects_outlier_and_leaves_state_unchanged():
     np.testing.assert_array_equal(dx, 0.0)
 
 
-def test_compiled_kernel_equals_numpy_twin(tmp_path):
-    compiled = scenario_records()
+@pytest.mark.parametrize("gnss_error_state", ["off", "gauss_markov"])
+def test_compiled_kernel_equals_numpy_twin(tmp_path, gnss_error_state):
+    compiled = scenario_records(gnss_error_state)
     out = tmp_path / "twin.npz"
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     here = Path(__file__).parent
-    subprocess.run([sys.executable, str(here / "twin_scenario.py"), str(out)], check=True,
-                   env=env, cwd=here, timeout=600)
+    subprocess.run([sys.executable, str(here / "twin_scenario.py"), str(out), gnss_error_state],
+                   check=True, env=env, cwd=here, timeout=600)
     plain = np.load(out)
     # Rounding differs (fused multiply-adds, summation order); the backward filter's
     # diffuse start amplifies it to about 1e-8 in its early epochs.

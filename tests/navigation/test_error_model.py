@@ -24,7 +24,7 @@ def _linear_transition(x0, t, gyro, accel, epochs, cov_rate_hz):
                      np.eye(15) * 1e-12, np.zeros(3), np.array([0.0, 0.0, 0.0, HUGE_TAU, 0.0,
                                                                 HUGE_TAU]),
                      1e9, 1.0 / cov_rate_hz, np.full(15, np.inf),
-                     np.zeros((t.size, 2)), np.inf)
+                     np.zeros((t.size, 2)), np.inf, np.ones(4))
     phi_total = np.eye(15)
     for phi in out[6]:
         phi_total = phi @ phi_total
@@ -71,7 +71,7 @@ def test_covariance_at_lower_rate_agrees_with_per_sample():
                           np.diag(np.r_[[1.0] * 3, [0.1] * 3, [1e-3] * 3, [1e-3] * 3,
                                         [1e-7] * 3]),
                           np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf),
-                          np.zeros((t.size, 2)), np.inf)[2]
+                          np.zeros((t.size, 2)), np.inf, np.ones(4))[2]
 
     per_sample = run(1000.0)
     low_rate = run(25.0)

@@ -29,7 +29,7 @@ from blends.navigation.error_model import (
 )
 from blends.navigation.measurements import gnss_position_residual
 from blends.navigation.mechanization import strapdown_into, strapdown_step
-from blends.navigation.smoother_kernels import boxminus1, rtss_kernel, tfs_kernel
+from blends.navigation.smoother_kernels import boxminus1, rtss_kernel, size_token, tfs_kernel
 from blends.navigation.state import boxminus, boxplus, make_state
 
 
@@ -125,7 +125,7 @@ def _kernel_priors(t, gyro, accel, x0, epochs, rate):
     return run_kernel(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
                       np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15), P0,
                       np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf),
-                      np.zeros((t.size, 2)), np.inf)
+                      np.zeros((t.size, 2)), np.inf, np.ones(4))
 
 
 def test_default_and_record_rate_covariance_agree_with_per_sample():
@@ -145,27 +145,31 @@ def test_default_and_record_rate_covariance_agree_with_per_sample():
 
 # --- smoothers ------------------------------------------------------------------------------
 
-TFS_ARGS = ("f_x_post", "f_dx_post", "f_P_post", "b_x_prior", "b_dx_prior", "b_P_prior")
+TFS_ARGS = ("f_x_post", "f_dx_post", "f_P_post", "b_x_prior", "b_dx_prior", "b_P_prior",
+            "b_prior_info")
 RTSS_ARGS = ("f_x_post", "f_dx_post", "f_x_prior", "f_dx_prior", "f_P_post", "f_P_prior",
              "f_Phi")
 
 
-@pytest.fixture(scope="module")
-def chain():
-    """Forward and backward records of a 40 s flight with an outage (closed loop)."""
-    fwd, bwd = noisy_chain(40.0, 21, ((15.0, 25.0),))
+@pytest.fixture(scope="module", params=["off", "gauss_markov"])
+def chain(request):
+    """Forward and backward records of a 40 s flight with an outage (closed loop), on the
+    15 states and on 18 with the GNSS error states."""
+    fwd, bwd = noisy_chain(40.0, 21, ((15.0, 25.0),), request.param)
     return fwd.records, bwd
 
 
 def _record_arrays(fwd, bwd):
     return {f"f_{k}": getattr(fwd, k) for k in ("x_prior", "dx_prior", "P_prior", "x_post",
                                                  "dx_post", "P_post", "Phi")} | {
-        f"b_{k}": getattr(bwd, k) for k in ("x_prior", "dx_prior", "P_prior")}
+        f"b_{k}": getattr(bwd, k) for k in ("x_prior", "dx_prior", "P_prior")} | {
+        "b_prior_info": smoothers._prior_information(bwd, fwd.P_post.shape[-1])}
 
 
 def _run_kernels(arrays):
     x_t, P_t, status_t, _ = tfs_kernel(*(arrays[k] for k in TFS_ARGS))
-    x_r, P_r, status_r, _ = rtss_kernel(*(arrays[k] for k in RTSS_ARGS))
+    x_r, P_r, status_r, _ = rtss_kernel(*(arrays[k] for k in RTSS_ARGS),
+                                        size_token(arrays["f_P_post"].shape[-1]))
     assert status_t == 0 and status_r == 0
     return {"tfs_x": x_t, "tfs_P": P_t, "rtss_x": x_r, "rtss_P": P_r}
 

@@ -14,8 +14,9 @@ from blends.navigation.filters import backward_filter, forward_filter
 from blends.navigation.sensors import ImuData, PositionFixes
 
 
-def noisy_chain(seconds, seed, outages):
-    """Forward result and backward records on a synthesized flight with MEMS-like noise."""
+def noisy_chain(seconds, seed, outages, gnss_error_state="off"):
+    """Forward result and backward records on a synthesized flight with MEMS-like noise
+    (with ``gnss_error_state`` "gauss_markov": the 18-state filters)."""
     rng = np.random.default_rng(seed)
     t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, int(seconds * 200))])
     _, gyro, accel, (lat, lon, h, _, _) = synthesize(t)
@@ -28,18 +29,18 @@ def noisy_chain(seconds, seed, outages):
     glat, glon, gh = earth.ned_to_geodetic(ned, ref)
     fixes = PositionFixes(tg, glat, glon, gh, np.full((tg.size, 3), 0.25))
     config = FilterConfig(initial_heading_deg=0.0, static_duration_s=0.5, gnss_latency_s=0.0,
-                          lever_arm_m=(0.0, 0.0, 0.0))
+                          lever_arm_m=(0.0, 0.0, 0.0), gnss_error_state=gnss_error_state)
     imu = ImuData(t, gyro, accel)
     fwd = forward_filter(imu, fixes, config, outages=outages)
     return fwd, backward_filter(imu, fwd, config)
 
 
-def scenario_records():
-    fwd, bwd = noisy_chain(12.0, 11, ((5.0, 7.0),))
+def scenario_records(gnss_error_state="off"):
+    fwd, bwd = noisy_chain(12.0, 11, ((5.0, 7.0),), gnss_error_state)
     return {f"f_{k}": getattr(fwd.records, k) for k in ("x_prior", "x_post", "P_post", "Phi",
                                                          "Qd", "innovation")} | {
         f"b_{k}": getattr(bwd, k) for k in ("x_prior", "dx_prior", "P_prior")}
 
 
 if __name__ == "__main__":
-    np.savez(sys.argv[1], **scenario_records())
+    np.savez(sys.argv[1], **scenario_records(*sys.argv[2:]))

@@ -11,6 +11,10 @@ One file per method, header exactly :data:`HEADER`, one row per trajectory epoch
     roll, pitch, yaw  z-y-x Euler angles of R_nb in degrees, yaw in (-180, 180]
     sigma_n/e/d       sqrt of the position-covariance diagonal [m]
 
+With ``filter.gnss_error_state`` on, six columns follow (:data:`GNSS_ERROR_COLUMNS`): the
+estimated GNSS position error gnss_error_n/e/d [m, NED] (fix = antenna + error) and its
+sigma sigma_gnss_error_n/e/d [m].
+
 Fields are separated by ", " like the header. Non-finite values are written as ``nan``.
 """
 
@@ -34,8 +38,11 @@ from blends.navigation.rotation import dcm_to_euler, quat_to_dcm
 HEADER = ("t, lat, lon, alt, p_n, p_e, p_d, v_n, v_e, v_d, roll, pitch, yaw, "
           "sigma_n, sigma_e, sigma_d")
 COLUMNS = tuple(HEADER.split(", "))
+GNSS_ERROR_COLUMNS = ("gnss_error_n", "gnss_error_e", "gnss_error_d", "sigma_gnss_error_n",
+                      "sigma_gnss_error_e", "sigma_gnss_error_d")
 # Decimals of every column but t (t uses repr for exact round trip).
 DECIMALS = (10, 10, 4, 4, 4, 4, 5, 5, 5, 6, 6, 6, 6, 6, 6)
+GNSS_ERROR_DECIMALS = (4,) * len(GNSS_ERROR_COLUMNS)
 _ROW_FORMAT = ", ".join(f"%.{d}f" for d in DECIMALS)
 # Rows formatted at once: bounds the text buffers (about 200 bytes a row).
 FORMAT_BLOCK = 50_000
@@ -92,13 +99,18 @@ def trajectory_columns(trajectory: Trajectory, ref: Sequence[float]) -> dict[str
     cols = [t, np.degrees(x[:, st.LAT]), np.degrees(x[:, st.LON]), x[:, st.H],
             p[:, 0], p[:, 1], p[:, 2], x[:, 3], x[:, 4], x[:, 5],
             np.degrees(roll), np.degrees(pitch), np.degrees(yaw), *np.sqrt(var).T]
-    return dict(zip(COLUMNS, cols, strict=True))
+    out = dict(zip(COLUMNS, cols, strict=True))
+    if trajectory.gnss_error is not None:
+        extra = [*np.asarray(trajectory.gnss_error, dtype=np.float64).T,
+                 *np.asarray(trajectory.gnss_error_sigma, dtype=np.float64).T]
+        out.update(zip(GNSS_ERROR_COLUMNS, extra, strict=True))
+    return out
 
 
-def _format_rows_python(t: np.ndarray, body: np.ndarray) -> bytes:
+def _format_rows_python(t: np.ndarray, body: np.ndarray, decimals=DECIMALS) -> bytes:
     """Rows of (t, body) as text by Python's own formatting: the reference the compiled
     path reproduces, used for blocks that path cannot hold exactly."""
-    row = "%r, " + _ROW_FORMAT + "\n"
+    row = "%r, " + ", ".join(f"%.{d}f" for d in decimals) + "\n"
     values = np.column_stack([t, body]).ravel().tolist()  # Python floats: %r is repr
     return ((row * t.size) % tuple(values)).encode("ascii")
 
@@ -186,15 +198,15 @@ def _format_kernel(t_text, body, decimals, out):
     return pos
 
 
-def _format_rows(t: np.ndarray, body: np.ndarray) -> bytes:
+def _format_rows(t: np.ndarray, body: np.ndarray, decimals=DECIMALS) -> bytes:
     """Rows exactly as :func:`_format_rows_python` writes them, at compiled speed."""
     t_text = np.array([repr(v) for v in t.tolist()], dtype=bytes)
     t_bytes = np.frombuffer(t_text.tobytes(), dtype=np.uint8).reshape(t.size, -1)
     out = np.empty(t.size * (t_bytes.shape[1] + _MAX_FIELD * body.shape[1] + 1), np.uint8)
     size = _format_kernel(t_bytes, np.ascontiguousarray(body, dtype=np.float64),
-                          np.asarray(DECIMALS, dtype=np.int64), out)
+                          np.asarray(decimals, dtype=np.int64), out)
     if size < 0:
-        return _format_rows_python(t, body)
+        return _format_rows_python(t, body, decimals)
     return out[:size].tobytes()
 
 
@@ -219,13 +231,17 @@ def write_trajectory_csv(path: str | os.PathLike, trajectory: Trajectory,
         parts = (resample(trajectory, times[i:i + RESAMPLE_BLOCK])
                  for i in range(0, times.size, RESAMPLE_BLOCK))
     path = Path(path)
+    names, decimals = COLUMNS, DECIMALS
+    if trajectory.gnss_error is not None:
+        names, decimals = COLUMNS + GNSS_ERROR_COLUMNS, DECIMALS + GNSS_ERROR_DECIMALS
     with atomic_open(path, "wb") as fh:
-        fh.write((HEADER + "\n").encode("ascii"))
+        fh.write((", ".join(names) + "\n").encode("ascii"))
         for part in parts:
             cols = trajectory_columns(part, ref)
-            body = np.column_stack([cols[c] for c in COLUMNS[1:]])
+            body = np.column_stack([cols[c] for c in names[1:]])
             for i in range(0, body.shape[0], FORMAT_BLOCK):
-                fh.write(_format_rows(cols["t"][i:i + FORMAT_BLOCK], body[i:i + FORMAT_BLOCK]))
+                fh.write(_format_rows(cols["t"][i:i + FORMAT_BLOCK], body[i:i + FORMAT_BLOCK],
+                                      decimals))
     return path
 
 
@@ -260,7 +276,9 @@ def read_trajectory_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if not lines:
         raise TrajectoryCsvError(f"{path}:1: empty file, expected the header {HEADER!r}")
     names = [c.strip() for c in lines[0].split(",")]
-    if tuple(names) != COLUMNS:
+    columns = COLUMNS + GNSS_ERROR_COLUMNS if tuple(names) == COLUMNS + GNSS_ERROR_COLUMNS \
+        else COLUMNS
+    if tuple(names) != columns:
         for i, (got, want) in enumerate(zip(names, COLUMNS, strict=False), start=1):
             if got != want:
                 raise TrajectoryCsvError(
@@ -269,17 +287,17 @@ def read_trajectory_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
                                  f"{len(COLUMNS)}: {HEADER!r}")
     while lines and not lines[-1].strip():  # tolerate trailing blank lines only
         lines.pop()
-    data = np.empty((len(lines) - 1, len(COLUMNS)), dtype=np.float64)
+    data = np.empty((len(lines) - 1, len(columns)), dtype=np.float64)
     for n, line in enumerate(lines[1:], start=2):
         fields = line.split(",")
-        if len(fields) != len(COLUMNS):
+        if len(fields) != len(columns):
             raise TrajectoryCsvError(
-                f"{path}:{n}: expected {len(COLUMNS)} columns, got {len(fields)}")
+                f"{path}:{n}: expected {len(columns)} columns, got {len(fields)}")
         for j, field in enumerate(fields):
             try:
                 data[n - 2, j] = float(field)
             except ValueError:
                 raise TrajectoryCsvError(
-                    f"{path}:{n}: column {j + 1} ({COLUMNS[j]}): cannot parse {field.strip()!r}"
+                    f"{path}:{n}: column {j + 1} ({columns[j]}): cannot parse {field.strip()!r}"
                     " as a number") from None
-    return {c: data[:, j].copy() for j, c in enumerate(COLUMNS)}
+    return {c: data[:, j].copy() for j, c in enumerate(columns)}

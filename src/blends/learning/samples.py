@@ -12,14 +12,14 @@ import dataclasses
 
 import numpy as np
 
-from blends.config import FilterConfig
+from blends.config import ConfigError, FilterConfig
 from blends.data.flight import Flight
 from blends.evaluation.metrics import interpolate_truth
 from blends.learning.dataset import BlendsSample, context_from_fixes
 from blends.navigation import earth
 from blends.navigation.records import Trajectory
 from blends.navigation.smoothers import resample
-from blends.navigation.state import NX, boxminus, boxplus
+from blends.navigation.state import NE, NX, boxminus, boxplus
 from blends.pipeline import ClassicalResult, run_classical
 
 LABEL_SOURCES = ("rtk_tfs", "truth")
@@ -101,9 +101,24 @@ def label_states(flight: Flight, t: np.ndarray, source: str, config: FilterConfi
     raise LabelError(f"label source {source!r}; expected one of {LABEL_SOURCES}")
 
 
+def require_navigation_base(config: FilterConfig) -> None:
+    """BLENDS learns on the 15-state base of the seed paper: refuse the GNSS error states
+    (the network, its features and the fusion are sized by the 15 navigation states)."""
+    if config.gnss_error_state != "off":
+        raise ConfigError(_NAVIGATION_BASE_ONLY)
+
+
+_NAVIGATION_BASE_ONLY = (
+    "filter.gnss_error_state is on; BLENDS (train, smooth, evaluate or batch with a "
+    "model, demo) runs on the 15-state base only: set it to 'off' for BLENDS (blends "
+    "filter, and evaluate without a model, run the classical methods with it)")
+
+
 def build_sample(result: ClassicalResult, x_label: np.ndarray | None = None,
                  label_valid: np.ndarray | None = None) -> BlendsSample:
     """The BLENDS inputs of one classical run; cropped to the labelled span if labelled."""
+    if result.forward.records.P_post.shape[-1] != NE:
+        raise ConfigError(_NAVIGATION_BASE_ONLY)
     fwd = result.forward.records
     bwd = result.backward
     if bwd is None:

@@ -26,10 +26,12 @@ import numpy as np
 from numba import njit
 
 from blends.navigation.error_model import (
+    NE_NAV,
     compose_into,
     congruence_into,
     discretize_into,
     error_dynamics_into,
+    gnss_error_block_into,
 )
 from blends.navigation.measurements import gnss_position_residual
 from blends.navigation.mechanization import (
@@ -42,7 +44,7 @@ from blends.navigation.mechanization import (
 
 @njit(cache=True)
 def boxplus1(x, dx):
-    """Twin of blends.navigation.state.boxplus for one state."""
+    """Twin of blends.navigation.state.boxplus for one state (any additive tail)."""
     out = x.copy()
     r_m, r_n = radii1(x[0])
     out[0] = x[0] + dx[0] / (r_m + x[2])
@@ -52,6 +54,8 @@ def boxplus1(x, dx):
     q = quat_mul(quat_from_rotvec1(dx[6:9]), x[6:10])
     out[6:10] = q / np.sqrt(np.sum(q * q))
     out[10:16] = x[10:16] + dx[9:15]
+    for j in range(NE_NAV, dx.size):
+        out[j + 1] = x[j + 1] + dx[j]
     return out
 
 
@@ -82,7 +86,7 @@ def joseph_update_into(dx, P, z, H, var, gate, corr, nu, S, work):
     beyond a few small arrays per update.
 
     On acceptance ``dx`` and ``P`` are updated and ``corr`` holds the correction; ``nu``
-    and ``S`` are always written. ``work``: (2, 15, 15) scratch. Returns accepted.
+    and ``S`` are always written. ``work``: (2, n, n) scratch. Returns accepted.
     """
     n = dx.size
     m_dim = z.size
@@ -163,8 +167,9 @@ def joseph_update_into(dx, P, z, H, var, gate, corr, nu, S, work):
 @njit(cache=True)
 def _feedback(x, dx, P, feedback_sigma, x_out):
     """Feed back every block whose sigmas are all below the thresholds; reset it in dx."""
-    fb = np.zeros(15)
-    for b in range(5):
+    n = dx.size
+    fb = np.zeros(n)
+    for b in range(n // 3):
         ok = True
         for j in range(3 * b, 3 * b + 3):
             if P[j, j] > feedback_sigma[j] ** 2:
@@ -172,19 +177,23 @@ def _feedback(x, dx, P, feedback_sigma, x_out):
         if ok:
             fb[3 * b:3 * b + 3] = 1.0
     x_out[:] = boxplus1(x, dx * fb)
-    for j in range(15):
+    for j in range(n):
         dx[j] = dx[j] * (1.0 - fb[j])
 
 
 @njit(cache=True)
 def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
                x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma, extra_noise,
-               reset_after):
+               reset_after, gnss_error):
     """Run the filter over the timeline; returns the record arrays (see FilterRecords)
     and ``stop_k``.
 
     noise = (arw, vrw, sigma_ba_gm, tau_ba, sigma_bg_gm, tau_bg) in SI;
-    feedback_sigma (15,): a block is fed back once all its sigmas are below these.
+    n = P0.shape[0] error states: the 15 navigation states, or 18 with the GNSS position
+    error b (NED m, nominal x[16:19]): b' = -b / tau + w in both directions of time (the
+    stationary process is its own time reversal), the fix model z = p + lever + b + v;
+    gnss_error = (sigma_n, sigma_e, sigma_d, tau) of b in SI, read only when n = 18.
+    feedback_sigma (n,): a block is fed back once all its sigmas are below these.
     extra_noise (n, 2): gyro and accel white-noise variance densities [SI^2 s] added over
     the interval that ends at node i (IMU gaps bridged by interpolation; zero elsewhere):
     the interval's effective density is sqrt(arw^2 + mean of the extra over the interval).
@@ -200,15 +209,17 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
     congruence per record instead of one per interval.
     """
     K = n_epochs
-    x_prior = np.full((K, 16), np.nan)
-    dx_prior = np.full((K, 15), np.nan)
-    P_prior = np.full((K, 15, 15), np.nan)
-    x_post = np.full((K, 16), np.nan)
-    dx_post = np.full((K, 15), np.nan)
-    P_post = np.full((K, 15, 15), np.nan)
-    Phi = np.full((K, 15, 15), np.nan)
-    Qd = np.full((K, 15, 15), np.nan)
-    correction = np.zeros((K, 15))
+    ne = P0.shape[0]
+    nx = x0.size
+    x_prior = np.full((K, nx), np.nan)
+    dx_prior = np.full((K, ne), np.nan)
+    P_prior = np.full((K, ne, ne), np.nan)
+    x_post = np.full((K, nx), np.nan)
+    dx_post = np.full((K, ne), np.nan)
+    P_post = np.full((K, ne, ne), np.nan)
+    Phi = np.full((K, ne, ne), np.nan)
+    Qd = np.full((K, ne, ne), np.nan)
+    correction = np.zeros((K, ne))
     innovation = np.full((K, 3), np.nan)
     S_out = np.full((K, 3, 3), np.nan)
     rejected = np.zeros(K, dtype=np.bool_)
@@ -218,21 +229,21 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
     P = 0.5 * (P0 + P0.T)  # bit-identical for the symmetric P0 callers pass
     # Composite transition and noise since the last record, and their scratch buffers;
     # every buffer that holds a transition keeps the structural zeros of its form.
-    phi_rec = np.eye(15)
-    q_rec = np.zeros((15, 15))
-    phi = np.zeros((15, 15))
-    qd = np.zeros((15, 15))
-    phi_tmp = np.zeros((15, 15))  # compose_into writes only the structure's non-zeros
-    tmp = np.zeros((15, 15))  # congruence scratch (dense)
-    F = np.zeros((15, 15))
-    work = np.zeros((3, 9, 15))
-    work2 = np.zeros((2, 15, 15))
-    dx_tmp = np.empty(15)
+    phi_rec = np.eye(ne)
+    q_rec = np.zeros((ne, ne))
+    phi = np.zeros((ne, ne))
+    qd = np.zeros((ne, ne))
+    phi_tmp = np.zeros((ne, ne))  # compose_into writes only the structure's non-zeros
+    tmp = np.zeros((ne, ne))  # congruence scratch (dense)
+    F = np.zeros((ne, ne))
+    work = np.zeros((3, 9, ne))
+    work2 = np.zeros((2, ne, ne))
+    dx_tmp = np.empty(ne)
     r_avg = np.empty((3, 3))
     f_avg = np.empty(3)
     nu = np.empty(3)
     S = np.empty((3, 3))
-    corr = np.empty(15)
+    corr = np.empty(ne)
     n_steps = 0  # covariance intervals since the last record
     acc_r = np.zeros((3, 3))
     acc_f = np.zeros(3)
@@ -288,6 +299,10 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
             vrw = np.sqrt(noise[1] ** 2 + acc_qa / acc_tau)
             discretize_into(F, acc_tau, arw, vrw, noise[2], noise[3], noise[4],
                             noise[5], phi, qd, work)
+            if ne > NE_NAV:
+                gnss_error_block_into(acc_tau, gnss_error, phi, qd)
+                for j in range(NE_NAV, ne):  # the nominal b decays as its error does
+                    x[j + 1] *= phi[j, j]
             if n_steps == 0:
                 # Identity and zero since the record: the products are phi and qd exactly.
                 phi_rec[:] = phi
@@ -307,9 +322,9 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
             continue
         if n_steps > 0:
             congruence_into(phi_rec, P, q_rec, P, tmp)
-            for a in range(15):
+            for a in range(ne):
                 v = 0.0
-                for b in range(15):
+                for b in range(ne):
                     v += phi_rec[a, b] * dx[b]
                 dx_tmp[a] = v
             dx[:] = dx_tmp
@@ -319,12 +334,12 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
         Phi[k] = phi_rec
         Qd[k] = q_rec
         phi_rec[:] = 0.0
-        for a in range(15):
+        for a in range(ne):
             phi_rec[a, a] = 1.0
         q_rec[:] = 0.0
         n_steps = 0
         if fix_ok[k]:
-            z, H = gnss_position_residual(x, lever, fix_lat[k], fix_lon[k], fix_h[k])
+            z, H = gnss_position_residual(x, lever, fix_lat[k], fix_lon[k], fix_h[k], ne)
             accepted = joseph_update_into(dx, P, z, H, fix_var[k], gate, corr, nu, S, work2)
             innovation[k] = nu
             S_out[k] = S

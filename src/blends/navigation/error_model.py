@@ -17,6 +17,12 @@ filter, which runs the same model inverted in time): with A = F tau,
 Phi = I + A + A^2/2 + A^3/6, Qd = Qc|tau| + (A Qc + Qc A^T)|tau|/2 + A Qc A^T |tau|/3
 (the Taylor expansion of the Van Loan integral), and the bias blocks exactly:
 Phi_b = exp(-tau/T), Qd_b = sigma^2 |1 - exp(-2 tau/T)|.
+
+With the optional GNSS position error states (indices 15-17, ``filter.gnss_error_state``)
+the model is block diagonal: the navigation part above, and b' = -b/T + w with stationary
+sigma s, Phi = exp(-|tau|/T), Qd = s^2 (1 - exp(-2|tau|/T)) in either direction of time
+(:func:`gnss_error_block_into`). The kernels below take the dimension from their arrays
+and write the 15-state part exactly as without the extra states.
 """
 
 from __future__ import annotations
@@ -179,6 +185,7 @@ def discretize(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg):
 # bias rows are diagonal), which is what the kernels below exploit: they skip the
 # structural zeros and otherwise do the same arithmetic as the dense expressions.
 NAV = 9
+NE_NAV = 15  # the navigation error states; any further states are diagonal Gauss-Markov
 
 
 @njit(cache=True)
@@ -276,6 +283,21 @@ def discretize_into(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg, phi, qd, w
 
 
 @njit(cache=True)
+def gnss_error_block_into(tau, gnss_error, phi, qd):
+    """The GNSS error block of (Phi, Qd) over a signed interval tau, at indices 15-17.
+
+    gnss_error = (sigma_n, sigma_e, sigma_d, T). The stationary Gauss-Markov process is
+    its own time reversal, so the backward filter runs the same decaying model; the
+    entries coupling the block to the navigation states stay zero.
+    """
+    e = np.exp(-abs(tau) / gnss_error[3])
+    q = -np.expm1(-2.0 * abs(tau) / gnss_error[3])
+    for j in range(3):
+        phi[NE_NAV + j, NE_NAV + j] = e
+        qd[NE_NAV + j, NE_NAV + j] = gnss_error[j] * gnss_error[j] * q
+
+
+@njit(cache=True)
 def compose_into(phi, phi_acc, out):
     """out = phi @ phi_acc for two transitions of the model's form (bias rows diagonal).
 
@@ -291,7 +313,7 @@ def compose_into(phi, phi_acc, out):
                     out[i, j] += c * phi_acc[m, j]
         for j in range(NAV, 15):
             out[i, j] += phi[i, j] * phi_acc[j, j]
-    for i in range(NAV, 15):
+    for i in range(NAV, phi.shape[0]):
         out[i, i] = phi[i, i] * phi_acc[i, i]
 
 
@@ -299,32 +321,50 @@ def compose_into(phi, phi_acc, out):
 def congruence_into(phi, P, Q, out, work):
     """out = phi P phi^T + Q (upper triangle, mirrored: exactly symmetric).
 
-    ``phi`` has the model's form (bias rows diagonal); P and Q are symmetric; ``work`` is
-    a (15, 15) scratch array; ``out`` may be P or Q.
+    ``phi`` has the model's form (rows past the navigation block diagonal, the navigation
+    rows zero in the columns past the first 15); P and Q are symmetric; ``work`` is an
+    (n, n) scratch array; ``out`` may be P or Q. The 15-state part is computed with the
+    fixed sizes of the 15-state model (and so exactly as without further states).
     """
+    n = P.shape[0]
     m_ = work  # phi @ P
     for i in range(NAV):
-        for j in range(15):
+        for j in range(NE_NAV):
             m_[i, j] = 0.0
-        for m in range(15):
+        for m in range(NE_NAV):
             c = phi[i, m]
             if c != 0.0:
-                for j in range(15):
+                for j in range(NE_NAV):
                     m_[i, j] += c * P[m, j]
-    for i in range(NAV, 15):
+    for i in range(NAV, NE_NAV):
         c = phi[i, i]
-        for j in range(15):
+        for j in range(NE_NAV):
             m_[i, j] = c * P[i, j]
-    for i in range(15):
-        for j in range(max(i, NAV), 15):
+    # Columns past the 15 (all read before ``out``, which may be P, is written).
+    for i in range(n):
+        for j in range(NE_NAV, n):
+            if i < NAV:
+                s = 0.0
+                for m in range(NE_NAV):
+                    s += phi[i, m] * P[m, j]
+                m_[i, j] = s
+            else:
+                m_[i, j] = phi[i, i] * P[i, j]
+    for i in range(NE_NAV):
+        for j in range(max(i, NAV), NE_NAV):
             v = m_[i, j] * phi[j, j] + Q[i, j]
             out[i, j] = v
             out[j, i] = v
     for i in range(NAV):
         for j in range(i, NAV):
             s = 0.0
-            for m in range(15):
+            for m in range(NE_NAV):
                 s += m_[i, m] * phi[j, m]
             v = s + Q[i, j]
+            out[i, j] = v
+            out[j, i] = v
+    for j in range(NE_NAV, n):
+        for i in range(j + 1):
+            v = m_[i, j] * phi[j, j] + Q[i, j]
             out[i, j] = v
             out[j, i] = v

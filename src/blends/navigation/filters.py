@@ -17,7 +17,7 @@ import numpy as np
 
 from blends.chisquare import chi2_ppf
 from blends.config import DEG, FilterConfig
-from blends.navigation import earth, rotation
+from blends.navigation import earth, gnss_error, rotation
 from blends.navigation.alignment import (
     Alignment,
     AlignmentError,
@@ -144,22 +144,23 @@ def _noise_vector(config: FilterConfig) -> np.ndarray:
     return np.array([m.gyro_arw_si, m.accel_vrw_si, sig_a, tau_a, sig_g, tau_g])
 
 
-def feedback_sigmas(config: FilterConfig, direction: int) -> np.ndarray:
+def feedback_sigmas(config: FilterConfig, direction: int, n_error: int = 15) -> np.ndarray:
     """Per-state sigma below which a block is fed back into the nominal state.
 
     The forward filter starts from an alignment whose nominal may be degrees off, so it
     feeds back everything at once (the usual closed loop). The backward filter starts
     on the forward estimate, a better nominal than its own early estimates, so it keeps
     attitude and biases in its error state until they are known to the configured level.
+    The GNSS error states (n_error 18) are linear: always fed back.
     """
     if direction > 0:
-        return np.full(15, np.inf)
+        return np.full(n_error, np.inf)
     m = config.imu
     sig_ba = np.hypot(m.accel_bias_constant_si, m.accel_bias_gm_sigma_si)
     sig_bg = np.hypot(m.gyro_bias_constant_si, m.gyro_bias_gm_sigma_si)
     f = config.backward_feedback_bias_sigma_factor
     return np.r_[[np.inf] * 6, [config.backward_feedback_max_sigma_attitude_deg * DEG] * 3,
-                 [f * sig_ba] * 3, [f * sig_bg] * 3]
+                 [f * sig_ba] * 3, [f * sig_bg] * 3, [np.inf] * (n_error - 15)]
 
 
 def bridge_noise(imu: ImuData, t_nodes: np.ndarray, config: FilterConfig) -> np.ndarray:
@@ -206,6 +207,10 @@ def run_pass(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.ndar
     records (NaN past a stop) and that epoch, or -1.
     """
     t, gyro, accel, node_epoch = build_timeline(imu, epochs, t_from, t_to)
+    n_error = np.shape(P0)[0]
+    if n_error != 15 and n_error != gnss_error.error_dimension(config):
+        raise ValueError(f"a {n_error}-state covariance with filter.gnss_error_state "
+                         f"{config.gnss_error_state!r}")
     k = epochs.size
     fix_idx = np.searchsorted(epochs, fixes.t)
     valid = (fix_idx < k) & (epochs[np.minimum(fix_idx, k - 1)] == fixes.t)
@@ -220,12 +225,13 @@ def run_pass(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.ndar
     var[fix_idx[valid]] = fixes.var_ned[valid]
     out = run_kernel(t, gyro, accel, node_epoch, k, fix_ok, cols["lat"], cols["lon"],
                      cols["alt"], var, np.asarray(x0, dtype=float),
-                     np.zeros(15) if dx0 is None else np.asarray(dx0, dtype=float),
+                     np.zeros(n_error) if dx0 is None else np.asarray(dx0, dtype=float),
                      np.asarray(P0, dtype=float), np.asarray(config.lever_arm_m, dtype=float),
                      _noise_vector(config), config.gating_threshold if gate is None else gate,
                      1.0 / config.covariance_rate_hz,
-                     feedback_sigmas(config, 1 if t_to > t_from else -1),
-                     bridge_noise(imu, t, config), float(reset_after_s))
+                     feedback_sigmas(config, 1 if t_to > t_from else -1, n_error),
+                     bridge_noise(imu, t, config), float(reset_after_s),
+                     gnss_error.kernel_parameters(config))
     names = ("x_prior", "dx_prior", "P_prior", "x_post", "dx_post", "P_post", "Phi", "Qd",
              "correction", "innovation", "S", "rejected")
     arrays = dict(zip(names, out[:-1], strict=True))
@@ -398,8 +404,9 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
         scores = []
         for yaw, sigma, _ in candidates:
             trial = alignment.with_heading(yaw, max(sigma, half_spacing), "bank")
-            rec = run_filter(imu, fixes, window, trial.x0, np.diag(trial.sigma0**2), config,
-                             alignment.t0, float(window[-1]), gate=np.inf)
+            rec = run_filter(imu, fixes, window, *gnss_error.forward_prior(
+                trial.x0, np.diag(trial.sigma0**2), config), config, alignment.t0,
+                float(window[-1]), gate=np.inf)
             scores.append(_negative_log_likelihood(rec))
         # The lead over the best candidate well away from the winner (its neighbours
         # bracket the same heading and score alike).
@@ -438,8 +445,9 @@ def check_alignment(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
     window = epochs[(epochs >= alignment.t0) & (epochs <= t_end)]
     if window.size < 2:
         return {"accepted_fraction": 1.0, "fixes": 0, "window": (t_a, t_end)}
-    rec = run_filter(imu, fixes, window, alignment.x0, np.diag(alignment.sigma0**2), config,
-                     alignment.t0, float(window[-1]))
+    rec = run_filter(imu, fixes, window, *gnss_error.forward_prior(
+        alignment.x0, np.diag(alignment.sigma0**2), config), config, alignment.t0,
+        float(window[-1]))
     sel = rec.has_fix & (rec.t > t_a)
     # Only the fixes that follow without a break: after an outage a loose heading may
     # rightly leave the filter off for a while (the resets deal with that), which says
@@ -485,7 +493,7 @@ def _navigate_back(imu: ImuData, alignment: Alignment, config: FilterConfig):
     log's start, without fixes (they are the forward filter's, and a fix may count once).
     """
     t0 = float(imu.t[0])
-    x0, P0 = alignment.x0, np.diag(alignment.sigma0**2)
+    x0, P0 = gnss_error.forward_prior(alignment.x0, np.diag(alignment.sigma0**2), config)
     if alignment.t0 <= t0:
         return x0, P0
     empty = PreparedFixes(*(np.zeros(0) for _ in range(4)), np.zeros((0, 3)), 0)
@@ -518,7 +526,7 @@ def _reset_state(imu, fixes, records, k, config):
     resid = p - a @ coef
     var_fit = np.maximum(var_fix, np.mean(resid**2, axis=0))
     x = x_prior.copy()
-    P = np.zeros((15, 15))
+    P = np.zeros(P_prior.shape)
     P[9:15, 9:15] = P_prior[9:15, 9:15]
     P[6:9, 6:9] = P_prior[6:9, 6:9]
     why = f"fixes rejected for {config.divergence_reset_after_s:.0f} s"
@@ -542,10 +550,19 @@ def _reset_state(imu, fixes, records, k, config):
             cause = (f"{why}: attitude re-aligned in motion ({off:.1f} deg off), position "
                      "and velocity reset")
     lever = dcm_nb(x) @ np.asarray(config.lever_arm_m)
+    if P.shape[0] > 15:
+        # The fixes' line carries the GNSS error: the position is the line less the
+        # estimated b, its error -(b error) plus the line's own.
+        lever = lever + x[16:19]
+        P_bb = P_prior[15:18, 15:18]
+        P[15:18, 15:18] = P_bb
+        P[0:3, 0:3] += P_bb
+        P[0:3, 15:18] = -P_bb
+        P[15:18, 0:3] = -P_bb
     lat, lon, h = earth.ned_to_geodetic(coef[0] - lever, ref)
     x[0], x[1], x[2] = float(lat), float(lon), float(h)
     x[3:6] = coef[1]
-    P[0:3, 0:3] = np.diag(var_fit)
+    P[0:3, 0:3] += np.diag(var_fit)
     # A line over the last seconds misses the acceleration: at least 1 m/s.
     P[3:6, 3:6] = np.diag(var_fit * cov_ab[1, 1] + 1.0)
     return x, P, cause
@@ -703,8 +720,8 @@ def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
     if forward.config is not None:  # the noise model the forward pass used
         config = dataclasses.replace(config, imu=forward.config.imu)
     scale = config.backward_diffuse_scale if diffuse_scale is None else diffuse_scale
-    x_end = boxplus(rec.x_post[-1], rec.dx_post[-1])
-    P0 = scale * np.diag(forward.alignment.sigma0**2)
+    x_end, P0 = gnss_error.backward_prior(boxplus(rec.x_post[-1], rec.dx_post[-1]),
+                                          scale * np.diag(forward.alignment.sigma0**2), config)
     # The fixes the forward filter rejected while consistent are outliers (a GNSS jump
     # near the end would pass the gate of a backward filter that knows nothing yet); in
     # the stretches before a reset the forward filter was the one off, not the fixes.
@@ -713,7 +730,9 @@ def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
     keep = ~np.isin(fx.t, rec.t[outliers])
     fixes = PreparedFixes(fx.t[keep], fx.lat[keep], fx.lon[keep], fx.alt[keep],
                           fx.var_ned[keep], fx.n_withheld)
-    return _backward_with_resets(imu, fixes, forward, x_end, P0, config)
+    records = _backward_with_resets(imu, fixes, forward, x_end, P0, config)
+    records.prior_information = gnss_error.prior_information(config)
+    return records
 
 
 def _backward_with_resets(imu, fixes, forward, x_end, P0, config) -> FilterRecords:
@@ -738,7 +757,8 @@ def _backward_with_resets(imu, fixes, forward, x_end, P0, config) -> FilterRecor
             getattr(records, name)[stop + 1:onset + 1] *= DIVERGED_COVARIANCE_SCALE
         n_resets += 1
         budget = np.inf if n_resets >= config.max_resets else config.divergence_reset_after_s
-        x = boxplus(fwd.x_post[stop], fwd.dx_post[stop])
+        x, _ = gnss_error.backward_prior(boxplus(fwd.x_post[stop], fwd.dx_post[stop]), P0,
+                                         config)
         new, stop_new = run_pass(imu, fixes, epochs, x, P0, config, float(epochs[stop]),
                                  t_start, reset_after_s=budget)
         _splice_records(records, new, slice(None, stop + 1))

@@ -32,6 +32,13 @@ class FilterRecords:
     has_fix    (K,) bool   a fix was offered at k
     rejected   (K,) bool   the fix was rejected by the chi-square gate
     direction  +1 forward, -1 backward
+    prior_information  None, or (n,) the diagonal information of a zero-mean prior on
+                       additive tail states that every record of this (backward) pass
+                       includes and the forward pass includes too (the GNSS error's
+                       steady state); the TFS counts it once
+
+    With ``filter.gnss_error_state`` on, the nominal states are 19 long and the error
+    states 18 (the GNSS position error in NED m appended, see :mod:`blends.navigation.state`).
 
     The estimate at k is ``boxplus(x, dx)`` with its covariance P, prior or posterior.
     """
@@ -51,6 +58,7 @@ class FilterRecords:
     has_fix: np.ndarray
     rejected: np.ndarray
     direction: int = 1
+    prior_information: tuple[float, ...] | None = None
 
     def __len__(self) -> int:
         return self.t.size
@@ -66,6 +74,8 @@ class Trajectory:
 
     x (K, 16) nominal states (any residual error estimate already applied), P (K, 15, 15).
     ``meta`` carries method-specific figures (rejected fixes, timings, warnings).
+    ``gnss_error``, ``gnss_error_sigma`` (K, 3): the estimated GNSS position error (NED m)
+    and its sigma with ``filter.gnss_error_state`` on, else None.
     """
 
     method: str
@@ -73,6 +83,8 @@ class Trajectory:
     x: np.ndarray
     P: np.ndarray
     meta: dict = dataclasses.field(default_factory=dict)
+    gnss_error: np.ndarray | None = None
+    gnss_error_sigma: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.t.size

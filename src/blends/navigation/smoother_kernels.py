@@ -1,4 +1,5 @@
-"""Compiled per-epoch kernels of the TFS and the RTSS on the INS state (16 nominal, 15 error).
+"""Compiled per-epoch kernels of the TFS and the RTSS on the INS state (16 nominal, 15 error,
+or 19 / 18 with the GNSS error tail; the dimension comes from the arrays).
 
 :mod:`blends.navigation.smoothers` calls these when the state pair is the INS
 ``boxplus``/``boxminus`` of :mod:`blends.navigation.state`; its vectorized numpy code stays
@@ -25,10 +26,17 @@ from blends.navigation.mechanization import radii1
 _SMALL_ANGLE = 1e-8
 
 
+def size_token(n: int) -> tuple:
+    """A tuple of length n: numba compiles its length as a constant, so a kernel taking it
+    gets machine code per state size with fixed-size loops (runtime-sized loops over the
+    15 states ran at half the speed)."""
+    return (0,) * n
+
+
 @njit(cache=True)
 def boxminus1(x1, x2):
-    """Twin of blends.navigation.state.boxminus for one pair of states."""
-    dx = np.empty(15)
+    """Twin of blends.navigation.state.boxminus for one pair of states (any additive tail)."""
+    dx = np.empty(x2.size - 1)
     lat, h = x2[0], x2[2]
     r_m, r_n = radii1(lat)
     d = x1[1] - x2[1]
@@ -60,6 +68,8 @@ def boxminus1(x1, x2):
     dx[6] = scale * vx
     dx[7] = scale * vy
     dx[8] = scale * vz
+    for j in range(15, dx.size):
+        dx[j] = x1[j + 1] - x2[j + 1]
     return dx
 
 
@@ -154,24 +164,28 @@ def _spd_inverse_from_chol(chol, linv, out):
 
 
 @njit(cache=True)
-def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b):
+def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info):
     """Two-filter fusion per epoch, covariance-form backward records (see smoothers.tfs).
 
     dx_b = boxminus(x_b, x_ref) + dx_b_carried; I_f = inv(P_f), I_b = inv(P_b) by their
-    Cholesky factors; P_s = inv(I_f + I_b); dx_s = P_s (I_f dx_f + I_b dx_b);
-    x_s = boxplus(x_ref, dx_s). Returns (x_s, P_s, status, epoch) with status 0 (ok) or
-    1/2/3 when P_f / P_b / I_f + I_b is not positive definite at ``epoch``.
+    Cholesky factors; P_s = inv(I_f + I_b - I_0); dx_s = P_s (I_f dx_f + I_b dx_b - I_0 m_0);
+    x_s = boxplus(x_ref, dx_s). I_0 = diag(prior_info) is the information of the
+    zero-mean prior on tail states that both filters carry (m_0 = -x_ref's tail: the prior
+    mean about x_ref); prior_info is zero on the navigation states. Returns (x_s, P_s,
+    status, epoch) with status 0 (ok) or 1/2/3 when P_f / P_b / the fused information is
+    not positive definite at ``epoch``.
     """
     n_ep = x_ref.shape[0]
-    x_s = np.empty((n_ep, 16))
-    P_s = np.empty((n_ep, 15, 15))
-    chol = np.zeros((15, 15))
-    linv = np.zeros((15, 15))
-    info_f = np.zeros((15, 15))
-    info_s = np.zeros((15, 15))
-    vec = np.empty(15)
-    y = np.empty(15)
-    dx_s = np.empty(15)
+    n = P_f.shape[1]
+    x_s = np.empty((n_ep, x_ref.shape[1]))
+    P_s = np.empty((n_ep, n, n))
+    chol = np.zeros((n, n))
+    linv = np.zeros((n, n))
+    info_f = np.zeros((n, n))
+    info_s = np.zeros((n, n))
+    vec = np.empty(n)
+    y = np.empty(n)
+    dx_s = np.empty(n)
     for k in range(n_ep):
         if not _cholesky(P_f[k], chol):
             return x_s, P_s, 1, k
@@ -181,14 +195,17 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b):
             return x_s, P_s, 2, k
         _spd_inverse_from_chol(chol, linv, info_s)
         d_b = boxminus1(x_b[k], x_ref[k])
-        for j in range(15):
+        for j in range(n):
             d_b[j] += dx_b_carried[k, j]
         _cho_solve_vec(chol, d_b, y)
-        for j in range(15):
+        for j in range(n):
             vec[j] += y[j]
-        for i in range(15):
-            for j in range(15):
+        for i in range(n):
+            for j in range(n):
                 info_s[i, j] += info_f[i, j]
+        for j in range(15, n):  # the prior counted by both filters, removed once
+            info_s[j, j] -= prior_info[j]
+            vec[j] += prior_info[j] * x_ref[k, j + 1]
         if not _cholesky(info_s, chol):
             return x_s, P_s, 3, k
         _spd_inverse_from_chol(chol, linv, P_s[k])
@@ -198,64 +215,66 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b):
 
 
 @njit(cache=True)
-def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi):
+def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size):
     """Closed-loop RTS recursion, k = K-2 .. 0 (see smoothers.rtss for the equations).
 
     G_k^T = inv(P-_{k+1}) Phi_{k+1} P+_k by the Cholesky factor of P-_{k+1};
     r = boxminus(x_s,{k+1}, x-_{k+1}) - dx-_{k+1}; x_s,k = boxplus(x+_k, dx+_k + G_k r);
     P_s,k = sym(P+_k + G_k (P_s,{k+1} - P-_{k+1}) G_k^T). Returns (x_s, P_s, status,
     epoch): status 1 when P-_{k+1} is not positive definite, epoch = k (index into
-    P_prior[1:], as the numpy path names it).
+    P_prior[1:], as the numpy path names it). ``size``: :func:`size_token` of the error
+    state dimension (P_post.shape[1]).
     """
+    n = len(size)
     n_ep = x_post.shape[0]
-    x_s = np.empty((n_ep, 16))
-    P_s = np.empty((n_ep, 15, 15))
+    x_s = np.empty((n_ep, x_post.shape[1]))
+    P_s = np.empty((n_ep, n, n))
     x_s[n_ep - 1] = boxplus1(x_post[n_ep - 1], dx_post[n_ep - 1])
     P_s[n_ep - 1] = P_post[n_ep - 1]
-    chol = np.zeros((15, 15))
-    b = np.zeros((15, 15))
-    gt = np.zeros((15, 15))
-    gd = np.zeros((15, 15))
-    dx = np.empty(15)
+    chol = np.zeros((n, n))
+    b = np.zeros((n, n))
+    gt = np.zeros((n, n))
+    gd = np.zeros((n, n))
+    dx = np.empty(n)
     for k in range(n_ep - 2, -1, -1):
         if not _cholesky(P_prior[k + 1], chol):
             return x_s, P_s, 1, k
         phi = Phi[k + 1]
         pp = P_post[k]
-        for i in range(15):  # Phi_{k+1} P+_k, skipping Phi's structural zeros
-            for j in range(15):
+        for i in range(n):  # Phi_{k+1} P+_k, skipping Phi's structural zeros
+            for j in range(n):
                 b[i, j] = 0.0
-            for m in range(15):
+            for m in range(n):
                 c = phi[i, m]
                 if c != 0.0:
-                    for j in range(15):
+                    for j in range(n):
                         b[i, j] += c * pp[m, j]
         _cho_solve_mat(chol, b, gt)  # G^T
         r = boxminus1(x_s[k + 1], x_prior[k + 1])
-        for j in range(15):
+        for j in range(n):
             r[j] -= dx_prior[k + 1, j]
-        for i in range(15):
+        for i in range(n):
             s = 0.0
-            for m in range(15):
+            for m in range(n):
                 s += gt[m, i] * r[m]
             dx[i] = dx_post[k, i] + s
         x_s[k] = boxplus1(x_post[k], dx)
         # G (P_s,{k+1} - P-_{k+1}) G^T, symmetric by construction (upper, mirrored).
         ps1 = P_s[k + 1]
         pm1 = P_prior[k + 1]
-        for i in range(15):
-            for j in range(15):
+        for i in range(n):
+            for j in range(n):
                 gd[i, j] = 0.0
-            for m in range(15):
+            for m in range(n):
                 g = gt[m, i]
                 if g != 0.0:
-                    for j in range(15):
+                    for j in range(n):
                         gd[i, j] += g * (ps1[m, j] - pm1[m, j])
         out = P_s[k]
-        for i in range(15):
-            for j in range(i, 15):
+        for i in range(n):
+            for j in range(i, n):
                 s = 0.0
-                for m in range(15):
+                for m in range(n):
                     s += gd[i, m] * gt[m, j]
                 v = pp[i, j] + s
                 w = pp[j, i] + s

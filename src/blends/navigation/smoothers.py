@@ -28,7 +28,7 @@ from blends.navigation.rotation import (
     quat_normalize,
     quat_to_rotvec,
 )
-from blends.navigation.smoother_kernels import rtss_kernel, tfs_kernel
+from blends.navigation.smoother_kernels import rtss_kernel, size_token, tfs_kernel
 from blends.navigation.state import boxplus as boxplus_ins
 
 Boxplus = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -167,6 +167,7 @@ def two_filter_fusion(
     boxplus: Boxplus = state.boxplus,
     *,
     y_b: np.ndarray | None = None,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fuse a forward and a backward estimate, both expressed as errors about ``x_ref``.
 
@@ -174,6 +175,10 @@ def two_filter_fusion(
 
         I_f = inv(P_f)   I_s = I_f + I_b   P_s = inv(I_s)
         dx_s = P_s (I_f dx_f + I_b dx_b)   x_s = boxplus(x_ref, dx_s)
+
+    ``prior = (i0, m0)``: a prior that both estimates include (diagonal information i0
+    (n,), mean m0 (..., n) about x_ref) is counted once: I_s = I_f + I_b - diag(i0) and
+    i0 * m0 is taken off the information vector (the generalized two-filter formula).
 
     The backward estimate is given by exactly one of
       * ``I_b`` (information, may be singular or exactly zero) with ``dx_b`` and/or ``y_b``
@@ -210,7 +215,12 @@ def two_filter_fusion(
         if y_b is not None:
             info_vec = info_vec + np.asarray(y_b, dtype=float)
 
-    chol_s = spd_cholesky(I_f + I_b, "fused information I_f + I_b")
+    I_s = I_f + I_b
+    if prior is not None:
+        i0, m0 = (np.asarray(a, dtype=float) for a in prior)
+        I_s = I_s - np.diag(i0)
+        info_vec = info_vec - i0 * m0
+    chol_s = spd_cholesky(I_s, "fused information I_f + I_b")
     P_s = _spd_inverse_from_chol(chol_s)
     dx_s = _cho_solve_vec(chol_s, info_vec)
     x_s = boxplus(x_ref, dx_s)
@@ -262,6 +272,27 @@ def tfs(
     return _tfs_numpy(forward, backward, boxplus, boxminus)
 
 
+def _prior_information(backward: FilterRecords | InformationRecords, n: int) -> np.ndarray:
+    """(n,) diagonal information of the prior the backward records share with the forward
+    ones (:attr:`FilterRecords.prior_information`), zeros when there is none."""
+    records = backward.records if isinstance(backward, InformationRecords) else backward
+    if records.prior_information is None:
+        return np.zeros(n)
+    return np.asarray(records.prior_information, dtype=float)
+
+
+def _prior_terms(backward, x_ref: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(i0, m0) for :func:`two_filter_fusion`: the shared prior has zero mean on additive
+    tail states, so its mean about x_ref is minus x_ref's tail (nominal index j + nx - n)."""
+    i0 = _prior_information(backward, n)
+    if not np.any(i0):
+        return None
+    m0 = np.zeros(x_ref.shape[:-1] + (n,))
+    tail = np.flatnonzero(i0)
+    m0[..., tail] = -x_ref[..., tail + x_ref.shape[-1] - n]
+    return i0, m0
+
+
 # A backward covariance that is not positive definite at an epoch is repaired by flooring
 # its eigenvalues at this fraction of the largest (a diffuse P_b near the end of the
 # backward pass spans ~1e12 in scale; float64 keeps ~1e-16 of it).
@@ -284,15 +315,16 @@ def _tfs_compiled(forward, backward, x_ref, dx_f) -> Trajectory | None:
     path raises naming the epochs)."""
     args = [_f64(a) for a in (x_ref, dx_f, forward.P_post, backward.x_prior,
                               backward.dx_prior, backward.P_prior)]
-    n_ep = x_ref.shape[0]
-    x_out = np.empty((n_ep, state.NX))
-    P_out = np.empty((n_ep, state.NE, state.NE))
+    n_ep, n = x_ref.shape[0], forward.P_post.shape[-1]
+    prior_info = _prior_information(backward, n)
+    x_out = np.empty((n_ep, x_ref.shape[1]))
+    P_out = np.empty((n_ep, n, n))
     warnings: list[str] = []
     start = 0
     copied = False
     floored: set[int] = set()
     while start < n_ep:
-        x_s, P_s, status, k = tfs_kernel(*(a[start:] for a in args))
+        x_s, P_s, status, k = tfs_kernel(*(a[start:] for a in args), prior_info)
         end = n_ep if status == 0 else start + k
         x_out[start:end] = x_s[:end - start]
         P_out[start:end] = P_s[:end - start]
@@ -332,26 +364,30 @@ def _ins_pair(boxplus: Boxplus, boxminus: Boxminus) -> bool:
 
 
 def _ins_shapes(x: np.ndarray, P: np.ndarray) -> bool:
-    return x.ndim == 2 and x.shape[-1] == state.NX and np.shape(P)[1:] == (state.NE, state.NE)
+    """The INS nominal/error pair (16/15), or it with the GNSS error tail (19/18)."""
+    ne = x.shape[-1] - 1
+    return (x.ndim == 2 and ne in (state.NE, state.NE_GNSS_ERROR)
+            and np.shape(P)[1:] == (ne, ne))
 
 
 def _tfs_numpy(forward, backward, boxplus, boxminus) -> Trajectory:
     """Vectorized numpy TFS: the reference of the compiled kernel, and every other case."""
     x_ref = np.asarray(forward.x_post, dtype=float)
     dx_f = np.asarray(forward.dx_post, dtype=float)
+    prior = _prior_terms(backward, x_ref, dx_f.shape[-1])
     if isinstance(backward, InformationRecords):
         I_b = _sym(np.asarray(backward.I_prior, dtype=float))
         offset = boxminus(backward.records.x_prior, x_ref)
         y_b = np.asarray(backward.y_prior, dtype=float) + (I_b @ offset[..., None])[..., 0]
         x_s, _, P_s = two_filter_fusion(x_ref, dx_f, forward.P_post, I_b=I_b, y_b=y_b,
-                                        boxplus=boxplus)
+                                        boxplus=boxplus, prior=prior)
         kind = "information"
     else:
         # Add the carried error in the error space: a block the backward filter has not yet
         # fed back can be far outside the range where composing it by boxplus is linear.
         dx_b = boxminus(backward.x_prior, x_ref) + backward.dx_prior
         x_s, _, P_s = two_filter_fusion(x_ref, dx_f, forward.P_post, dx_b, P_b=backward.P_prior,
-                                        boxplus=boxplus)
+                                        boxplus=boxplus, prior=prior)
         kind = "covariance"
     return Trajectory("tfs", np.array(forward.t, dtype=float), x_s, P_s,
                       meta={"backward_form": kind})
@@ -397,7 +433,8 @@ def rtss(
         # Compiled recursion with the INS boxplus/boxminus; the numpy loop below is its
         # reference and raises the usual error if a prior covariance is not PD.
         x_s, P_s, status, _ = rtss_kernel(*(_f64(getattr(forward, name)) for name in (
-            "x_post", "dx_post", "x_prior", "dx_prior", "P_post", "P_prior", "Phi")))
+            "x_post", "dx_post", "x_prior", "dx_prior", "P_post", "P_prior", "Phi")),
+            size_token(np.shape(forward.P_post)[-1]))
         if status == 0:
             return Trajectory("rtss", np.array(forward.t, dtype=float), x_s, P_s)
     return _rtss_numpy(forward, boxplus, boxminus)
@@ -434,8 +471,7 @@ def _rtss_numpy(forward: FilterRecords, boxplus: Boxplus = state.boxplus,
 
 def _resolve_layout(trajectory: Trajectory, layout: str) -> str:
     if layout == "auto":
-        nx, ne = trajectory.x.shape[-1], trajectory.P.shape[-1]
-        return "ins" if (nx, ne) == (state.NX, state.NE) else "linear"
+        return "ins" if _ins_shapes(trajectory.x, trajectory.P) else "linear"
     if layout not in ("ins", "linear"):
         raise ValueError(f"layout must be 'auto', 'ins' or 'linear', got {layout!r}")
     return layout
@@ -487,4 +523,10 @@ def resample(trajectory: Trajectory, times: np.ndarray, layout: str = "auto") ->
     P_out[exact] = P[i0[exact]]
     meta = dict(trajectory.meta)
     meta["resampled_from"] = int(t.size)
-    return Trajectory(trajectory.method, times.copy(), out, P_out, meta=meta)
+    extra = {}
+    for name in ("gnss_error", "gnss_error_sigma"):  # slowly varying: linear
+        v = getattr(trajectory, name)
+        if v is not None:
+            v = np.asarray(v, dtype=float)
+            extra[name] = np.where(exact[:, None], v[i0], v[i0] + wx * (v[i1] - v[i0]))
+    return Trajectory(trajectory.method, times.copy(), out, P_out, meta=meta, **extra)

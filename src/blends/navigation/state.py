@@ -1,7 +1,10 @@
 """Nominal state layout, error-state indices, and the boxplus/boxminus pair.
 
 See the package docstring for the conventions. Every estimator (feedback, TFS, RTSS,
-BLENDS) composes states only through :func:`boxplus` and :func:`boxminus`.
+BLENDS) composes states only through :func:`boxplus` and :func:`boxminus`. States past
+the 16 nominal / 15 error navigation states (the GNSS position error of
+``filter.gnss_error_state``) are an additive tail: nominal index ``NX + i`` goes with
+error index ``NE + i``.
 """
 
 from __future__ import annotations
@@ -32,6 +35,10 @@ PSI = slice(6, 9)
 DBA = slice(9, 12)
 DBG = slice(12, 15)
 NE = 15
+# The optional GNSS position error states (NED m), appended after the navigation states.
+GNSS_ERROR = slice(15, 18)
+GNSS_ERROR_NOMINAL = slice(16, 19)
+NE_GNSS_ERROR = 18
 ERROR_STATE_NAMES = (
     "dp_n", "dp_e", "dp_d", "dv_n", "dv_e", "dv_d", "psi_n", "psi_e", "psi_d",
     "dba_x", "dba_y", "dba_z", "dbg_x", "dbg_y", "dbg_z",
@@ -58,11 +65,12 @@ def boxplus(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     """State ``x`` corrected by error ``dx`` (stacked over leading dimensions).
 
     Position: NED metres at ``x`` mapped to lat/lon/h with the radii at ``x``.
-    Attitude: ``R_nb = Exp(psi) @ R_nb(x)``.
+    Attitude: ``R_nb = Exp(psi) @ R_nb(x)``. Tail states (past 16/15) are additive.
     """
     x = np.asarray(x, dtype=float)
     dx = np.asarray(dx, dtype=float)
-    out = np.array(np.broadcast_to(x, np.broadcast_shapes(x.shape, dx.shape[:-1] + (NX,))))
+    out = np.array(np.broadcast_to(x, np.broadcast_shapes(x.shape, dx.shape[:-1]
+                                                          + x.shape[-1:])))
     # Copies: on a 1-D state these would be 0-d views that the updates below change.
     lat, h = out[..., LAT].copy(), out[..., H].copy()
     r_m, r_n = earth.radii(lat)
@@ -73,6 +81,7 @@ def boxplus(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     out[..., QUAT] = quat_normalize(quat_multiply(quat_from_rotvec(dx[..., PSI]), out[..., QUAT]))
     out[..., BA] += dx[..., DBA]
     out[..., BG] += dx[..., DBG]
+    out[..., NX:] += dx[..., NE:]
     return out
 
 
@@ -81,7 +90,7 @@ def boxminus(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     x1 = np.asarray(x1, dtype=float)
     x2 = np.asarray(x2, dtype=float)
     shape = np.broadcast_shapes(x1.shape, x2.shape)[:-1]
-    dx = np.empty(shape + (NE,))
+    dx = np.empty(shape + (x2.shape[-1] - 1,))
     lat, h = x2[..., LAT], x2[..., H]
     r_m, r_n = earth.radii(lat)
     dlon = np.angle(np.exp(1j * (x1[..., LON] - x2[..., LON])))
@@ -93,4 +102,5 @@ def boxminus(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     dx[..., PSI] = quat_to_rotvec(quat_multiply(x1[..., QUAT], q2_conj))
     dx[..., DBA] = x1[..., BA] - x2[..., BA]
     dx[..., DBG] = x1[..., BG] - x2[..., BG]
+    dx[..., NE:] = x1[..., NX:] - x2[..., NX:]
     return dx
