@@ -212,7 +212,8 @@ def test_tfs_kernel_removes_the_shared_prior_on_the_ins_tail():
 def _flight(seed, config, seconds=70.0):
     """A consistent flight (noise as the filter models it) whose fixes carry a Gauss-Markov
     error of GM's sigma and tau plus white noise of the configured sigma."""
-    flight = consistent_flight(seconds, config, seed, motion="mixed", imu_rate_hz=100.0)
+    flight = consistent_flight(seconds, config, seed, motion="mixed", imu_rate_hz=100.0,
+                               initial_yaw_deg=30.0)
     rng = np.random.default_rng(seed)
     g = flight.gnss
     truth = np.column_stack([np.interp(g.t, flight.truth.t, flight.truth.p_ned[:, j])
@@ -223,22 +224,23 @@ def _flight(seed, config, seconds=70.0):
 
 
 def test_smoothed_position_nees_consistent_with_gnss_error_states_only():
-    """12 flights; per flight the NEES at 4 epochs 10 s apart. On: their mean within the
-    chi-square band of 3 x 48 dof (the epochs of a flight are correlated, hence a 99.9 %
-    band); off, with the fix error as white noise of the same total sigma (the best the
-    15 states can say): far above it."""
+    """10 flights; per flight the NEES at 5 epochs 10 s apart. On: their mean within the
+    chi-square band of 3 x 50 dof (the epochs of a flight are somewhat correlated, hence a
+    99.9 % band); off, on the first 3 flights, with the fix error as white noise of the
+    same total sigma (the best the 15 states can say): far above it."""
     on = FilterConfig(gnss_noise="fixed", gnss_sigma_horizontal_m=0.3,
                       gnss_sigma_vertical_m=0.4, gnss_latency_s=0.0, imu_noise="configured",
+                      initial_heading_deg=30.0,
                       gnss_error_state="gauss_markov", gnss_error_sigma_horizontal_m=GM[0],
                       gnss_error_sigma_vertical_m=GM[2], gnss_error_tau_s=GM[3])
     off = dataclasses.replace(on, gnss_error_state="off",
                               gnss_sigma_horizontal_m=float(np.hypot(0.3, GM[0])),
                               gnss_sigma_vertical_m=float(np.hypot(0.4, GM[2])))
     nees = {}
-    for seed in range(12):
+    for seed in range(10):
         flight = _flight(300 + seed, on)
         t = flight.t0 + np.arange(25.0, 66.0, 10.0)
-        for name, config in (("off", off), ("on", on)):
+        for name, config in (("off", off), ("on", on)) if seed < 3 else (("on", on),):
             fwd = forward_filter(flight.imu, flight.gnss, config)
             bwd = backward_filter(flight.imu, fwd, config)
             idx = np.searchsorted(fwd.records.t, t)

@@ -202,6 +202,8 @@ def test_compiled_rtss_equals_numpy_rtss(chain):
 
 def test_smoother_kernels_equal_their_plain_python_twin(chain, tmp_path):
     arrays = _record_arrays(*chain)
+    if arrays["f_P_post"].shape[-1] > 15:  # the 18-state twin on the first half (time)
+        arrays = {k: v if k == "b_prior_info" else v[:100] for k, v in arrays.items()}
     np.savez(tmp_path / "records.npz", **arrays)
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     here = Path(__file__).parent

@@ -36,7 +36,11 @@ def noisy_chain(seconds, seed, outages, gnss_error_state="off"):
 
 
 def scenario_records(gnss_error_state="off"):
-    fwd, bwd = noisy_chain(12.0, 11, ((5.0, 7.0),), gnss_error_state)
+    # The 18-state twin on half the flight: plain Python costs ~2 s per flight second.
+    if gnss_error_state == "off":
+        fwd, bwd = noisy_chain(12.0, 11, ((5.0, 7.0),))
+    else:
+        fwd, bwd = noisy_chain(6.0, 11, ((3.0, 4.0),), gnss_error_state)
     return {f"f_{k}": getattr(fwd.records, k) for k in ("x_prior", "x_post", "P_post", "Phi",
                                                          "Qd", "innovation")} | {
         f"b_{k}": getattr(bwd, k) for k in ("x_prior", "dx_prior", "P_prior")}
