@@ -48,3 +48,31 @@ def test_compiled_row_formatting_matches_python_byte_for_byte():
     huge = body.copy()
     huge[5, 4] = 3e13  # beyond exact rounding in the kernel: the block falls back
     assert tio._format_rows(t, huge) == tio._format_rows_python(t, huge)
+
+
+def test_gnss_error_columns_written_read_and_resampled(tmp_path):
+    """With the GNSS error states the CSV carries b and its sigma after the contract
+    columns (the header otherwise unchanged), also when written at given times."""
+    import blends.evaluation.trajectory_io as tio
+    from blends.navigation import gnss_error
+
+    k = 10
+    t = 5.0 + np.arange(k) * 0.2
+    x = np.zeros((k, 19))
+    x[:, 0], x[:, 1], x[:, 2] = 0.5, 0.6, 100.0
+    x[:, 6] = 1.0
+    x[:, 16:19] = np.column_stack([np.arange(k) * 0.1, -np.ones(k), np.full(k, 2.5)])
+    P = np.tile(np.diag(np.r_[np.ones(15), [4.0, 4.0, 9.0]]), (k, 1, 1))
+    tr = gnss_error.navigation_part(Trajectory("tfs", t, x, P))
+    assert tr.x.shape == (k, 16) and tr.P.shape == (k, 15, 15)
+    cols = tio.read_trajectory_csv(tio.write_trajectory_csv(tmp_path / "tfs.csv", tr,
+                                                            (0.5, 0.6, 100.0)))
+    assert tuple(cols) == tio.COLUMNS + tio.GNSS_ERROR_COLUMNS
+    np.testing.assert_allclose(cols["gnss_error_n"], np.arange(k) * 0.1, atol=1e-4)
+    np.testing.assert_allclose(cols["sigma_gnss_error_d"], 3.0)
+    mid = tio.read_trajectory_csv(tio.write_trajectory_csv(tmp_path / "mid.csv", tr,
+                                                           (0.5, 0.6, 100.0), t[:2] + 0.1))
+    np.testing.assert_allclose(mid["gnss_error_n"], [0.05, 0.15], atol=1e-4)
+    plain = Trajectory("ekf", t, x[:, :16], P[:, :15, :15])
+    assert tuple(tio.read_trajectory_csv(tio.write_trajectory_csv(
+        tmp_path / "ekf.csv", plain, (0.5, 0.6, 100.0)))) == tio.COLUMNS
