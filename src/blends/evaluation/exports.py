@@ -37,9 +37,11 @@ import numpy as np
 from blends.evaluation.metrics import order_methods
 from blends.evaluation.trajectory_io import (
     COLUMNS,
+    GNSS_ERROR_COLUMNS,
     HEADER,
     TrajectoryCsvError,
     atomic_open,
+    contract_columns,
     read_trajectory_csv,
 )
 from blends.navigation.rotation import dcm_to_quat, euler_to_dcm
@@ -69,7 +71,7 @@ def _has_contract_header(path: Path) -> bool:
             first = fh.readline()
     except (OSError, UnicodeDecodeError):
         return False
-    return tuple(c.strip() for c in first.split(",")) == COLUMNS
+    return contract_columns(first.rstrip("\n").split(",")) is not None
 
 
 def find_trajectory_csvs(result_dir: str | os.PathLike) -> dict[str, Path]:
@@ -200,14 +202,19 @@ COMBINED_HEADER = "method, " + HEADER
 
 
 def combined_csv_lines(trajectories: Mapping[str, Columns], sources: Mapping[str, Path]):
-    """The combined CSV: each method's rows copied verbatim behind a ``method`` column."""
-    yield COMBINED_HEADER + "\n"
+    """The combined CSV: each method's rows copied verbatim behind a ``method`` column
+    (with the GNSS error columns when every method has them, see trajectory_io)."""
+    extended = all(tuple(cols) == COLUMNS + GNSS_ERROR_COLUMNS for cols in trajectories.values())
+    yield COMBINED_HEADER + (", " + ", ".join(GNSS_ERROR_COLUMNS) if extended else "") + "\n"
     for method in trajectories:
         with open(sources[method], encoding="utf-8") as fh:
             next(fh)  # the header
             for line in fh:
                 if line.strip():
-                    yield f"{method}, {line.rstrip()}\n"
+                    row = line.rstrip()
+                    if not extended:  # the contract columns only
+                        row = ", ".join(row.split(", ")[:len(COLUMNS)])
+                    yield f"{method}, {row}\n"
 
 
 def export(result_dir: str | os.PathLike, fmt: str, out_dir: str | os.PathLike | None = None,

@@ -262,6 +262,13 @@ def csv_stem(method: str) -> str:
     return CSV_STEMS.get(method.lower(), method.lower())
 
 
+def contract_columns(names: Sequence[str]) -> tuple[str, ...] | None:
+    """The columns of a contract header (with or without the GNSS error columns), None
+    for any other header."""
+    names = tuple(n.strip() for n in names)
+    return names if names in (COLUMNS, COLUMNS + GNSS_ERROR_COLUMNS) else None
+
+
 def read_trajectory_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Parse a trajectory CSV into ``{column: float64 array}`` in file units.
 
@@ -276,8 +283,7 @@ def read_trajectory_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if not lines:
         raise TrajectoryCsvError(f"{path}:1: empty file, expected the header {HEADER!r}")
     names = [c.strip() for c in lines[0].split(",")]
-    columns = COLUMNS + GNSS_ERROR_COLUMNS if tuple(names) == COLUMNS + GNSS_ERROR_COLUMNS \
-        else COLUMNS
+    columns = contract_columns(names) or COLUMNS
     if tuple(names) != columns:
         for i, (got, want) in enumerate(zip(names, COLUMNS, strict=False), start=1):
             if got != want:
