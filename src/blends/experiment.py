@@ -265,7 +265,7 @@ class SmoothedFlight:
     outages: list[tuple[float, float]]
     trajectories: dict[str, Trajectory]
     timings: dict[str, float]
-    sample: BlendsSample
+    sample: BlendsSample | None  # with a model
     classical: ClassicalResult
 
 
@@ -275,10 +275,11 @@ def smooth_flight(flight: Flight, model: BlendsEnsemble | BlendsModel | None, co
     """EKF, TFS, RTSS and, with a model, tfs+offset (when the model has one) and BLENDS on
     one flight with the outages applied."""
     result = run_classical(flight, config.filter, outages, progress=progress)
-    sample = build_sample(result)
+    sample = None
     trajectories = dict(result.trajectories)
     timings = dict(result.timings)
     if model is not None:
+        sample = build_sample(result)
         progress("BLENDS")
         if isinstance(model, BlendsModel):
             model = BlendsEnsemble([model])
