@@ -105,7 +105,8 @@ def own_error_m(flight, out: Path, method: str) -> float:
 
 def _faulty(name: str, flight, seed: int):
     fault = FAULTS.get(name, lambda f: f)
-    if fault.__code__.co_argcount == 2:  # a fault drawn at random
+    code = fault.__code__
+    if "rng" in code.co_varnames[:code.co_argcount]:  # a fault drawn at random
         return fault(flight, np.random.default_rng(seed))
     return fault(flight)
 
