@@ -107,3 +107,15 @@ def test_no_bias_explains_a_clock_offset(figure8):
     bias = np.r_[ACCEL_BIAS_MG * 9.80665e-3, np.radians(GYRO_BIAS_DEG_S)]
     kept, notes = recheck_track(findings, late, [(late.t0, late.imu.t[-1], bias)])
     assert [f.check for f in kept] == ["gnss_track"] and notes == []
+
+
+def test_a_clock_offset_on_a_gentle_flight_is_found_by_the_lag_that_fits_better():
+    """On this figure-8 a 3 s GNSS clock offset passes the test at lag 0 (the turns are
+    slow), but the fit at the offset is markedly better: a finding of its own."""
+    flight = dataclasses.replace(
+        simulate_flight(FlightPlan("p", 3, 60.0, ("figure8",)), None, 3), files=FILES)
+    assert check_flight(flight) == []
+    findings = check_flight(faults.gnss_clock_offset(flight, 3.0))
+    assert [f.check for f in findings] == ["gnss_clock"] and not findings[0].fatal
+    assert findings[0].value == pytest.approx(3.0, abs=0.5)
+    assert "px4_gps.csv" in str(findings[0]) and "clock offset" in str(findings[0])

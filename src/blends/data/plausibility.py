@@ -16,10 +16,11 @@ file the data came from, says what looks wrong and what was expected.
   between two times a few seconds apart is seen by the GNSS (acceleration minus gravity
   in NED) and by the IMU (body specific force carried by the gyro-integrated rotation);
   the two agree on one clock and one vehicle. This needs no attitude, so it holds from
-  any start. It catches gyro scale errors, a GNSS clock offset (and estimates it) and a
-  fixes file of another flight. The raw gyro carries its turn-on bias into the
-  comparison, so a failed one is tried again once the flight is navigated, on readings
-  corrected by the filter's bias estimates (:func:`recheck_track`).
+  any start. It catches gyro scale errors, a GNSS clock offset (and estimates it: on a
+  gentle flight the offset may pass at lag 0 and is then found by the lag that fits
+  markedly better) and a fixes file of another flight. The raw gyro carries its turn-on
+  bias into the comparison, so a failed one is tried again once the flight is navigated,
+  on readings corrected by the filter's bias estimates (:func:`recheck_track`).
 * The GNSS track near the run's reference point (and near the RTK track where there is
   one); the loader's own ENU mismatch figure is shown beside it.
 
@@ -355,6 +356,25 @@ def track_consistency(flight: Flight, lags_s=(0.0,)) -> list[dict]:
 TRACK_FALSE_ALARM = 1e-3
 
 
+# A GNSS clock offset on a gentle flight passes the test at lag 0 and still shows as a
+# markedly better fit at another lag: the improvement of n x the mean normalized square
+# (a likelihood ratio, chi-square with one degree of freedom for the lag) beyond this, at
+# a lag of at least CLOCK_MIN_LAG_S (receiver latencies are a few tenths of a second).
+CLOCK_MIN_IMPROVEMENT = 20.0
+CLOCK_MIN_LAG_S = 1.0
+
+
+def _clock_finding(flight: Flight, lag: float, improvement: float) -> Finding | None:
+    if abs(lag) < CLOCK_MIN_LAG_S or improvement < CLOCK_MIN_IMPROVEMENT:
+        return None
+    return Finding(
+        "gnss_clock", source_file(flight, "gnss"),
+        f"the GNSS track fits the IMU ({source_file(flight, 'imu')}) markedly better with the "
+        f"GNSS stamps taken as {lag:+.2f} s late (the fit improves by {improvement:.0f}, where "
+        f"{CLOCK_MIN_IMPROVEMENT:.0f} is the limit for a consistent clock): a GNSS clock offset; "
+        "expected the two on one clock", False, lag)
+
+
 def _track_finding(flight: Flight) -> Finding | None:
     from blends.chisquare import chi2_ppf
 
@@ -367,10 +387,10 @@ def _track_finding(flight: Flight) -> Finding | None:
     if n < 3:
         return None
     limit = float(chi2_ppf(1.0 - TRACK_FALSE_ALARM, n) / n)
-    if tc["chi2"] <= limit:
-        return None
     scores = np.array([r["chi2"] for r in results])
     best = int(np.nanargmin(scores))  # finite at lag 0 at least
+    if tc["chi2"] <= limit:
+        return _clock_finding(flight, lags[best], n * (tc["chi2"] - scores[best]))
     imu_file = source_file(flight, "imu")
     in_rad = dataclasses.replace(flight, imu=ImuData(flight.imu.t, np.radians(flight.imu.gyro),
                                                      flight.imu.accel))
