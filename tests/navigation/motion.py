@@ -78,3 +78,18 @@ def truth_states(flight, t, with_biases=True):
         x[:, 10:13] = bias["accel"][idx]
         x[:, 13:16] = bias["gyro"][idx]
     return x
+
+
+def fix_jacobian_fd(model, x, meas, n, step=1e-3):
+    """Central-difference Jacobian (3, n) of a fix model's residual over the n error
+    states; z = measured - predicted, so it is minus the prediction's derivative."""
+    from blends.navigation.state import boxplus
+
+    numeric = np.zeros((3, n))
+    for j in range(n):
+        dx = np.zeros(n)
+        dx[j] = step
+        zp, _ = model.residual(boxplus(x, dx), meas)
+        zm, _ = model.residual(boxplus(x, -dx), meas)
+        numeric[:, j] = -(zp - zm) / (2 * step)
+    return numeric

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from motion import synthesize
+from motion import fix_jacobian_fd, synthesize
 
 from blends.navigation.engine import run_kernel
 from blends.navigation.error_model import discretize, error_dynamics
@@ -101,13 +101,5 @@ def test_gnss_h_matches_finite_differences_with_lever_arm():
     x = make_state(0.53, 0.61, 540.0, [2.0, 1.0, 0.0], rng.normal(size=4))
     meas = np.array([x[0] + 1e-6, x[1] - 2e-6, x[2] + 3.0])
     z0, H = model.residual(x, meas)
-    numeric = np.zeros((3, 15))
-    for j in range(15):
-        step = np.zeros(15)
-        step[j] = 1e-3
-        zp, _ = model.residual(boxplus(x, step), meas)
-        zm, _ = model.residual(boxplus(x, -step), meas)
-        # z = measured - predicted, so dz/d(dx) = -dh/d(dx); H maps dx to z's decrease.
-        numeric[:, j] = -(zp - zm) / 2e-3
-    np.testing.assert_allclose(H, numeric, atol=1e-5)
+    np.testing.assert_allclose(H, fix_jacobian_fd(model, x, meas, 15), atol=1e-5)
     assert np.abs(H[:, 6:9]).max() > 0.1  # the lever arm column is really there

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from motion import truth_states
+from motion import fix_jacobian_fd, truth_states
 
 from blends.chisquare import chi2_ppf
 from blends.config import FilterConfig
@@ -45,14 +45,7 @@ def test_fix_jacobian_wrt_gnss_error_states_by_finite_differences():
     meas = np.array([x[0] + 1e-6, x[1] - 2e-6, x[2] + 3.0])
     z0, H = model.residual(x, meas)
     assert H.shape == (3, 18)
-    numeric = np.zeros((3, 18))
-    for j in range(18):
-        step = np.zeros(18)
-        step[j] = 1e-3
-        zp, _ = model.residual(boxplus(x, step), meas)
-        zm, _ = model.residual(boxplus(x, -step), meas)
-        numeric[:, j] = -(zp - zm) / 2e-3  # z = measured - predicted
-    np.testing.assert_allclose(H, numeric, atol=1e-5)
+    np.testing.assert_allclose(H, fix_jacobian_fd(model, x, meas, 18), atol=1e-5)
     np.testing.assert_array_equal(H[:, 15:18], np.eye(3))
     # The nominal b is taken off the fix: the 15-state residual less b.
     z15, H15 = model.residual(x[:16], meas)
