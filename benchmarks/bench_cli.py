@@ -22,6 +22,10 @@ process on one core (``taskset -c 0`` where available; BLAS, OpenMP and numba th
   Python-heavy stages, and an import made lazily inside a stage counts in both.
 
 Real time = flight duration / wall time of the process.
+
+It also times the floor under every command: a process that imports the chain and loads
+each compiled kernel once (``blends.batch.warm_worker``: the chain on 12 s at rest), so
+what a flight's own reading, filtering and writing cost is the rest.
 """
 
 from __future__ import annotations
@@ -101,6 +105,22 @@ def profiled_split(args: list[str], cache_dir: Path | None) -> dict:
     return json.loads(line[len("SPLIT "):])
 
 
+FLOOR = "from blends.batch import warm_worker; warm_worker()"
+
+
+def floor_seconds(repeats: int) -> float:
+    """Median wall time of the floor process (package kernel cache, warm)."""
+    subprocess.run(_one_core() + [sys.executable, "-c", FLOOR], env=_env(None), check=True,
+                   capture_output=True)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        subprocess.run(_one_core() + [sys.executable, "-c", FLOOR], env=_env(None), check=True,
+                       capture_output=True)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
 def make_run(duration: float, data: Path) -> Path:
     """An INSANE run folder of a consistent_flight of ``duration`` seconds (reused)."""
     import dataclasses
@@ -139,9 +159,9 @@ def make_model(data: Path, run: Path) -> Path:
         model = BlendsModel(config.blends, feature_names(config.blends.feature_set),
                             FeatureNormalizer.fit([feats], config.blends.feature_clip))
         save_checkpoint(model, model_dir)
-    record = model_dir / "training.json"
-    if not record.exists():
-        record.write_text(json.dumps({"filter": to_dict(Config().filter)}, indent=2))
+    # Written every time: a kept model must match the current default filter configuration.
+    (model_dir / "training.json").write_text(json.dumps({"filter": to_dict(Config().filter)},
+                                                        indent=2))
     return model_dir
 
 
@@ -162,6 +182,9 @@ def main() -> None:
     model = make_model(data, runs[durations[0]]) if "smooth" in commands else None
     print(f"load: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} (1, 5 min); "
           f"cpus {os.cpu_count()}; one core: {'taskset -c 0' if _one_core() else 'no'}")
+    floor = floor_seconds(args.repeats)
+    print(f"floor (imports and loading every compiled kernel, no flight): {floor:.2f} s "
+          "median", flush=True)
     results = []
     for command in commands:
         for duration in durations:
@@ -190,7 +213,7 @@ def main() -> None:
                   f"{med:.2f} s [{min(warm):.2f}] = {duration / med:.0f}x real time;{verdict}")
             print("  split (profiled, s): " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()))
     print(f"load after: {os.getloadavg()[0]:.2f}")
-    print("JSON " + json.dumps(results))
+    print("JSON " + json.dumps({"floor_s": floor, "runs": results}))
 
 
 if __name__ == "__main__":

@@ -195,7 +195,10 @@ class FilterConfig:
     # above for that flight; false keeps the configured ones (data/runs.py).
     use_log_gnss_parameters: bool = True
     gating_probability: Probability = 0.9999  # chi-square gate on the 3-D innovation
-    covariance_rate_hz: Positive = 50.0  # error-covariance propagation rate (<= IMU rate)
+    # Error-covariance propagation rate (<= IMU rate; the state runs at every sample). At
+    # 10 Hz, or one interval per 5 Hz fix, the sigmas stay within 1 % of per-sample
+    # propagation (tests/navigation/test_kernels.py) at a third less filter time than 50 Hz.
+    covariance_rate_hz: Positive = 10.0
     record_interval_s: Positive = 0.2  # records while GNSS is absent, at this interval
     max_imu_gap_s: Positive = 0.05  # IMU intervals above this are reported
     # White-noise densities: "estimated" from the flight's high-frequency content (the

@@ -98,16 +98,23 @@ def build_timeline(imu: ImuData, epochs: np.ndarray, t_from: float, t_to: float)
     t_to < t_from), node_epoch[i] = epoch index or -1.
     """
     lo, hi = min(t_from, t_to), max(t_from, t_to)
-    sel = (imu.t > lo) & (imu.t < hi)
-    t_all = np.r_[lo, imu.t[sel], hi, epochs[(epochs >= lo) & (epochs <= hi)]]
-    t_nodes, inverse = np.unique(t_all, return_inverse=True)
+    # Both inputs are sorted: slices and one merge instead of masks and a sort, since the
+    # heading bank builds many short timelines out of an hour's IMU arrays.
+    sel = slice(int(np.searchsorted(imu.t, lo, side="right")),
+                int(np.searchsorted(imu.t, hi, side="left")))
+    base = np.r_[lo, imu.t[sel], hi]
+    ep_lo, ep_hi = np.searchsorted(epochs, lo, side="left"), np.searchsorted(epochs, hi,
+                                                                             side="right")
+    ep = epochs[ep_lo:ep_hi]
+    at = np.searchsorted(base, ep)
+    new = (at >= base.size) | (base[np.minimum(at, base.size - 1)] != ep)
+    t_nodes = np.insert(base, at[new], ep[new])
     node_epoch = np.full(t_nodes.size, -1, dtype=np.int64)
-    n_fixed = 2 + np.count_nonzero(sel)
-    ep_idx = np.flatnonzero((epochs >= lo) & (epochs <= hi))
-    node_epoch[inverse[n_fixed:]] = ep_idx
+    node_epoch[np.searchsorted(t_nodes, ep)] = np.arange(ep_lo, ep_hi)
     # np.interp returns a sample itself at its own time, so only the nodes that are not
     # IMU samples are interpolated (the same values, in a fraction of the time).
-    samples = inverse[1:n_fixed - 1]  # the node of each IMU sample (times increase)
+    inner = np.arange(1, base.size - 1)
+    samples = inner + np.searchsorted(at[new], inner, side="right")  # node of each sample
     other = np.ones(t_nodes.size, dtype=bool)
     other[samples] = False
     t_other = t_nodes[other]
@@ -115,9 +122,11 @@ def build_timeline(imu: ImuData, epochs: np.ndarray, t_from: float, t_to: float)
     accel = np.empty((t_nodes.size, 3))
     gyro[samples] = imu.gyro[sel]
     accel[samples] = imu.accel[sel]
+    # The samples that bracket the window are all np.interp needs (it copies its inputs).
+    near = slice(max(sel.start - 1, 0), sel.stop + 1)
     for j in range(3):
-        gyro[other, j] = np.interp(t_other, imu.t, imu.gyro[:, j])
-        accel[other, j] = np.interp(t_other, imu.t, imu.accel[:, j])
+        gyro[other, j] = np.interp(t_other, imu.t[near], imu.gyro[near, j])
+        accel[other, j] = np.interp(t_other, imu.t[near], imu.accel[near, j])
     if t_to < t_from:
         t_nodes, gyro, accel, node_epoch = (a[::-1].copy() for a in (t_nodes, gyro, accel,
                                                                      node_epoch))
