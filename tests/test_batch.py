@@ -4,7 +4,10 @@ and the same work on a Dask LocalCluster."""
 import dataclasses
 import json
 import os
+import platform
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -141,3 +144,25 @@ def test_training_samples_built_in_parallel_equal_the_serial_ones():
                     np.testing.assert_array_equal(va, vb, err_msg=field.name)
                 else:
                     assert va == vb, field.name
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
+def test_large_arrays_come_from_the_heap_again_under_dask_settings():
+    """A process started as Dask's nanny starts workers (MALLOC_TRIM_THRESHOLD_ set) gets
+    its mmap threshold raised, so freeing and reallocating a 1 MB array reuses the heap
+    instead of mapping fresh pages (a minor page fault per page)."""
+    code = (
+        "import resource, numpy as np\n"
+        "from blends.batch import heap_for_large_arrays\n"
+        "import sys\n"
+        "if sys.argv[1] == 'fix': assert heap_for_large_arrays()\n"
+        "np.ones(1 << 17); before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "for _ in range(200): np.ones(1 << 17)\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)\n")
+    env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"}
+    faults = {mode: int(subprocess.run([sys.executable, "-c", code, mode], env=env, check=True,
+                                       capture_output=True, text=True).stdout)
+              for mode in ("as_is", "fix")}
+    # 200 arrays of 256 pages each: mapped afresh, every page faults once.
+    assert faults["as_is"] > 200 * 100
+    assert faults["fix"] < 200 * 10

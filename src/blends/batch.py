@@ -157,6 +157,34 @@ def warm_worker() -> None:
     _format_rows(np.array([0.0]), np.zeros((1, 15)))
 
 
+# glibc mallopt parameters, and the sizes used: a flight's arrays are tens of MB.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_BYTES = 64 << 20
+_TRIM_THRESHOLD_BYTES = 256 << 20
+
+
+def heap_for_large_arrays() -> bool:
+    """Serve large arrays from the heap again in a Dask worker; True if glibc took it.
+
+    Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_ set, and setting it turns off
+    glibc's dynamic mmap threshold: every array above 128 kB is then mapped and unmapped
+    afresh, page faults included, which makes a flight slower than in a process pool
+    worker (docs/performance.md). Raising both thresholds restores the pool's behaviour.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES)
+                    and libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES))
+    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to restore
+        return False
+
+
 def _exit_with_parent(parent: int, period_s: float = 1.0) -> None:
     """End this worker when the process that started it is gone (killed batch): orphaned
     workers would otherwise keep processing, even beside a resumed batch."""
@@ -285,6 +313,7 @@ class DaskExecutor:
             name = "blends-warm-kernels"
 
             def setup(self, worker):
+                heap_for_large_arrays()
                 warm_worker()
 
         self._client = Client(scheduler)
