@@ -131,3 +131,24 @@ def test_early_stopping_keeps_initial_tfs_when_nothing_improves(data):
     dx_t, P_t = tfs_fusion(data[1][0])
     np.testing.assert_array_equal(dx_s, dx_t)
     np.testing.assert_array_equal(P_s, P_t)
+
+
+def test_torch_settings_restores_determinism_and_inference_skips_inductor():
+    """Training forces determinism and restores the caller's setting; inference leaves it
+    alone, since any call to use_deterministic_algorithms imports torch._inductor (seconds
+    of a smooth command's start-up)."""
+    import subprocess
+    import sys
+
+    from blends.learning.training import torch_settings
+
+    before = torch.are_deterministic_algorithms_enabled()
+    with torch_settings(1, deterministic=True):
+        assert torch.are_deterministic_algorithms_enabled()
+    assert torch.are_deterministic_algorithms_enabled() == before
+    code = ("import sys\nfrom blends.learning.training import torch_settings\n"
+            "with torch_settings(1):\n    pass\n"
+            "print('torch._inductor' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[-1] == "False"

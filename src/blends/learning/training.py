@@ -44,17 +44,22 @@ from blends.navigation.state import DP
 
 @contextlib.contextmanager
 def torch_settings(num_threads: int, deterministic: bool = False):
-    """Temporarily limit torch's threads (and optionally force determinism)."""
+    """Temporarily limit torch's threads (and optionally force determinism).
+
+    use_deterministic_algorithms is called only to change the setting: any call imports
+    torch._inductor, seconds of start-up that inference does not need."""
     old_threads = torch.get_num_threads()
     old_det = torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(max(1, min(2, int(num_threads))))
-    if deterministic:
+    switch = deterministic and not old_det
+    if switch:
         torch.use_deterministic_algorithms(True)
     try:
         yield
     finally:
         torch.set_num_threads(old_threads)
-        torch.use_deterministic_algorithms(old_det)
+        if switch:
+            torch.use_deterministic_algorithms(old_det)
 
 
 @dataclass
