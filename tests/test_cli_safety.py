@@ -110,12 +110,15 @@ def test_smooth_refuses_a_model_of_another_filter_configuration(tmp_path):
 
     model = tmp_path / "model"
     model.mkdir()
-    trained = to_dict(FilterConfig(gnss_latency_s=0.2, lever_arm_m=(0.0, 0.0, 0.0)))
+    # The covariance rate is a precision setting: never a reason to refuse.
+    trained = to_dict(FilterConfig(gnss_latency_s=0.2, lever_arm_m=(0.0, 0.0, 0.0),
+                                   covariance_rate_hz=50.0))
     (model / "training.json").write_text(json.dumps({"filter": trained}))
     out = tmp_path / "out"
-    _refused(["smooth", str(RUN), "--model", str(model), "--out", str(out)],
-             "filter.gnss_latency_s: trained 0.2, now 0.11", "filter.lever_arm_m",
-             "--any-filter-config")
+    res = _refused(["smooth", str(RUN), "--model", str(model), "--out", str(out)],
+                   "filter.gnss_latency_s: trained 0.2, now 0.11", "filter.lever_arm_m",
+                   "--any-filter-config")
+    assert "covariance_rate_hz" not in res.output
     assert not out.exists()
 
 

@@ -470,10 +470,16 @@ def load_model(model_dir: str | Path) -> BlendsEnsemble:
     return BlendsEnsemble.load(model_dir)
 
 
+# Filter settings of numerical precision only: they move the sigmas by less than 1 % (see
+# FilterConfig), which a model does not notice, so a model trained under another value
+# serves (the default covariance rate was 50 Hz before the fifth session).
+PRECISION_ONLY_FILTER_KEYS = frozenset({"covariance_rate_hz"})
+
+
 def filter_config_mismatch(model_dir: str | Path, config: FilterConfig) -> list[str] | None:
     """``filter.key: trained value, now value`` for every filter setting that differs from
-    the one the model in ``model_dir`` was trained with (its training.json); None when
-    the model has no such record."""
+    the one the model in ``model_dir`` was trained with (its training.json), apart from
+    :data:`PRECISION_ONLY_FILTER_KEYS`; None when the model has no such record."""
     path = Path(model_dir) / "training.json"
     try:
         trained = json.loads(path.read_text())["filter"]
@@ -488,7 +494,7 @@ def filter_config_mismatch(model_dir: str | Path, config: FilterConfig) -> list[
             va, vb = a[key], b.get(key)
             if isinstance(va, dict) and isinstance(vb, dict):
                 out += differences(va, vb, f"{prefix}{key}.")
-            elif va != vb:
+            elif va != vb and not (prefix == "" and key in PRECISION_ONLY_FILTER_KEYS):
                 out.append(f"filter.{prefix}{key}: trained {va!r}, now {vb!r}")
         return out
 
