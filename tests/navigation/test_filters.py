@@ -11,7 +11,12 @@ from blends.config import FilterConfig
 from blends.data.simulator import consistent_flight
 from blends.navigation import earth
 from blends.navigation.alignment import align
-from blends.navigation.filters import forward_filter, prepare_fixes, record_epochs
+from blends.navigation.filters import (
+    forward_filter,
+    prepare_fixes,
+    record_epochs,
+    short_run_start,
+)
 from blends.navigation.state import boxminus, boxplus
 
 # The consistent flights have no latency; their lever arm is the filter's own.
@@ -198,3 +203,39 @@ def test_adaptive_gnss_noise_raises_the_variances_of_noisier_fixes_only():
     assert same.quality()["gnss_noise_adapted"]["fixes_raised"] == 0
     np.testing.assert_array_equal(same.fixes.var_ned, base.fixes.var_ned)
     np.testing.assert_array_equal(same.records.x_post, base.records.x_post)
+
+
+@pytest.fixture(scope="module")
+def long_wait():
+    """A log that starts two minutes before take-off, the vehicle still on its pad."""
+    return consistent_flight(200.0, CONFIG, 5, motion="lawnmower", initial_yaw_deg=70.0,
+                             static_s=120.0)
+
+
+def _turned_on_pad(flight, t_from, t_to, rate_deg_s):
+    """The flight's IMU with a steady yaw rate added over [t_from, t_to): a slow turn
+    every 2 s window of which still passes for rest."""
+    gyro = flight.imu.gyro.copy()
+    gyro[(flight.imu.t >= t_from) & (flight.imu.t < t_to), 2] += np.radians(rate_deg_s)
+    return dataclasses.replace(flight.imu, gyro=gyro)
+
+
+def test_heading_bank_skips_a_long_wait_on_the_pad_and_still_finds_the_heading(long_wait):
+    res = forward_filter(long_wait.imu, long_wait.gnss, CONFIG)
+    al = res.alignment
+    start = short_run_start(long_wait.imu, al, CONFIG)
+    # The IMU rests until the motors spin up just after 120 s: the runs start 10 s before.
+    assert 105.0 < start < 120.0
+    x_true = al.x0.copy()
+    x_true[6:10] = long_wait.truth.q_nb[0]
+    assert abs(np.degrees(boxminus(x_true, al.x0)[8])) < 20.0
+    assert al.heading_resolved
+
+
+def test_heading_bank_keeps_the_whole_wait_when_the_vehicle_turned_on_the_pad(long_wait):
+    al = forward_filter(long_wait.imu, long_wait.gnss, CONFIG).alignment
+    # 15 degrees over 30 s, at 0.5 deg/s: below the rest test's rate floor.
+    turned = _turned_on_pad(long_wait, 40.0, 70.0, 0.5)
+    assert short_run_start(turned, al, CONFIG) == al.t0
+    # A turn of a third of a degree is noise: the runs still skip the wait.
+    assert short_run_start(_turned_on_pad(long_wait, 40.0, 70.0, 0.01), al, CONFIG) > 100.0

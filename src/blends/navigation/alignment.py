@@ -144,23 +144,52 @@ def find_rest(imu: ImuData, config: FilterConfig) -> tuple[int, int] | None:
     tests) and measurably biased the filter (mean NEES 20 against 15 on the
     filter_consistency flights).
     """
+    n = int(np.searchsorted(imu.t, imu.t[0] + config.rest_search_s, side="right"))
+    windows = _rest_windows(imu, config, 0, n)
+    if windows is None:
+        return None
+    starts, n_w, at_rest = windows
+    first = np.flatnonzero(at_rest)
+    if first.size == 0:
+        return None
+    return int(starts[first[0]]), int(starts[first[0]] + n_w - 1)
+
+
+def rest_end(imu: ImuData, config: FilterConfig, i0: int, t_max: float) -> float:
+    """End time of the rest that starts with the window at sample ``i0``: the last sample of
+    the run of consecutive rest windows (the tests of :func:`find_rest`) from there, looked
+    for up to ``t_max``; the time of sample i0 when that window is not at rest."""
+    n = int(np.searchsorted(imu.t, t_max, side="right"))
+    windows = _rest_windows(imu, config, i0, n)
+    if windows is None or not windows[2][0]:
+        return float(imu.t[i0])
+    starts, n_w, at_rest = windows
+    moving = np.flatnonzero(~at_rest)
+    last = (moving[0] - 1) if moving.size else at_rest.size - 1
+    return float(imu.t[starts[last] + n_w - 1])
+
+
+def _rest_windows(imu: ImuData, config: FilterConfig, i0: int, n: int):
+    """(window start indices, window length, at-rest flag per window) for the windows of
+    ``static_duration_s`` a quarter window apart within samples [i0, n), or None when not
+    even one fits."""
     dt = float(np.median(np.diff(imu.t)))
     m = config.imu
     n_w = int(round(config.static_duration_s / dt))
-    n = int(np.searchsorted(imu.t, imu.t[0] + config.rest_search_s, side="right"))
-    if n_w < 10 or n < n_w:
+    if n_w < 10 or n - i0 < n_w:
         return None
     step = max(n_w // 4, 1)
-    starts = np.arange(0, n - n_w + 1, step)
+    starts = np.arange(i0, n - n_w + 1, step)
     stats = []
-    for data in (imu.accel[:n], imu.gyro[:n]):
+    for data in (imu.accel[i0:n], imu.gyro[i0:n]):
         c1 = np.vstack([np.zeros(3), np.cumsum(data, axis=0)])
         centred = data - data[:n_w].mean(axis=0)  # conditioning of the sum of squares
         c2 = np.vstack([np.zeros(3), np.cumsum(centred**2, axis=0)])
         c1c = np.vstack([np.zeros(3), np.cumsum(centred, axis=0)])
-        mean = (c1[starts + n_w] - c1[starts]) / n_w
-        mean_c = (c1c[starts + n_w] - c1c[starts]) / n_w
-        var = (c2[starts + n_w] - c2[starts]) / n_w - mean_c**2
+        local = starts - i0
+        mean = (c1[local + n_w] - c1[local]) / n_w
+        mean_c = (c1c[local + n_w] - c1c[local]) / n_w
+        var = (c2[local + n_w] - c2[local]) / n_w - mean_c**2
         stats.append((mean, np.sqrt(np.maximum(var, 0.0))))
     (f_mean, f_std), (w_mean, w_std) = stats
     g = float(earth.normal_gravity(0.0, 0.0))  # latitude unknown here: the equator's, lowest
@@ -174,10 +203,7 @@ def find_rest(imu: ImuData, config: FilterConfig) -> tuple[int, int] | None:
         & (np.max(np.abs(w_mean), axis=1)
            <= max(REST_BIAS_SIGMAS * sig_bg, REST_RATE_FLOOR) + earth.OMEGA_IE)
     )
-    first = np.flatnonzero(at_rest)
-    if first.size == 0:
-        return None
-    return int(starts[first[0]]), int(starts[first[0]] + n_w - 1)
+    return starts, n_w, at_rest
 
 
 def _level(accel_mean: np.ndarray) -> tuple[float, float]:

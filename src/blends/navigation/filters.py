@@ -28,6 +28,7 @@ from blends.navigation.alignment import (
     find_rest,
     horizontal_travel,
     leave_time,
+    rest_end,
 )
 from blends.navigation.engine import run_kernel
 from blends.navigation.noise import (
@@ -469,6 +470,43 @@ CHECK_ALTERNATIVES = 3  # runner-up headings of the bank tried when the choice f
 OUTAGE_BREAK_S = 2.0  # a longer interval between fixes ends the check window
 
 
+# The heading bank's and the alignment check's runs skip the vehicle's wait on the pad
+# when the IMU shows it did not turn meanwhile; they then start this long before it leaves.
+SHORT_RUN_LEAD_S = 10.0
+SHORT_RUN_MAX_TURN_DEG = 3.0
+
+
+def short_run_start(imu: ImuData, alignment: Alignment, config: FilterConfig) -> float:
+    """Start of the heading bank's and the alignment check's runs: the alignment's time,
+    or SHORT_RUN_LEAD_S before the IMU's rest ends (or the fixes show the vehicle leave,
+    if sooner) when that rest lasted longer and the gyro, less its mean over the wait,
+    integrates to under SHORT_RUN_MAX_TURN_DEG of turn from the alignment to that start.
+
+    While the vehicle stands still its state is the alignment's and no heading is
+    observable, so the candidates' runs differ only once it moves; a wait of minutes (a
+    log that starts at power-on) would otherwise be filtered again for every candidate.
+    The bank chooses among headings 360/n degrees apart, so a turn of a few degrees is
+    well inside the sigma it gives the winner.
+    """
+    if alignment.method != "rest" or alignment.t_leave is None or alignment.gyro_rest is None:
+        return alignment.t0
+    i0 = int(np.searchsorted(imu.t, alignment.window[0]))
+    still_until = min(float(alignment.t_leave), rest_end(imu, config, i0, alignment.t_leave))
+    start = still_until - SHORT_RUN_LEAD_S
+    if start <= alignment.t0 + SHORT_RUN_LEAD_S:  # a short wait: little to skip
+        return alignment.t0
+    # The turn about the mean rate of the whole wait: a 2 s window's bias estimate alone
+    # would integrate to degrees over minutes.
+    i0, i1 = (int(i) for i in np.searchsorted(imu.t, [alignment.t0, start]))
+    i1 = min(i1, imu.t.size - 1)
+    dt = np.diff(imu.t[i0:i1 + 1])[:, None]
+    rate = imu.gyro[i0:i1]
+    turn = np.cumsum((rate - np.sum(rate * dt, axis=0) / np.sum(dt)) * dt, axis=0)
+    if turn.size and np.max(np.linalg.norm(turn, axis=1)) > np.radians(SHORT_RUN_MAX_TURN_DEG):
+        return alignment.t0
+    return start
+
+
 def _negative_log_likelihood(records: FilterRecords) -> float:
     used = records.has_fix & np.isfinite(records.innovation).all(axis=1)
     nu, S = records.innovation[used], records.S[used]
@@ -483,8 +521,9 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
     other candidates well away from it, best first.
 
     Candidates are the motion fit or the in-motion solution (if any) and ``heading_bank``
-    evenly spaced headings, each run with gating off from the alignment to
-    ``heading_alignment_window_s`` after the vehicle leaves the pad; the one with the
+    evenly spaced headings, each run with gating off from the alignment (or from shortly
+    before the vehicle leaves the pad: :func:`short_run_start`) to
+    ``heading_alignment_window_s`` after it leaves; the one with the
     smallest innovation negative log-likelihood wins. Every motion a quadrotor flies makes
     the wrong headings disagree with the fixes sooner or later, including straight legs
     while the yaw rotates, where the closed-form fit has no information.
@@ -501,16 +540,17 @@ def select_heading(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
     candidates += [(2.0 * np.pi * i / n, half_spacing, "bank") for i in range(n)]
     # A window that shows no clear winner (hover, straight flight) is doubled, twice.
     window_s = config.heading_alignment_window_s
+    t_start = short_run_start(imu, alignment, config)
     for _ in range(3):
         t_end = min(float(epochs[-1]), alignment.t_leave + window_s)
-        window = epochs[(epochs >= alignment.t0) & (epochs <= t_end)]
+        window = epochs[(epochs >= t_start) & (epochs <= t_end)]
         if window.size < 10:
             return alignment, []
         scores = []
         for yaw, sigma, _ in candidates:
             trial = alignment.with_heading(yaw, max(sigma, half_spacing), "bank")
             rec = run_filter(imu, fixes, window, *gnss_error.forward_prior(
-                trial.x0, np.diag(trial.sigma0**2), config), config, alignment.t0,
+                trial.x0, np.diag(trial.sigma0**2), config), config, t_start,
                 float(window[-1]), gate=np.inf)
             scores.append(_negative_log_likelihood(rec))
         # The lead over the best candidate well away from the winner (its neighbours
@@ -590,11 +630,12 @@ def check_alignment(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray,
     """
     t_a = alignment.t_aligned
     t_end = min(float(epochs[-1]), t_a + config.heading_alignment_window_s)
-    window = epochs[(epochs >= alignment.t0) & (epochs <= t_end)]
+    t_start = short_run_start(imu, alignment, config)
+    window = epochs[(epochs >= t_start) & (epochs <= t_end)]
     if window.size < 2:
         return {"accepted_fraction": 1.0, "fixes": 0, "window": (t_a, t_end)}
     rec = run_filter(imu, fixes, window, *gnss_error.forward_prior(
-        alignment.x0, np.diag(alignment.sigma0**2), config), config, alignment.t0,
+        alignment.x0, np.diag(alignment.sigma0**2), config), config, t_start,
         float(window[-1]))
     sel = rec.has_fix & (rec.t > t_a)
     # Only the fixes that follow without a break: after an outage a loose heading may
