@@ -23,19 +23,23 @@ def cli() -> None:
     """BLENDS: post-processing INS/GNSS navigation with EKF, TFS, RTSS and learned smoothing."""
 
 
-def _load_config(path, blends: bool = False):
-    """The configuration; ``blends``: the command runs BLENDS, which refuses some bases."""
+def _load_config(path):
     from blends.config import Config, ConfigError
 
     try:
-        config = Config.from_file(path) if path else Config()
-        if blends:
-            from blends.learning.samples import require_navigation_base
-
-            require_navigation_base(config.filter)
-        return config
+        return Config.from_file(path) if path else Config()
     except ConfigError as exc:
         raise UserError(str(exc)) from exc
+
+
+def _check_model_base(model_dir, config):
+    """A model runs only on the filter base it was trained on (15 states or the GNSS
+    error states), whatever --any-filter-config says."""
+    from blends.experiment import model_base_mismatch
+
+    why = model_base_mismatch(model_dir, config.filter) if model_dir else None
+    if why:
+        raise UserError(why)
 
 
 def _parse_outages(values):
@@ -222,7 +226,8 @@ def batch_command(root, out_dir, jobs, scheduler, methods, model_dir, config_fil
     from blends.data.validation import InputFormatError
 
     console = Console(stderr=True)
-    config = _load_config(config_file, blends=model_dir is not None)
+    config = _load_config(config_file)
+    _check_model_base(model_dir, config)
     wanted = _parse_methods(methods)
     try:
         with _batch_progress(console) as progress:
@@ -395,7 +400,7 @@ def train_command(data_dir, model_dir, train_runs, val_runs, config_file, overwr
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
-    config = _load_config(config_file, blends=True)
+    config = _load_config(config_file)
     _check_out(model_dir, data_dir, overwrite=overwrite)
     # torch: only once the options are right
     from blends.experiment import train_campaign, training_lines
@@ -444,8 +449,9 @@ def smooth_command(run_dir, model_dir, out_dir, outages, config_file, imu_rate, 
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
-    config = _load_config(config_file, blends=True)
+    config = _load_config(config_file)
     _check_out(out_dir, run_dir)
+    _check_model_base(model_dir, config)
     differing = filter_config_mismatch(model_dir, config.filter)
     if differing and not any_filter_config:
         raise UserError(f"{model_dir}: trained with another filter configuration "
@@ -514,8 +520,9 @@ def evaluate_command(data_dir, model_dir, report_dir, runs, monte_carlo, outage_
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
-    config = _load_config(config_file, blends=model_dir is not None)
+    config = _load_config(config_file)
     _check_out(report_dir, data_dir)
+    _check_model_base(model_dir, config)
     try:
         model = load_model(model_dir) if model_dir else None
     except CheckpointError as exc:
@@ -581,7 +588,7 @@ def demo_command(out_dir, seed, quick, config_file):
     from blends.progress import StageProgress
 
     console = Console(stderr=True)
-    config = _load_config(config_file, blends=True)
+    config = _load_config(config_file)
     with StageProgress(console, "demo") as progress:
         result = run_demo(out_dir, config, seed=seed, quick=quick, progress=progress,
                           epoch_progress=_epoch_printer(console))

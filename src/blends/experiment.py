@@ -470,6 +470,23 @@ def load_model(model_dir: str | Path) -> BlendsEnsemble:
     return BlendsEnsemble.load(model_dir)
 
 
+def model_base_mismatch(model_dir: str | Path, config: FilterConfig) -> str | None:
+    """Why the model in ``model_dir`` cannot run on ``config``'s filter base (15 states vs
+    the GNSS error states, ``filter.gnss_error_state``), None when it can. Reads only the
+    ensemble's description (a bare checkpoint, and a model that does not record the key,
+    was trained on the 15 states); not waived by ``--any-filter-config``."""
+    from blends.learning.ensemble import ENSEMBLE_FILE, base_mismatch_message
+
+    try:
+        doc = json.loads((Path(model_dir) / ENSEMBLE_FILE).read_text())
+        trained = doc.get("gnss_error_state", "off")
+    except (OSError, ValueError, AttributeError):
+        trained = "off"  # the model's own loader names a broken description
+    if trained == config.gnss_error_state:
+        return None
+    return f"{model_dir}: {base_mismatch_message(trained, config.gnss_error_state)}"
+
+
 def filter_config_mismatch(model_dir: str | Path, config: FilterConfig) -> list[str] | None:
     """``filter.key: trained value, now value`` for every filter setting that differs from
     the one the model in ``model_dir`` was trained with (its training.json); None when

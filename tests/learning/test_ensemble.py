@@ -63,7 +63,7 @@ def test_untrained_ensemble_is_tfs_plus_offset(trained):
 def test_members_average_and_spread_enter_p(trained):
     res, va, _ = trained
     ens = res.ensemble
-    dx_m, P_m, _, _ = ens.member_outputs(va[0])
+    dx_m, P_m, _, _, _ = ens.member_outputs(va[0])
     assert dx_m.shape[0] == 2 and not np.allclose(dx_m[0], dx_m[1])
     # Without shrinkage, BLENDS is the members' mean and P holds their spread.
     free = BlendsEnsemble(ens.members, ens.offset, {"feature_score_q": np.inf,

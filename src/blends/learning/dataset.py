@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from blends.navigation.state import NE, NX, boxminus
+from blends.navigation.state import GNSS_ERROR, NE, NE_GNSS_ERROR, NX, boxminus
 
 
 class SampleError(ValueError):
@@ -47,6 +47,13 @@ class BlendsSample:
     zone            flight zone (None if unknown); selects the ``tfs+offset`` correction
     innovation      (K, 3) | None  forward GNSS innovation [m, NED], NaN without a used fix
     innovation_sigma (K, 3) | None sqrt of the innovation covariance's diagonal [m], NaN alike
+    prior_information (18,) | None  with ``filter.gnss_error_state`` on: the diagonal
+                    information of the GNSS error's steady-state prior that both filters
+                    carry (:attr:`FilterRecords.prior_information`), zero on the 15
+
+    With ``filter.gnss_error_state`` on, x_ref is (K, 19) and dx_f, P_f, dx_b, P_b are
+    sized 18 (the GNSS error b appended, see :mod:`blends.navigation.state`); d_label stays
+    (K, 15): the labels are navigation states.
     """
 
     t: np.ndarray
@@ -64,6 +71,7 @@ class BlendsSample:
     zone: int | None = None
     innovation: np.ndarray | None = None
     innovation_sigma: np.ndarray | None = None
+    prior_information: np.ndarray | None = None
 
     def __post_init__(self):
         t = np.asarray(self.t, dtype=np.float64)
@@ -75,11 +83,24 @@ class BlendsSample:
             raise SampleError("t: epoch times must be strictly increasing")
         k = t.size
         self.t = t
-        self.x_ref = _f64("x_ref", self.x_ref, (k, NX))
-        self.dx_f = _f64("dx_f", self.dx_f, (k, NE))
-        self.P_f = _f64("P_f", self.P_f, (k, NE, NE))
-        self.dx_b = _f64("dx_b", self.dx_b, (k, NE))
-        self.P_b = _f64("P_b", self.P_b, (k, NE, NE))
+        n = np.shape(self.P_f)[-1] if np.ndim(self.P_f) == 3 else NE
+        if n not in (NE, NE_GNSS_ERROR):
+            raise SampleError(f"P_f: {n} error states; expected {NE} or {NE_GNSS_ERROR}")
+        self.x_ref = _f64("x_ref", self.x_ref, (k, n + 1))
+        self.dx_f = _f64("dx_f", self.dx_f, (k, n))
+        self.P_f = _f64("P_f", self.P_f, (k, n, n))
+        self.dx_b = _f64("dx_b", self.dx_b, (k, n))
+        self.P_b = _f64("P_b", self.P_b, (k, n, n))
+        if n == NE_GNSS_ERROR:
+            if self.prior_information is None:
+                raise SampleError("prior_information: needed with the GNSS error states")
+            info = _f64("prior_information", self.prior_information, (n,))
+            if np.any(info[:NE] != 0.0) or np.any(info[GNSS_ERROR] <= 0.0):
+                raise SampleError("prior_information: expected zeros on the 15 navigation "
+                                  "states and positive values on the GNSS error")
+            self.prior_information = info
+        elif self.prior_information is not None:
+            raise SampleError("prior_information: only with the GNSS error states")
         self.time_since_fix = _f64("time_since_fix", self.time_since_fix, (k,))
         self.gnss_sigma = _f64("gnss_sigma", self.gnss_sigma, (k, 3))
         avail = np.asarray(self.gnss_available)
@@ -107,6 +128,11 @@ class BlendsSample:
 
     def __len__(self) -> int:
         return self.t.size
+
+    @property
+    def n_error(self) -> int:
+        """15, or 18 with the GNSS error states (``filter.gnss_error_state``)."""
+        return self.P_f.shape[-1]
 
     @property
     def has_label(self) -> bool:

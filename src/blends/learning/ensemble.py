@@ -42,9 +42,8 @@ from blends.learning.checkpoint import (
 )
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import compute_features, window_mean
-from blends.learning.fusion import blends_fusion
-from blends.learning.network import BlendsModel
-from blends.learning.offset import OffsetCorrector, flight_residuals
+from blends.learning.network import BlendsModel, offset_terms
+from blends.learning.offset import OffsetCorrector, flight_residuals, residual_quantity
 from blends.learning.training import (
     _blends_config,
     history_summary,
@@ -53,11 +52,21 @@ from blends.learning.training import (
     torch_settings,
     train_member,
 )
-from blends.navigation.state import DP
+from blends.navigation.state import DP, NE_GNSS_ERROR
 
 FORMAT = "blends-ensemble"
 FORMAT_VERSION = 1
 ENSEMBLE_FILE = "ensemble.json"
+# The offset's quantity on each filter base (filter.gnss_error_state).
+BASE_QUANTITY = {"off": "position", "gauss_markov": "gnss_error"}
+
+
+def base_mismatch_message(trained: str, now: str) -> str:
+    return (f"the model was trained with filter.gnss_error_state {trained!r} and this run "
+            f"uses {now!r}: its networks and its offset belong to the base they were learned "
+            f"on (the offset is a position correction on the 15-state base, a measurement of "
+            f"the GNSS error b with the Gauss-Markov states); set filter.gnss_error_state: "
+            f"{trained} or train a model on this base")
 
 
 def _ramp(x: np.ndarray, q: float) -> np.ndarray:
@@ -100,9 +109,15 @@ class BlendsEnsemble:
     """K BLENDS networks sharing one normalization, with the offset and calibration."""
 
     def __init__(self, members: Sequence[BlendsModel], offset: OffsetCorrector | None = None,
-                 calibration: dict | None = None, training: dict | None = None):
+                 calibration: dict | None = None, training: dict | None = None,
+                 gnss_error_state: str = "off"):
         if not members:
             raise ValueError("an ensemble needs at least one member")
+        if offset is not None and offset.quantity != BASE_QUANTITY.get(gnss_error_state):
+            raise ValueError(f"offset of quantity {offset.quantity!r} on the "
+                             f"filter.gnss_error_state {gnss_error_state!r} base")
+        # The filter base it was trained on (filter.gnss_error_state): "off" = 15 states.
+        self.gnss_error_state = gnss_error_state
         self.members = list(members)
         self.offset = offset
         self.calibration = dict(calibration or {})
@@ -116,33 +131,45 @@ class BlendsEnsemble:
     def feature_set(self) -> str:
         return self.members[0].feature_set
 
-    def _offset_of(self, sample: BlendsSample):
-        if self.offset is None or not self.config.offset_base:
+    def _correction(self, sample: BlendsSample):
+        """(offset (3,), variance (3,)) of the sample's zone, None without a corrector."""
+        if self.offset is None:
             return None
-        return self.offset.state_correction(sample.zone)
+        return self.offset.correction(sample.zone)[:2]
+
+    def check_base(self, sample: BlendsSample) -> None:
+        """Refuse a sample of the other base (15 states vs the GNSS error states): the
+        networks and the offset were learned on one."""
+        got = "gauss_markov" if sample.n_error == NE_GNSS_ERROR else "off"
+        if got != self.gnss_error_state:
+            raise ValueError(base_mismatch_message(self.gnss_error_state, got))
 
     def member_outputs(self, sample: BlendsSample
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
-        """(dx (M, K, 15), P (M, K, 15, 15), normalized features (K, F), the TFS (dx, P))
-        of every member; the TFS comes from the same information matrices."""
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple, tuple | None]:
+        """(dx (M, K, 15), P (M, K, 15, 15), normalized features (K, F), the TFS (dx, P),
+        tfs+offset (dx, P) or None) of every member; TFS and tfs+offset come from the same
+        information matrices."""
+        self.check_base(sample)
         feats = compute_features(sample, self.config)
-        off = self._offset_of(sample)
+        corr = self._correction(sample)
         dxs, Ps = [], []
         with torch_settings(self.config.num_threads), torch.no_grad():
-            prep = self.members[0].prepare(sample, feats, off)
+            model = self.members[0]
+            prep = model.prepare(sample, feats, corr if self.config.offset_base else None)
             for m in self.members:
                 m.net.eval()
                 dx, P = m.fuse([prep])
                 dxs.append(dx.numpy())
                 Ps.append(P.numpy())
-            zeros = torch.zeros_like(prep.dx_f)
-            dx_t, P_t = blends_fusion(prep.dx_f, prep.I_f, prep.dx_b, prep.I_b, zeros, zeros,
-                                      zeros)
+            tfs = model.base([dataclasses.replace(prep, **offset_terms(sample, None))])
+            offset = (None if corr is None else
+                      model.base([dataclasses.replace(prep, **offset_terms(sample, corr))]))
         return (np.stack(dxs), np.stack(Ps), prep.u.numpy().astype(np.float64),
-                (dx_t.numpy(), P_t.numpy()))
+                tuple(a.numpy() for a in tfs),
+                None if offset is None else tuple(a.numpy() for a in offset))
 
     def predict(self, sample: BlendsSample) -> EnsemblePrediction:
-        dx_m, P_m, u, (dx_t, P_t) = self.member_outputs(sample)
+        dx_m, P_m, u, (dx_t, P_t), offset = self.member_outputs(sample)
         dx_e = dx_m.mean(0)
         dev = dx_m - dx_e
         n = dx_m.shape[0]
@@ -159,9 +186,7 @@ class BlendsEnsemble:
         every = np.ones(len(sample), dtype=bool)
         w = window_mean(sample.t, (w_feat * w_spread)[:, None], every, half)[:, 0]
         w_off = window_mean(sample.t, w_off[:, None], every, half)[:, 0]
-        offset = None
-        if self.offset is not None:
-            offset = self.offset.apply(dx_t, P_t, sample.zone)
+        if offset is not None:
             base = _mixture(*offset, dx_t, P_t, w_off)
         else:
             base = (dx_t, P_t)
@@ -188,7 +213,8 @@ class BlendsEnsemble:
         doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "members": names,
                "member_metadata_sha256": digests,
                "offset": None if self.offset is None else self.offset.to_dict(),
-               "calibration": self.calibration, "training": self.training}
+               "calibration": self.calibration, "training": self.training,
+               "gnss_error_state": self.gnss_error_state}
         doc = json.loads(json.dumps(doc, default=float))
         doc["metadata_sha256"] = metadata_digest(doc)
         path = directory / ENSEMBLE_FILE
@@ -222,7 +248,16 @@ class BlendsEnsemble:
             offset = None if doc.get("offset") is None else OffsetCorrector.from_dict(doc["offset"])
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"{path}: bad offset corrector: {exc}") from exc
-        return cls(members, offset, doc.get("calibration") or {}, doc.get("training") or {})
+        # Models without the key predate BLENDS on the GNSS error states: 15-state base.
+        base = doc.get("gnss_error_state", "off")
+        if base not in BASE_QUANTITY:
+            raise CheckpointError(f"{path}: gnss_error_state {base!r}, expected one of "
+                                  f"{sorted(BASE_QUANTITY)}")
+        try:
+            return cls(members, offset, doc.get("calibration") or {}, doc.get("training") or {},
+                       base)
+        except ValueError as exc:
+            raise CheckpointError(f"{path}: {exc}") from exc
 
 
 # ---------------------------------------------------------------------- training
@@ -237,10 +272,15 @@ class EnsembleResult:
 
 def fit_offset(samples_by_flight: dict[str, tuple[int | None, list[BlendsSample]]]
                ) -> OffsetCorrector:
-    """The tfs+offset corrector from labelled samples grouped by flight."""
+    """The tfs+offset corrector from labelled samples grouped by flight (the quantity its
+    offsets are, from the samples' base: :func:`residual_quantity`)."""
+    quantities = {residual_quantity(s) for _, samples in samples_by_flight.values()
+                  for s in samples}
+    if len(quantities) != 1:
+        raise ValueError("offset: samples with and without the GNSS error states")
     return OffsetCorrector.fit({
         name: (zone, flight_residuals(samples, [tfs_fusion(s)[0] for s in samples]))
-        for name, (zone, samples) in samples_by_flight.items()})
+        for name, (zone, samples) in samples_by_flight.items()}, quantities.pop())
 
 
 def train_ensemble(train_samples: Sequence[BlendsSample], val_samples: Sequence[BlendsSample],
@@ -266,7 +306,11 @@ def train_ensemble(train_samples: Sequence[BlendsSample], val_samples: Sequence[
                           "best_val_loss": best_val, "epochs_run": len(history) - 1,
                           "stopped_early": stopped, "steps": steps, "train_seconds": t_train,
                           "history": history_summary(history)})
-    ens = BlendsEnsemble(models, offset)
+    bases = {"gauss_markov" if s.n_error == NE_GNSS_ERROR else "off"
+             for s in list(train_samples) + list(val_samples)}
+    if len(bases) != 1:
+        raise ValueError("train: samples with and without the GNSS error states")
+    ens = BlendsEnsemble(models, offset, gnss_error_state=bases.pop())
     # Calibration: feature score over training epochs, members' spread on validation.
     train_scores = np.concatenate([feature_score(p.u.numpy().astype(np.float64))
                                    for p in data.train_prep])

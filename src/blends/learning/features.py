@@ -181,11 +181,14 @@ def context_features(sample: BlendsSample, config: BlendsConfig) -> np.ndarray:
 def compute_features(sample: BlendsSample, config: BlendsConfig) -> np.ndarray:
     """Un-normalized features (K, F) float64 of one sample, F = n_features(feature_set)."""
     scale = np.asarray(config.correction_scale_si)
+    # The navigation blocks only: with the GNSS error states the features (and so the
+    # network) stay those of the 15 states; b enters through the position's P blocks.
+    nav = slice(0, NE)
     parts = [
-        np.arcsinh(sample.dx_f / scale),
-        np.arcsinh(sample.dx_b / scale),
-        covariance_features(sample.P_f, scale, config.feature_log_sigma_max),
-        covariance_features(sample.P_b, scale, config.feature_log_sigma_max),
+        np.arcsinh(sample.dx_f[:, nav] / scale),
+        np.arcsinh(sample.dx_b[:, nav] / scale),
+        covariance_features(sample.P_f[:, nav, nav], scale, config.feature_log_sigma_max),
+        covariance_features(sample.P_b[:, nav, nav], scale, config.feature_log_sigma_max),
     ]
     if config.feature_set in ("context", "flight"):
         parts.append(context_features(sample, config))

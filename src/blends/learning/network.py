@@ -30,7 +30,8 @@ from blends.config import BlendsConfig
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import FeatureNormalizer, compute_features
 from blends.learning.fusion import blends_fusion, information_from_covariance
-from blends.navigation.state import NE
+from blends.learning.offset import gnss_error_terms
+from blends.navigation.state import NE, NE_GNSS_ERROR
 
 INFERENCE_WINDOWS_PER_BATCH = 16
 
@@ -130,10 +131,32 @@ class Prepared:
     # tfs+offset base: added to dx_s (15,) and to the diagonal of P_s (15,); None = TFS base
     offset_dx: torch.Tensor | None = None
     offset_var: torch.Tensor | None = None
+    # With the GNSS error states: diagonal information (18,) and information vector
+    # (K, 18) the fusion adds (the shared prior of b once, or the learned offset in its
+    # place: blends.learning.offset.gnss_error_terms); None on the 15-state base.
+    base_info: torch.Tensor | None = None
+    base_vec: torch.Tensor | None = None
 
     @property
     def k(self) -> int:
         return self.t.shape[0]
+
+
+def offset_terms(sample: BlendsSample, correction: tuple[np.ndarray, np.ndarray] | None
+                 ) -> dict:
+    """The :class:`Prepared` fields of the base a sample's fusion works on: the TFS
+    (``correction`` None) or tfs+offset with ``correction = (offset (3,), variance (3,))``
+    (:meth:`OffsetCorrector.correction`): added to the position on the 15-state base, fused
+    as the learned prior of the GNSS error b with the GNSS error states."""
+    out = dict(offset_dx=None, offset_var=None, base_info=None, base_vec=None)
+    if sample.n_error == NE_GNSS_ERROR:
+        info, vec = gnss_error_terms(sample, correction)
+        out.update(base_info=torch.as_tensor(info), base_vec=torch.as_tensor(vec))
+    elif correction is not None:
+        dx, var = np.zeros(NE), np.zeros(NE)
+        dx[:3], var[:3] = correction
+        out.update(offset_dx=torch.as_tensor(dx), offset_var=torch.as_tensor(var))
+    return out
 
 
 class BlendsModel:
@@ -162,8 +185,8 @@ class BlendsModel:
                 offset: tuple[np.ndarray, np.ndarray] | None = None) -> Prepared:
         """Features, normalization and information matrices of a sample (no weights).
 
-        ``offset`` (dx (15,), variance (15,)): the ``tfs+offset`` correction the network
-        works on top of (see :meth:`fuse`)."""
+        ``offset`` (offset (3,), variance (3,)): the ``tfs+offset`` correction the network
+        works on top of (see :func:`offset_terms` and :meth:`fuse`)."""
         if features is None:
             features = compute_features(sample, self.config)
         u = self.normalizer.apply(features)
@@ -180,9 +203,7 @@ class BlendsModel:
             windows=windows,
             weights=window_weights(windows, len(sample), self.config.window_overlap),
             zone=sample.zone,
-            offset_dx=None if offset is None else torch.as_tensor(offset[0], dtype=torch.float64),
-            offset_var=None if offset is None else torch.as_tensor(offset[1],
-                                                                   dtype=torch.float64),
+            **offset_terms(sample, offset),
         )
 
     def raw_outputs(self, batch: list[Prepared]) -> torch.Tensor:
@@ -232,12 +253,23 @@ class BlendsModel:
         return s_f, s_b, c
 
     def fuse(self, batch: list[Prepared]) -> tuple[torch.Tensor, torch.Tensor]:
-        """BLENDS (dx_s, P~_s) for the concatenated epochs of the batch (differentiable).
+        """BLENDS (dx_s, P~_s) on the 15 navigation states for the concatenated epochs of
+        the batch (differentiable).
 
         Samples prepared with an offset get it added: dx_s + offset, P~_s + diag(variance)
-        (the network then learns the residual of ``tfs+offset``, and starts equal to it).
+        (the network then learns the residual of ``tfs+offset``, and starts equal to it);
+        with the GNSS error states the offset is inside the fusion (:func:`offset_terms`).
         """
-        dx_s, P_s = self._fuse(batch)
+        dx_s, P_s = self._fuse(batch, *self.heads(self.raw_outputs(batch)))
+        return self._add_offset(batch, dx_s, P_s)
+
+    def base(self, batch: list[Prepared]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The base the network starts from (TFS or tfs+offset, as prepared): :meth:`fuse`
+        with s = 0 and c = 0, without running the network."""
+        zeros = torch.zeros((sum(p.k for p in batch), NE), dtype=torch.float64)
+        return self._add_offset(batch, *self._fuse(batch, zeros, zeros, zeros))
+
+    def _add_offset(self, batch, dx_s, P_s):
         if all(p.offset_dx is None for p in batch):
             return dx_s, P_s
         zero = torch.zeros(NE, dtype=torch.float64)
@@ -247,9 +279,15 @@ class BlendsModel:
                          for p in batch])
         return dx_s + add, P_s + torch.diag_embed(var)
 
-    def _fuse(self, batch: list[Prepared]) -> tuple[torch.Tensor, torch.Tensor]:
-        s_f, s_b, c = self.heads(self.raw_outputs(batch))
-        return blends_fusion(
+    def _fuse(self, batch: list[Prepared], s_f, s_b, c) -> tuple[torch.Tensor, torch.Tensor]:
+        sizes = {p.dx_f.shape[-1] for p in batch}
+        if len(sizes) != 1:
+            raise ValueError("a batch mixes samples with and without the GNSS error states")
+        extra = {}
+        if sizes == {NE_GNSS_ERROR}:
+            extra = dict(info_add=torch.cat([p.base_info.expand(p.k, -1) for p in batch]),
+                         vec_add=torch.cat([p.base_vec for p in batch]))
+        dx_s, P_s = blends_fusion(
             torch.cat([p.dx_f for p in batch]),
             torch.cat([p.I_f for p in batch]),
             torch.cat([p.dx_b for p in batch]),
@@ -257,4 +295,7 @@ class BlendsModel:
             s_f,
             s_b,
             c,
+            **extra,
         )
+        # The learned quantities and the labels are navigation states: b is marginalized.
+        return dx_s[..., :NE], P_s[..., :NE, :NE]

@@ -21,6 +21,18 @@ the position covariance so that its NEES stays honest:
   mean (the slowly varying part of the GNSS error that no constant removes).
 
 Everything is NED metres about the flight's reference, like the error states.
+
+With the GNSS error states (``filter.gnss_error_state: gauss_markov``, 18 error states)
+the TFS already splits the fixes into position p and slowly varying fix error b, and its
+position is uncertain mainly through b (unobservable apart from p by the fixes alone). The
+offset is then learned as what it is, an estimate of b: per flight the mean of
+GNSS minus RTK, (p + b)_TFS - p_label (p + b is what the fixes determine, whatever the
+TFS's split), with the same predictive variance S_o. It enters the fusion as the prior
+of b in place of the receiver's generic steady state N(0, S) that the TFS counted once
+(:func:`gnss_error_terms`): both are distributions of the same b, the learned one
+conditioned on the campaign's flights (drawn from the generic one), so keeping both would
+count the generic prior as independent evidence. The position follows through the
+fusion's p-b coupling, with a covariance that holds b's learned uncertainty once.
 """
 
 from __future__ import annotations
@@ -31,7 +43,11 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from blends.learning.dataset import BlendsSample
-from blends.navigation.state import DP, NE
+from blends.navigation.state import DP, GNSS_ERROR, GNSS_ERROR_NOMINAL, NE, NE_GNSS_ERROR
+
+# What a corrector's flight offsets are: "position": label minus TFS position, added to the
+# 15-state TFS; "gnss_error": GNSS minus RTK, the fix error b of the 18-state TFS.
+QUANTITIES = ("position", "gnss_error")
 
 # Used only when no two flights exist to estimate a spread: an offset learned from one
 # flight is known to about the size of a conventional receiver's slowly varying error.
@@ -45,14 +61,50 @@ def flight_offset(samples: Sequence[BlendsSample], tfs_dx: Sequence[np.ndarray])
 
 def flight_residuals(samples: Sequence[BlendsSample], tfs_dx: Sequence[np.ndarray]
                      ) -> np.ndarray:
-    """Label-minus-TFS positions (N, 3) at the GNSS epochs of one flight's samples."""
+    """Per GNSS epoch of one flight's samples (N, 3): label minus TFS position on the
+    15-state base; GNSS minus RTK, (p + b)_TFS - p_label, with the GNSS error states."""
     parts = []
     for s, dx in zip(samples, tfs_dx, strict=True):
         if s.d_label is None:
             raise ValueError(f"{s.name}: the offset needs labelled samples")
         use = s.gnss_available if np.any(s.gnss_available) else np.ones(len(s), bool)
-        parts.append(s.d_label[use][:, DP] - dx[use][:, DP])
+        r = s.d_label[use][:, DP] - dx[use][:, DP]
+        if s.n_error == NE_GNSS_ERROR:
+            r = s.x_ref[use][:, GNSS_ERROR_NOMINAL] + dx[use][:, GNSS_ERROR] - r
+        parts.append(r)
     return np.concatenate(parts)
+
+
+def residual_quantity(sample: BlendsSample) -> str:
+    """The :data:`QUANTITIES` entry a sample's base learns its offset as."""
+    return "gnss_error" if sample.n_error == NE_GNSS_ERROR else "position"
+
+
+def gnss_error_terms(sample: BlendsSample, correction: tuple[np.ndarray, np.ndarray] | None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(diagonal information (18,), information vector (K, 18)) that the two-filter fusion
+    of an 18-state sample adds to I_f + I_b and to I_f dx_f + I_b dx_b.
+
+    Without ``correction`` (the TFS): the steady-state prior of b that both filters carry,
+    counted once (-I_0, and I_0 times b's nominal: the prior mean 0 is -x_ref's b about
+    x_ref). With ``correction = (m, S_o)`` (tfs+offset): the generic prior taken out
+    altogether and the learned N(m, S_o) of b put in its place (see the module docstring),
+    i.e. a pseudo-measurement of b with H = [0 I], value m and noise S_o on the TFS's
+    likelihood.
+    """
+    i0 = np.asarray(sample.prior_information, dtype=float)
+    b_ref = sample.x_ref[:, GNSS_ERROR_NOMINAL]
+    info = -i0
+    vec = np.zeros((len(sample), NE_GNSS_ERROR))
+    vec[:, GNSS_ERROR] = i0[GNSS_ERROR] * b_ref
+    if correction is not None:
+        m, var = (np.asarray(a, dtype=float) for a in correction)
+        if np.any(var <= 0.0):
+            raise ValueError("offset variance must be positive on the GNSS error base")
+        info = info.copy()
+        info[GNSS_ERROR] += 1.0 / var - i0[GNSS_ERROR]
+        vec[:, GNSS_ERROR] += i0[GNSS_ERROR] * b_ref + (m - b_ref) / var
+    return info, vec
 
 
 @dataclasses.dataclass
@@ -62,8 +114,12 @@ class OffsetCorrector:
     flight_offsets: dict[str, list[float]]  # flight name -> (3,)
     flight_zones: dict[str, int | None]
     flight_within_var: dict[str, list[float]] | None = None  # name -> (3,) m^2
+    quantity: str = "position"  # one of QUANTITIES
 
     def __post_init__(self):
+        if self.quantity not in QUANTITIES:
+            raise ValueError(f"offset corrector: quantity {self.quantity!r}, expected one of "
+                             f"{QUANTITIES}")
         if not self.flight_offsets:
             raise ValueError("offset corrector: no training flights")
         self.flight_offsets = {k: [float(x) for x in v] for k, v in self.flight_offsets.items()}
@@ -77,7 +133,8 @@ class OffsetCorrector:
                                   for k in self.flight_offsets}
 
     @classmethod
-    def fit(cls, per_flight: Mapping[str, tuple]) -> OffsetCorrector:
+    def fit(cls, per_flight: Mapping[str, tuple], quantity: str = "position"
+            ) -> OffsetCorrector:
         """From ``{flight: (zone, offset (3,))}`` or ``{flight: (zone, residuals (N, 3))}``
         (then the offset is their mean and their variance the within-flight part)."""
         offsets, zones, within = {}, {}, {}
@@ -86,7 +143,7 @@ class OffsetCorrector:
             zones[n] = z
             offsets[n] = list(r.reshape(-1, 3).mean(0))
             within[n] = list(r.var(0)) if r.ndim == 2 else [0.0, 0.0, 0.0]
-        return cls(offsets, zones, within)
+        return cls(offsets, zones, within, quantity)
 
     def _arr(self, names) -> np.ndarray:
         return np.array([self.flight_offsets[n] for n in names], dtype=float).reshape(-1, 3)
@@ -133,6 +190,8 @@ class OffsetCorrector:
     def state_correction(self, zone: int | None = None, exclude: str | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
         """(dx (15,), variance (15,)) on the position block, zeros elsewhere."""
+        if self.quantity != "position":
+            raise ValueError("a GNSS-error offset is fused as a measurement of b, not added")
         c, var, _ = self.correction(zone, exclude)
         dx, v = np.zeros(NE), np.zeros(NE)
         dx[DP], v[DP] = c, var
@@ -152,11 +211,12 @@ class OffsetCorrector:
             c, var, _ = self.correction(zone)
             return {"offset_ned_m": c.tolist(), "variance_m2": var.tolist()}
 
-        return {"flight_offsets_ned_m": self.flight_offsets, "flight_zones": self.flight_zones,
+        return {"quantity": self.quantity, "flight_offsets_ned_m": self.flight_offsets,
+                "flight_zones": self.flight_zones,
                 "flight_within_variance_m2": self.flight_within_var,
                 "zones": {str(z): entry(z) for z in self.zones}, "overall": entry(None)}
 
     @classmethod
     def from_dict(cls, doc: Mapping) -> OffsetCorrector:
         return cls(dict(doc["flight_offsets_ned_m"]), dict(doc["flight_zones"]),
-                   doc.get("flight_within_variance_m2"))
+                   doc.get("flight_within_variance_m2"), doc.get("quantity", "position"))

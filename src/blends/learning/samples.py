@@ -12,14 +12,14 @@ import dataclasses
 
 import numpy as np
 
-from blends.config import ConfigError, FilterConfig
+from blends.config import FilterConfig
 from blends.data.flight import Flight
 from blends.evaluation.metrics import interpolate_truth
 from blends.learning.dataset import BlendsSample, context_from_fixes
 from blends.navigation import earth
 from blends.navigation.records import Trajectory
 from blends.navigation.smoothers import resample
-from blends.navigation.state import NE, NX, boxminus, boxplus
+from blends.navigation.state import NX, boxminus, boxplus
 from blends.pipeline import ClassicalResult, run_classical
 
 LABEL_SOURCES = ("rtk_tfs", "truth")
@@ -50,10 +50,11 @@ def random_outages(flight: Flight, n: int, length_s: float, rng: np.random.Gener
 
 
 def rtk_label_config(config: FilterConfig, rtk_lever_arm_m=(0.0, 0.0, 0.0)) -> FilterConfig:
-    """The filter configuration of the label run: RTK variances as reported, no latency."""
+    """The filter configuration of the label run: RTK variances as reported, no latency,
+    and no GNSS error states (an RTK fix has no metre-level slowly varying error)."""
     return dataclasses.replace(config, gnss_noise="reported", gnss_reported_scale=1.0,
                                gnss_sigma_floor_m=0.01, gnss_latency_s=0.0,
-                               lever_arm_m=tuple(rtk_lever_arm_m))
+                               lever_arm_m=tuple(rtk_lever_arm_m), gnss_error_state="off")
 
 
 def rtk_label_trajectory(flight: Flight, config: FilterConfig,
@@ -101,24 +102,12 @@ def label_states(flight: Flight, t: np.ndarray, source: str, config: FilterConfi
     raise LabelError(f"label source {source!r}; expected one of {LABEL_SOURCES}")
 
 
-def require_navigation_base(config: FilterConfig) -> None:
-    """BLENDS learns on the 15-state base of the seed paper: refuse the GNSS error states
-    (the network, its features and the fusion are sized by the 15 navigation states)."""
-    if config.gnss_error_state != "off":
-        raise ConfigError(_NAVIGATION_BASE_ONLY)
-
-
-_NAVIGATION_BASE_ONLY = (
-    "filter.gnss_error_state is on; BLENDS (train, smooth, evaluate or batch with a "
-    "model, demo) runs on the 15-state base only: set it to 'off' for BLENDS (blends "
-    "filter, and evaluate without a model, run the classical methods with it)")
-
-
 def build_sample(result: ClassicalResult, x_label: np.ndarray | None = None,
                  label_valid: np.ndarray | None = None) -> BlendsSample:
-    """The BLENDS inputs of one classical run; cropped to the labelled span if labelled."""
-    if result.forward.records.P_post.shape[-1] != NE:
-        raise ConfigError(_NAVIGATION_BASE_ONLY)
+    """The BLENDS inputs of one classical run; cropped to the labelled span if labelled.
+
+    With ``filter.gnss_error_state`` on, the sample holds all 18 error states and the
+    backward records' shared prior of the GNSS error (the fusion counts it once)."""
     fwd = result.forward.records
     bwd = result.backward
     if bwd is None:
@@ -146,15 +135,17 @@ def build_sample(result: ClassicalResult, x_label: np.ndarray | None = None,
         keep = slice(first, last + 1)
         if not np.all(valid[keep]):
             raise LabelError(f"{result.flight.name}: gaps in the label span")
-        d_label = boxminus(x_label[keep], x_ref[keep])
+        d_label = boxminus(x_label[keep], x_ref[keep, :NX])
     return BlendsSample(t=fwd.t[keep], x_ref=x_ref[keep], dx_f=fwd.dx_post[keep],
                         P_f=fwd.P_post[keep], dx_b=dx_b[keep], P_b=bwd.P_prior[keep],
                         gnss_available=gnss_available[keep], time_since_fix=since[keep],
                         gnss_sigma=sigma[keep], d_label=d_label, name=result.flight.name,
                         outages=list(result.outages), zone=result.flight.zone,
-                        innovation=innovation[keep], innovation_sigma=innovation_sigma[keep])
+                        innovation=innovation[keep], innovation_sigma=innovation_sigma[keep],
+                        prior_information=bwd.prior_information)
 
 
 def blends_trajectory(sample: BlendsSample, dx_s: np.ndarray, P_s: np.ndarray,
                       method: str = "blends") -> Trajectory:
-    return Trajectory(method, sample.t.copy(), boxplus(sample.x_ref, dx_s), P_s)
+    """The navigation trajectory (16/15 states) of a fusion result about x_ref."""
+    return Trajectory(method, sample.t.copy(), boxplus(sample.x_ref[:, :NX], dx_s), P_s)

@@ -37,7 +37,7 @@ from blends.learning.dataset import BlendsSample
 from blends.learning.features import FeatureNormalizer, compute_features, feature_names
 from blends.learning.fusion import blends_fusion, information_from_covariance, to_state
 from blends.learning.loss import LossScales, bcl_loss, nees
-from blends.learning.network import BlendsModel, Prepared
+from blends.learning.network import BlendsModel, Prepared, offset_terms
 from blends.learning.offset import OffsetCorrector
 from blends.navigation.state import DP
 
@@ -130,7 +130,7 @@ def sample_offsets(samples: Sequence[BlendsSample], offset: OffsetCorrector | No
     the residual the network learns is the one a new flight of that zone shows."""
     if offset is None:
         return [None] * len(samples)
-    return [offset.state_correction(s.zone, exclude=s.name if leave_one_out else None)
+    return [offset.correction(s.zone, exclude=s.name if leave_one_out else None)[:2]
             for s in samples]
 
 
@@ -325,8 +325,13 @@ def smooth_sample(model: BlendsModel, sample: BlendsSample) -> tuple[np.ndarray,
     return to_state(sample.x_ref, dx_s), P_s
 
 
-def tfs_fusion(sample: BlendsSample) -> tuple[np.ndarray, np.ndarray]:
-    """The classical TFS (dx_s, P_s) of a sample through the same fusion code (D = I, c = 0)."""
+def tfs_fusion(sample: BlendsSample, correction: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The classical TFS (dx_s, P_s) of a sample through the same fusion code (D = I, c = 0),
+    on all its error states (18 with the GNSS error states, whose shared prior is counted
+    once); with ``correction`` (:meth:`OffsetCorrector.correction`'s offset and variance)
+    tfs+offset instead (:func:`blends.learning.network.offset_terms`)."""
+    terms = offset_terms(sample, correction)
     dx_f, dx_b = torch.as_tensor(sample.dx_f), torch.as_tensor(sample.dx_b)
     zeros = torch.zeros_like(dx_f)
     with torch.no_grad():
@@ -338,8 +343,14 @@ def tfs_fusion(sample: BlendsSample) -> tuple[np.ndarray, np.ndarray]:
             zeros,
             zeros,
             zeros,
+            terms["base_info"],
+            terms["base_vec"],
         )
-    return dx_s.numpy(), P_s.numpy()
+    dx_s, P_s = dx_s.numpy(), P_s.numpy()
+    if terms["offset_dx"] is not None:
+        dx_s = dx_s + terms["offset_dx"].numpy()
+        P_s = P_s + np.diag(terms["offset_var"].numpy())
+    return dx_s, P_s
 
 
 def evaluate(model: BlendsModel, samples: Sequence[BlendsSample],
