@@ -5,6 +5,7 @@
     python benchmarks/bench_blends_seeds.py --small               # 2 x 2, fewer epochs
     python benchmarks/bench_blends_seeds.py --revealing           # GNSS errors a flight reveals
     python benchmarks/bench_blends_seeds.py --campaign-seeds 2021 --train-seeds 0,10
+    python benchmarks/bench_blends_seeds.py --gnss-error-state gauss_markov  # the GM base
     python benchmarks/bench_blends_seeds.py --revealing --feature-set flight \
         --context-groups residual,accuracy,disagreement        # ablation: no innovation
 
@@ -56,6 +57,9 @@ def main() -> None:
     p.add_argument("--context-groups", default=None,
                    help="comma-separated blends.context_groups of the 'flight' feature set "
                         "(an ablation leaves one out)")
+    p.add_argument("--gnss-error-state", default="off", choices=("off", "gauss_markov"),
+                   help="filter.gnss_error_state of the classical base (BLENDS and "
+                        "tfs+offset are trained and evaluated on it)")
     args = p.parse_args()
 
     from blends.config import Config
@@ -86,11 +90,14 @@ def main() -> None:
     sim = config.simulator
     if args.revealing:
         sim = dataclasses.replace(sim, gnss=dataclasses.replace(sim.gnss, revealing_errors=True))
-    config = dataclasses.replace(config, blends=blends, simulator=sim)
+    filt = dataclasses.replace(config.filter, gnss_error_state=args.gnss_error_state)
+    config = dataclasses.replace(config, blends=blends, simulator=sim, filter=filt)
     sim_tag = "revealing" if args.revealing else "default"
     tag = f"{sim_tag}_{blends.feature_set}"
     if args.context_groups is not None:
         tag += "_" + "+".join(blends.context_groups)
+    if args.gnss_error_state != "off":
+        tag += "_gm"
 
     rows, table = [], {}
     for cs in camp_seeds:
@@ -126,14 +133,16 @@ def main() -> None:
             for kind, s in metrics["zone_kinds"].items():
                 m = s["methods"]
                 fig = {k: m[k]["prmse_3d"]["mean"] for k in ("tfs", "tfs+offset", "blends")}
-                fig["nees_blends"] = m["blends"]["nees_position_mean"]["mean"]
+                for k in ("tfs", "tfs+offset", "blends"):
+                    fig[f"nees_{k}"] = m[k]["nees_position_mean"]["mean"]
                 fig["ratio_offset"] = s["ratios_3d"]["blends/tfs+offset"]["mean"]
                 fig["ratio_tfs"] = s["ratios_3d"]["blends/tfs"]["mean"]
                 table[(cs, ts, kind)] = fig
                 rows.append(f"campaign {cs} train {ts:>3} {kind:>7}: TFS {fig['tfs']:.3f}  "
                             f"TFS+offset {fig['tfs+offset']:.3f}  BLENDS {fig['blends']:.3f} m"
                             f"  BLENDS/offset {fig['ratio_offset']:.3f}  BLENDS/TFS "
-                            f"{fig['ratio_tfs']:.3f}  NEES {fig['nees_blends']:.2f}  "
+                            f"{fig['ratio_tfs']:.3f}  NEES TFS {fig['nees_tfs']:.1f} TFS+offset "
+                            f"{fig['nees_tfs+offset']:.2f} BLENDS {fig['nees_blends']:.2f}  "
                             f"(samples {samples_s:.0f} s, train {train_s:.0f} s, eval "
                             f"{eval_s:.0f} s, kept "
                             f"{[mm['best_epoch'] for mm in info['members']]})")
