@@ -576,7 +576,10 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
              f"member(s), epochs kept {kept}, labels: {config.experiment.label_source}.",
              "TFS+offset: the TFS minus the mean GNSS-minus-RTK offset of the training "
              "flights (per zone where the zone was trained on, else over all), its spread "
-             "added to the position covariance. BLENDS learns the residual of it.",
+             "added to the position covariance" + (
+                 "; with the Gauss-Markov GNSS error states, fused as the prior of the GNSS "
+                 "error in place of the generic one" if config.filter.gnss_error_state != "off"
+                 else "") + ". BLENDS learns the residual of it.",
              "tfs_oracle: the TFS on the oracle twin of each test flight (same IMU, GNSS "
              "without campaign/zone offsets, Gauss-Markov error and latency): the accuracy "
              "a perfect GNSS bias model could reach.")

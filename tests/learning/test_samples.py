@@ -78,18 +78,3 @@ def test_random_outages_stay_inside_the_margins_and_do_not_overlap():
         assert outs[0][0] >= flight.t0 + 20.0 and outs[-1][1] <= flight.imu.t[-1] - 20.0
     with pytest.raises(ValueError, match="too short"):
         random_outages(flight, 1, 90.0, rng, margin_s=20.0)
-
-
-def test_blends_commands_refuse_the_gnss_error_states(tmp_path):
-    """BLENDS is sized by the 15 navigation states: train, smooth and the demo refuse the
-    option with exit 2 and a message naming the key, before doing any work."""
-    from click.testing import CliRunner
-
-    from blends.cli import cli
-
-    cfg = tmp_path / "on.yaml"
-    cfg.write_text("filter:\n  gnss_error_state: gauss_markov\n")
-    res = CliRunner().invoke(cli, ["demo", "--out", str(tmp_path / "demo"), "--config", str(cfg)])
-    assert res.exit_code == 2, res.output
-    assert "filter.gnss_error_state" in res.output and "15-state base" in res.output
-    assert not (tmp_path / "demo").exists()
