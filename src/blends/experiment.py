@@ -470,6 +470,23 @@ def load_model(model_dir: str | Path) -> BlendsEnsemble:
     return BlendsEnsemble.load(model_dir)
 
 
+def model_base_mismatch(model_dir: str | Path, config: FilterConfig) -> str | None:
+    """Why the model in ``model_dir`` cannot run on ``config``'s filter base (15 states vs
+    the GNSS error states, ``filter.gnss_error_state``), None when it can. Reads only the
+    ensemble's description (a bare checkpoint, and a model that does not record the key,
+    was trained on the 15 states); not waived by ``--any-filter-config``."""
+    from blends.learning.ensemble import ENSEMBLE_FILE, base_mismatch_message
+
+    try:
+        doc = json.loads((Path(model_dir) / ENSEMBLE_FILE).read_text())
+        trained = doc.get("gnss_error_state", "off")
+    except (OSError, ValueError, AttributeError):
+        trained = "off"  # the model's own loader names a broken description
+    if trained == config.gnss_error_state:
+        return None
+    return f"{model_dir}: {base_mismatch_message(trained, config.gnss_error_state)}"
+
+
 # Filter settings of numerical precision only: they move the sigmas by less than 1 % (see
 # FilterConfig), which a model does not notice, so a model trained under another value
 # serves (the default covariance rate was 50 Hz before the fifth session).
@@ -565,7 +582,10 @@ def run_demo(out_dir: str | Path, config: Config, *, seed: int | None = None,
              f"member(s), epochs kept {kept}, labels: {config.experiment.label_source}.",
              "TFS+offset: the TFS minus the mean GNSS-minus-RTK offset of the training "
              "flights (per zone where the zone was trained on, else over all), its spread "
-             "added to the position covariance. BLENDS learns the residual of it.",
+             "added to the position covariance" + (
+                 "; with the Gauss-Markov GNSS error states, fused as the prior of the GNSS "
+                 "error in place of the generic one" if config.filter.gnss_error_state != "off"
+                 else "") + ". BLENDS learns the residual of it.",
              "tfs_oracle: the TFS on the oracle twin of each test flight (same IMU, GNSS "
              "without campaign/zone offsets, Gauss-Markov error and latency): the accuracy "
              "a perfect GNSS bias model could reach.")
