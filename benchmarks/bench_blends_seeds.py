@@ -127,13 +127,15 @@ def main() -> None:
                 m = s["methods"]
                 fig = {k: m[k]["prmse_3d"]["mean"] for k in ("tfs", "tfs+offset", "blends")}
                 fig["nees_blends"] = m["blends"]["nees_position_mean"]["mean"]
+                fig["nees_offset"] = m["tfs+offset"]["nees_position_mean"]["mean"]
                 fig["ratio_offset"] = s["ratios_3d"]["blends/tfs+offset"]["mean"]
                 fig["ratio_tfs"] = s["ratios_3d"]["blends/tfs"]["mean"]
                 table[(cs, ts, kind)] = fig
                 rows.append(f"campaign {cs} train {ts:>3} {kind:>7}: TFS {fig['tfs']:.3f}  "
                             f"TFS+offset {fig['tfs+offset']:.3f}  BLENDS {fig['blends']:.3f} m"
                             f"  BLENDS/offset {fig['ratio_offset']:.3f}  BLENDS/TFS "
-                            f"{fig['ratio_tfs']:.3f}  NEES {fig['nees_blends']:.2f}  "
+                            f"{fig['ratio_tfs']:.3f}  NEES {fig['nees_blends']:.2f} (offset "
+                            f"{fig['nees_offset']:.2f})  "
                             f"(samples {samples_s:.0f} s, train {train_s:.0f} s, eval "
                             f"{eval_s:.0f} s, kept "
                             f"{[mm['best_epoch'] for mm in info['members']]})")

@@ -314,6 +314,16 @@ class BlendsConfig:
     Lengths of sequences are in record epochs; times in seconds; the correction scales
     are the SI size of one unit of the correction head's output, per error-state block
     (they also serve as the units in which the dx and sigma features are expressed).
+
+    The checkpoint kept is the one that beats the base (tfs+offset, or the TFS without
+    ``offset_base``) on the validation flights' position: per zone, the log of its mean
+    squared 3D position error relative to the base's, plus
+    ``checkpoint_overconfidence_weight`` times the log of its position NEES above the
+    larger of the base's and 3 (overconfidence only; none if P shrinks with the error),
+    averaged over the zones. The base scores 0: if no epoch scores below it, the base is
+    kept. With weight 1 and a base NEES of at least 3, a checkpoint whose position MSE is
+    a times the base's (a < 1) and whose position covariance is b times it wins only if
+    b > a^2: it may grow more confident, by less than it grew more accurate.
     """
 
     feature_set: str = "paper"  # "paper": [dx_f, dx_b, P_f, P_b]; "context": plus context;
@@ -352,7 +362,11 @@ class BlendsConfig:
     warmup_fraction: float = 0.05  # of all optimizer steps, linear warm-up
     min_lr_fraction: float = 0.05  # cosine decays to this fraction of the peak rate
     grad_clip_norm: float = 1.0
-    patience_epochs: int = 6  # stop after this many epochs without a better val loss; 0 off
+    patience_epochs: int = 6  # stop after this many epochs without a better criterion; 0 off
+    # Checkpoint criterion (learning/training.py checkpoint_score): per validation zone
+    # ln(position MSE / the base's) + this x max(0, ln(NEES / max(the base's NEES, 3))),
+    # averaged over zones; the base (tfs+offset) scores 0 and is kept unless beaten.
+    checkpoint_overconfidence_weight: float = 1.0
     num_threads: int = 1  # torch threads (<= 2); 2 measured up to 4x slower on a busy 2-core box
     seed: int = 0
     # Ensemble and shrinkage (learning/ensemble.py): members differ in their seed only.
@@ -389,6 +403,8 @@ class BlendsConfig:
                 raise ConfigError(f"blends.{name}: expected a quantile in (0, 1]")
         if not 0.0 < self.pe_min_period_s < self.pe_max_period_s:
             raise ConfigError("blends: need 0 < pe_min_period_s < pe_max_period_s")
+        if not self.checkpoint_overconfidence_weight >= 0.0:
+            raise ConfigError("blends.checkpoint_overconfidence_weight: expected >= 0")
         if self.log_scale_max <= 0.0 or self.feature_log_sigma_max <= 0.0:
             raise ConfigError("blends: log_scale_max and feature_log_sigma_max must be > 0")
 

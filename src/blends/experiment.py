@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 import zlib
 from collections.abc import Callable, Sequence
@@ -241,13 +242,18 @@ def training_lines(info: dict) -> list[str]:
         hist = m["history"]
         best = hist[m["best_epoch"]]
         base = hist[0]
-        how = (f"stopped early at epoch {m['epochs_run']} (no better validation loss for "
+        how = (f"stopped early at epoch {m['epochs_run']} (no better validation score for "
                f"{m['epochs_run'] - m['best_epoch']} epochs)" if m["stopped_early"]
                else f"ran all {m['epochs_run']} epochs")
         lines.append(f"member {m['member']} (seed {m['seed']}): {how}; kept epoch "
-                     f"{m['best_epoch']}, validation loss {best['val_criterion']:.3f} "
-                     f"(start {base['val_criterion']:.3f})")
-    lines.append("Losses are in units of each label's mean square (1 per term = the forward "
+                     f"{m['best_epoch']}, validation score {best['val_criterion']:.4f} "
+                     f"(start {base['val_criterion']:.4f}; position RMSE "
+                     f"{best.get('val_pos_rmse_m') or math.nan:.3f} m, start "
+                     f"{base.get('val_pos_rmse_m') or math.nan:.3f})")
+    lines.append("The validation score is the checkpoint criterion: per zone ln(position "
+                 "MSE / tfs+offset's) plus a penalty on overconfidence beyond tfs+offset's, "
+                 "averaged over zones; 0 is tfs+offset, below 0 better. "
+                 "Losses are in units of each label's mean square (1 per term = the forward "
                  "filter's own error) plus the Gaussian NLL, whose log-determinant has no "
                  "fixed zero. Training and validation differ in flights and outage lengths "
                  "(validation has every length), and the training loss is a running mean in "

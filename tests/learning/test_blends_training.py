@@ -12,7 +12,7 @@ from blends.config import BlendsConfig, Config
 from blends.learning.checkpoint import load_checkpoint
 from blends.learning.dataset import synthetic_sample
 from blends.learning.loss import LossScales
-from blends.learning.training import evaluate, predict, tfs_fusion, train
+from blends.learning.training import checkpoint_score, evaluate, predict, tfs_fusion, train
 
 TINY = BlendsConfig(d_model=32, num_layers=1, num_heads=4, dim_feedforward=64, window_len=128,
                     window_overlap=32, dropout=0.0, epochs=6, learning_rate=3e-3,
@@ -55,11 +55,14 @@ def test_learns_systematic_offset(data, trained):
     tfs_rmse = ev["tfs"]["pos_rmse_m"]
     assert tfs_rmse == pytest.approx(np.linalg.norm(BIAS), rel=1e-6)
     print(f"\n[blends] val pos RMSE TFS {tfs_rmse:.3f} m -> BLENDS {ev['blends']['pos_rmse_m']:.3f}"
-          f" m; val loss {res.history[0]['val']['loss']:.3f} -> {res.best_val_loss:.3f}; "
+          f" m; val score 0 -> {res.best_val_criterion:.3f}; "
           f"{res.steps_per_second:.1f} steps/s")
     assert ev["blends"]["pos_rmse_m"] < 0.5 * tfs_rmse
-    assert res.best_val_loss < res.history[0]["val"]["loss"] - 0.5
-    assert ev["blends"]["loss"] == pytest.approx(res.best_val_loss, rel=1e-6, abs=1e-9)
+    # The score is ln(MSE / the TFS's) (plus overconfidence): at least a halved RMSE.
+    assert res.history[0]["val"]["criterion"] == 0.0
+    assert res.best_val_criterion < math.log(0.25)
+    assert ev["blends"]["loss"] == pytest.approx(res.history[res.best_epoch]["val"]["loss"],
+                                                 rel=1e-6, abs=1e-9)
     # The correction learned is the offset, in metres.
     dx_s, _ = predict(res.model, val[0])
     dx_t, _ = tfs_fusion(val[0])
@@ -70,9 +73,9 @@ def test_progress_history_and_best_state(trained):
     res, calls, _ = trained
     assert [c[0] for c in calls] == list(range(0, TINY.epochs + 1))
     assert all(math.isfinite(a) and math.isfinite(b) for _, a, b in calls)
-    vals = [h["val"]["loss"] for h in res.history]
+    vals = [h["val"]["criterion"] for h in res.history]
     assert res.history[0]["epoch"] == 0 and len(vals) == TINY.epochs + 1
-    assert res.best_epoch == int(np.argmin(vals)) and res.best_val_loss == min(vals)
+    assert res.best_epoch == int(np.argmin(vals)) and res.best_val_criterion == min(vals)
     assert [c[2] for c in calls] == vals
     assert res.steps == TINY.epochs * 8 and res.steps_per_second > 0
 
@@ -106,7 +109,7 @@ def test_same_seed_same_weights_and_global_state_untouched(data):
 def test_no_validation_keeps_final_and_inputs_checked(data):
     cfg = dataclasses.replace(TINY, epochs=1)
     res = train(data[0][:2], [], cfg, seed=0)
-    assert res.best_epoch == 1 and math.isnan(res.best_val_loss)
+    assert res.best_epoch == 1 and math.isnan(res.best_val_criterion)
     unlabeled = dataclasses.replace(data[0][0], d_label=None)
     with pytest.raises(ValueError, match="no label"):
         train([unlabeled], [], cfg)
@@ -131,3 +134,39 @@ def test_early_stopping_keeps_initial_tfs_when_nothing_improves(data):
     dx_t, P_t = tfs_fusion(data[1][0])
     np.testing.assert_array_equal(dx_s, dx_t)
     np.testing.assert_array_equal(P_s, P_t)
+
+
+def _zones(mse, nees):
+    return {z: {"pos_mse_m2": m, "nees_position": n} for z, (m, n) in
+            enumerate(zip(mse, nees, strict=True))}
+
+
+BASE = _zones([4.0, 9.0], [8.0, 2.0])  # zone 0 overconfident (NEES 8), zone 1 honest
+
+
+def test_checkpoint_score_position_gain_with_honest_covariance_wins():
+    # 20 % lower MSE in both zones, P shrunk with it (NEES unchanged), or kept (NEES falls).
+    for nees in ([8.0, 2.0], [6.4, 1.6]):
+        score, per_zone = checkpoint_score(_zones([3.2, 7.2], nees), BASE, 1.0)
+        assert score == pytest.approx(math.log(0.8)) and set(per_zone) == {0, 1}
+    # Zone 1's NEES may rise up to 3 (consistent) without penalty.
+    assert checkpoint_score(_zones([3.2, 7.2], [8.0, 3.0]), BASE, 1.0)[0] < 0.0
+
+
+def test_checkpoint_score_gain_bought_with_collapsed_covariance_loses():
+    # The same 20 % gain with P 10x smaller: NEES 8 -> 64 and 2 -> 16.
+    score, per_zone = checkpoint_score(_zones([3.2, 7.2], [64.0, 16.0]), BASE, 1.0)
+    assert score > 0.0
+    assert per_zone[0] == pytest.approx(math.log(0.8) + math.log(64.0 / 8.0))
+    assert per_zone[1] == pytest.approx(math.log(0.8) + math.log(16.0 / 3.0))
+    # Without the penalty the collapse would have won: the weight is what stops it.
+    assert checkpoint_score(_zones([3.2, 7.2], [64.0, 16.0]), BASE, 0.0)[0] < 0.0
+
+
+def test_checkpoint_score_without_gain_keeps_the_base():
+    assert checkpoint_score(BASE, BASE, 1.0)[0] == 0.0
+    # An honest P (lower NEES) alone is no position gain: the base is not beaten.
+    assert checkpoint_score(_zones([4.0, 9.0], [3.0, 1.0]), BASE, 1.0)[0] == 0.0
+    # A gain in one zone paid for by a larger loss in the other does not win either: each
+    # zone counts alike, whatever its number of validation epochs.
+    assert checkpoint_score(_zones([2.4, 18.0], [8.0, 2.0]), BASE, 1.0)[0] > 0.0

@@ -108,9 +108,9 @@ def accuracy_honesty_table(metrics: Mapping) -> Table:
 
 
 def plot_training_curves(members: Sequence[Mapping], path: str | os.PathLike) -> Path:
-    """Training and validation loss per epoch of every member, each as its change from
-    epoch 0 (the untrained start, tfs+offset) on the same set: the two sets differ in
-    flights and outage lengths and the NLL has no fixed zero, so only changes compare."""
+    """Training loss and validation score (the checkpoint criterion) per epoch of every
+    member, each as its change from epoch 0 (the untrained start, tfs+offset): the two
+    differ in units, flights and outage lengths, so only changes compare."""
     fig = plots._figure(8, 4.5)
     ax = fig.subplots()
     for m in members:
@@ -120,13 +120,14 @@ def plot_training_curves(members: Sequence[Mapping], path: str | os.PathLike) ->
         va = np.array([np.nan if e.get("val_criterion") is None else e["val_criterion"]
                        for e in h])
         va, tr = va - va[0], tr - tr[0]
-        line = ax.plot(ep, va, "-", lw=1.5, label=f"member {m['member']} validation")[0]
+        line = ax.plot(ep, va, "-", lw=1.5,
+                       label=f"member {m['member']} validation score")[0]
         ax.plot(ep, tr, ":", color=line.get_color(), lw=1.2,
-                label=f"member {m['member']} training")
+                label=f"member {m['member']} training loss")
         ax.plot([m["best_epoch"]], [va[m["best_epoch"]]], "o", color=line.get_color())
     ax.axhline(0.0, color="0.5", lw=0.8)
     ax.set_xlabel("epoch (0 = tfs+offset, the untrained start)")
-    ax.set_ylabel("loss change from epoch 0 (below 0: better than the start)")
+    ax.set_ylabel("change from epoch 0 (below 0: better than the start)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
     ax.set_title("Training curves (dot: the epoch kept)")

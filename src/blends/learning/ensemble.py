@@ -263,7 +263,7 @@ def train_ensemble(train_samples: Sequence[BlendsSample], val_samples: Sequence[
         models.append(model)
         seconds += t_train
         summaries.append({"member": i, "seed": seed, "best_epoch": best_epoch,
-                          "best_val_loss": best_val, "epochs_run": len(history) - 1,
+                          "best_val_criterion": best_val, "epochs_run": len(history) - 1,
                           "stopped_early": stopped, "steps": steps, "train_seconds": t_train,
                           "history": history_summary(history)})
     ens = BlendsEnsemble(models, offset)

@@ -8,10 +8,15 @@ batched together, padded with key-padding masks); the loss is the mean over all 
 epochs, each term in units of its label's mean square (:class:`LossScales`). AdamW,
 linear warm-up then cosine decay, gradient-norm clipping. With an offset corrector the
 network works on top of ``tfs+offset`` (leave-one-flight-out offsets for the training
-labels). The validation loss is evaluated before training (the initial network is exactly
-the TFS, or tfs+offset) and after every epoch, averaged per zone then over zones, and the
-best state is kept, so the returned model is never worse on the validation set than the
-base it starts from; ``patience_epochs`` without improvement stop the run early.
+labels). The validation flights (from every training zone) are evaluated before training
+(the initial network is exactly the TFS, or tfs+offset: the base) and after every epoch,
+and the state with the lowest :func:`checkpoint_score` is kept: per zone the position MSE
+relative to the base's plus a penalty on overconfidence beyond the base's, averaged over
+zones. The loss is not the criterion: its NLL part, in other units, outvoted position gains
+(on campaign 2021 the validation position RMSE fell 1.671 -> 1.627 m by epoch 2 while the
+validation loss rose, so epoch 0 was kept). The base scores 0, so the returned model is
+the base unless a checkpoint beats it on validation position without collapsing P;
+``patience_epochs`` without improvement stop the run early.
 
 Reproducibility: the global torch RNG is forked, seeded with ``seed`` and restored
 afterwards; deterministic algorithms are switched on for the run; the same seed, data,
@@ -62,7 +67,7 @@ class TrainResult:
     model: BlendsModel
     history: list[dict]  # one entry per epoch, epoch 0 = the initial (TFS) network
     best_epoch: int
-    best_val_loss: float
+    best_val_criterion: float
     checkpoint: Path | None = None
     steps: int = 0
     train_seconds: float = 0.0
@@ -94,12 +99,47 @@ def _lr_factor(step: int, total: int, config: BlendsConfig) -> float:
     return lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * prog))
 
 
+CONSISTENT_POSITION_NEES = 3.0  # mean position NEES of a consistent estimator (3 dof)
+_MSE_FLOOR_M2 = 1e-12  # keeps the ratio finite for a label equal to the estimate
+
+
+def checkpoint_score(zones: dict, base: dict, overconfidence_weight: float
+                     ) -> tuple[float, dict]:
+    """The checkpoint criterion: how much better than the base (the untrained network,
+    i.e. tfs+offset or the TFS) a candidate is on the validation flights, per zone.
+
+    ``zones`` and ``base`` map each validation zone to its mean squared 3D position error
+    ``pos_mse_m2`` and mean position NEES ``nees_position`` (candidate and base on the same
+    samples). Per zone, in log units so that both terms compare:
+
+        ln(MSE / MSE_base) + w max(0, ln(NEES / max(NEES_base, 3)))
+
+    The first term is the position gain (negative when better); the second penalizes only
+    overconfidence the base did not already have: a covariance that shrinks with the error
+    (NEES unchanged) or stays honest (NEES <= 3) costs nothing, one collapsed faster than
+    the error grows the penalty. The score is the mean over zones (every training zone
+    counts alike); the base scores exactly 0, so a checkpoint replaces it only when it
+    wins on position without buying it with confidence. Returns (score, per-zone scores).
+    """
+    per_zone = {}
+    for z, b in base.items():
+        c = zones[z]
+        gain = math.log(max(c["pos_mse_m2"], _MSE_FLOOR_M2) / max(b["pos_mse_m2"], _MSE_FLOOR_M2))
+        ref = max(b["nees_position"], CONSISTENT_POSITION_NEES)
+        over = max(0.0, math.log(c["nees_position"] / ref)) if c["nees_position"] > 0 else 0.0
+        per_zone[z] = gain + overconfidence_weight * over
+    return float(np.mean(list(per_zone.values()))), per_zone
+
+
+def _position_nees_t(err: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    return (err * torch.linalg.solve(P, err[..., None])[..., 0]).sum(-1)
+
+
 def _evaluate_prepared(model: BlendsModel, prepared: list[Prepared],
                        scales: LossScales | None = None) -> dict:
-    """Loss (mean over all epochs) and its terms, and the position RMSE, in eval mode.
-
-    ``loss_by_zone`` holds the mean loss of each zone's samples and ``criterion`` their
-    mean: every training zone counts alike when the checkpoint is picked."""
+    """Loss (mean over all epochs) and its terms, the position RMSE, and per zone the mean
+    loss (``loss_by_zone``) and the position figures of :func:`checkpoint_score`
+    (``zones``), in eval mode."""
     model.net.eval()
     tot, terms, sq_pos, n = 0.0, {}, 0.0, 0
     by_zone: dict = {}
@@ -107,21 +147,33 @@ def _evaluate_prepared(model: BlendsModel, prepared: list[Prepared],
         for p in prepared:
             dx_s, P_s = model.fuse([p])
             loss, parts = bcl_loss(p.d_label, dx_s, P_s, model.config, scales)
+            err = p.d_label[:, DP] - dx_s[:, DP]
+            sq = float((err ** 2).sum())
+            ne = float(_position_nees_t(err, P_s[:, DP, DP]).sum())
+            z = by_zone.setdefault(str(p.zone), np.zeros(4))
+            z += (float(loss) * p.k, sq, ne, p.k)
             tot += float(loss) * p.k
-            z = by_zone.setdefault(p.zone, [0.0, 0])
-            z[0] += float(loss) * p.k
-            z[1] += p.k
             for key, v in parts.items():
                 terms[key] = terms.get(key, 0.0) + v * p.k
-            sq_pos += float(((p.d_label[:, DP] - dx_s[:, DP]) ** 2).sum())
+            sq_pos += sq
             n += p.k
     if n == 0:
         return {"loss": float("nan"), "pos_rmse_m": float("nan"), "criterion": float("nan")}
-    zone_loss = {str(z): v[0] / v[1] for z, v in by_zone.items()}
-    out = {"loss": tot / n, "pos_rmse_m": math.sqrt(sq_pos / n), "loss_by_zone": zone_loss,
-           "criterion": float(np.mean(list(zone_loss.values())))}
+    out = {"loss": tot / n, "pos_rmse_m": math.sqrt(sq_pos / n),
+           "loss_by_zone": {z: v[0] / v[3] for z, v in by_zone.items()},
+           "zones": {z: {"pos_mse_m2": v[1] / v[3], "nees_position": v[2] / v[3]}
+                     for z, v in by_zone.items()}}
     out.update({key: v / n for key, v in terms.items()})
     return out
+
+
+def _scored(val: dict, base: dict | None, config: BlendsConfig) -> dict:
+    """``val`` with its checkpoint ``criterion`` (and per zone) against ``base``'s zones."""
+    if base is None or "zones" not in val:
+        return val
+    score, per_zone = checkpoint_score(val["zones"], base["zones"],
+                                       config.checkpoint_overconfidence_weight)
+    return dict(val, criterion=score, criterion_by_zone=per_zone)
 
 
 def sample_offsets(samples: Sequence[BlendsSample], offset: OffsetCorrector | None,
@@ -210,6 +262,9 @@ def train_member(data: TrainingData, config: BlendsConfig | Config, seed: int,
         )
         nan = {"loss": float("nan"), "criterion": float("nan")}
         val0 = _evaluate_prepared(model, val_prep, data.scales) if val_prep else nan
+        # The untrained network is the base (its heads start at zero): criterion 0.
+        base = val0 if val_prep else None
+        val0 = _scored(val0, base, cfg)
         train0 = _evaluate_prepared(model, train_prep, data.scales)
         history = [{"epoch": 0, "train_loss": train0["loss"], "val": val0, "lr": 0.0}]
         if progress is not None:
@@ -241,7 +296,8 @@ def train_member(data: TrainingData, config: BlendsConfig | Config, seed: int,
                 epochs_sum += k
             t_train += time.perf_counter() - t0
             train_loss = loss_sum / epochs_sum
-            val = _evaluate_prepared(model, val_prep, data.scales) if val_prep else nan
+            val = _scored(_evaluate_prepared(model, val_prep, data.scales), base, cfg) \
+                if val_prep else nan
             history.append({"epoch": epoch, "train_loss": train_loss, "val": val,
                             "lr": optimizer.param_groups[0]["lr"]})
             if progress is not None:
@@ -264,6 +320,8 @@ def history_summary(history: list[dict]) -> list[dict]:
              "val_criterion": h["val"].get("criterion"),
              "val_terms": {k: h["val"][k] for k in terms if k in h["val"]},
              "val_loss_by_zone": h["val"].get("loss_by_zone"),
+             "val_criterion_by_zone": h["val"].get("criterion_by_zone"),
+             "val_zones": h["val"].get("zones"),
              "val_pos_rmse_m": h["val"].get("pos_rmse_m"), "lr": h["lr"]} for h in history]
 
 
@@ -280,7 +338,7 @@ def train(
 
     ``seed`` defaults to ``config.seed``. ``progress(epoch, train_loss, val_loss)`` is
     called for the initial network (epoch 0, both losses in eval mode) and after each
-    training epoch (val_loss is the checkpoint criterion, the mean over zones). Without
+    training epoch (val_loss is the checkpoint criterion, :func:`checkpoint_score`). Without
     validation samples, the final weights are kept and val_loss
     is NaN. With ``offset`` the network works on top of ``tfs+offset`` (see
     :meth:`BlendsModel.fuse`). With ``out_dir`` the best model is saved there.
@@ -293,7 +351,7 @@ def train(
     summary = {
         "seed": seed,
         "best_epoch": best_epoch,
-        "best_val_loss": best_val,
+        "best_val_criterion": best_val,
         "epochs_run": len(history) - 1,
         "stopped_early": stopped,
         "steps": steps,
