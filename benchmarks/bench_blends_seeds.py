@@ -43,6 +43,51 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
 
+def campaign_data(data: Path, config, seed: int):
+    """The campaign of ``seed`` in ``data`` (simulated if absent): its test flights, the
+    training and validation samples (classical chain on the training outages, which does
+    not depend on the network's configuration or seed), the tfs+offset corrector fitted
+    on them, and the seconds the samples took."""
+    from blends.data.simulator import simulate_campaign
+    from blends.experiment import (
+        campaign_runs,
+        flight_samples,
+        load_flights,
+        training_outages,
+        validation_outages,
+    )
+    from blends.learning.ensemble import fit_offset
+
+    if not (data / "campaign.json").exists():
+        simulate_campaign(data, config, seed=seed, overwrite=True)
+    runs = campaign_runs(data)
+    flights = load_flights(runs, runs.splits["test"])
+    start = time.perf_counter()
+    rng = np.random.default_rng(config.experiment.seed)
+    train_samples, val_samples, by_flight = [], [], {}
+    for f in load_flights(runs, runs.splits["train"]):
+        by_flight[f.name] = (f.zone, flight_samples(f, config, training_outages(f, config, rng)))
+        train_samples += by_flight[f.name][1]
+    for f in load_flights(runs, runs.splits["val"]):
+        val_samples += flight_samples(f, config, validation_outages(f, config, rng))
+    return flights, train_samples, val_samples, fit_offset(by_flight), time.perf_counter() - start
+
+
+def zone_kind_figures(metrics: dict) -> dict:
+    """Per zone kind of an evaluation: mean 3D PRMSE of TFS, tfs+offset and BLENDS, the
+    paired ratios, and the position NEES of BLENDS and tfs+offset."""
+    out = {}
+    for kind, s in metrics["zone_kinds"].items():
+        m = s["methods"]
+        fig = {k: m[k]["prmse_3d"]["mean"] for k in ("tfs", "tfs+offset", "blends")}
+        fig["nees_blends"] = m["blends"]["nees_position_mean"]["mean"]
+        fig["nees_offset"] = m["tfs+offset"]["nees_position_mean"]["mean"]
+        fig["ratio_offset"] = s["ratios_3d"]["blends/tfs+offset"]["mean"]
+        fig["ratio_tfs"] = s["ratios_3d"]["blends/tfs"]["mean"]
+        out[kind] = fig
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, default=Path("runs/bench_seeds"))
@@ -59,16 +104,8 @@ def main() -> None:
     args = p.parse_args()
 
     from blends.config import Config
-    from blends.data.simulator import simulate_campaign
-    from blends.experiment import (
-        campaign_runs,
-        evaluate_flights,
-        flight_samples,
-        load_flights,
-        training_outages,
-        validation_outages,
-    )
-    from blends.learning.ensemble import fit_offset, train_ensemble
+    from blends.experiment import evaluate_flights
+    from blends.learning.ensemble import train_ensemble
 
     config = Config()
     small = args.small
@@ -94,23 +131,8 @@ def main() -> None:
 
     rows, table = [], {}
     for cs in camp_seeds:
-        data = args.out / f"{sim_tag}_campaign_{cs}"
-        if not (data / "campaign.json").exists():
-            simulate_campaign(data, config, seed=cs, overwrite=True)
-        runs = campaign_runs(data)
-        flights = load_flights(runs, runs.splits["test"])
-        # The classical chain on the training outages does not depend on the training seed.
-        start = time.perf_counter()
-        rng = np.random.default_rng(config.experiment.seed)
-        train_samples, val_samples, by_flight = [], [], {}
-        for f in load_flights(runs, runs.splits["train"]):
-            by_flight[f.name] = (f.zone, flight_samples(f, config,
-                                                        training_outages(f, config, rng)))
-            train_samples += by_flight[f.name][1]
-        for f in load_flights(runs, runs.splits["val"]):
-            val_samples += flight_samples(f, config, validation_outages(f, config, rng))
-        offset = fit_offset(by_flight)
-        samples_s = time.perf_counter() - start
+        flights, train_samples, val_samples, offset, samples_s = campaign_data(
+            args.out / f"{sim_tag}_campaign_{cs}", config, cs)
         for ts in train_seeds:
             cfg = dataclasses.replace(config, blends=dataclasses.replace(config.blends, seed=ts))
             start = time.perf_counter()
@@ -123,13 +145,7 @@ def main() -> None:
                                        args.out / f"{tag}_report_{cs}_{ts}", monte_carlo=n_mc,
                                        outage_lengths=(cfg.experiment.test_outage_s,))
             eval_s = time.perf_counter() - start
-            for kind, s in metrics["zone_kinds"].items():
-                m = s["methods"]
-                fig = {k: m[k]["prmse_3d"]["mean"] for k in ("tfs", "tfs+offset", "blends")}
-                fig["nees_blends"] = m["blends"]["nees_position_mean"]["mean"]
-                fig["nees_offset"] = m["tfs+offset"]["nees_position_mean"]["mean"]
-                fig["ratio_offset"] = s["ratios_3d"]["blends/tfs+offset"]["mean"]
-                fig["ratio_tfs"] = s["ratios_3d"]["blends/tfs"]["mean"]
+            for kind, fig in zone_kind_figures(metrics).items():
                 table[(cs, ts, kind)] = fig
                 rows.append(f"campaign {cs} train {ts:>3} {kind:>7}: TFS {fig['tfs']:.3f}  "
                             f"TFS+offset {fig['tfs+offset']:.3f}  BLENDS {fig['blends']:.3f} m"
