@@ -363,7 +363,7 @@ def _epoch_printer(console):
     def show(member, epoch, train_loss, val_loss):
         if epoch == 0:
             start[member] = (train_loss, val_loss)
-            console.print(f"  member {member}  epoch   0  train loss {train_loss:.4f}  val loss "
+            console.print(f"  member {member}  epoch   0  train loss {train_loss:.4f}  val score "
                           f"{val_loss:.4f}  (start: tfs+offset; below, change from these)")
             return
         t0, v0 = start.get(member, (0.0, 0.0))
