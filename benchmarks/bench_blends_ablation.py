@@ -134,7 +134,8 @@ def main() -> None:
                         f"{mean('nees_blends'):.2f})")
         print("  ".join(line))
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(
+    seeds = "_".join(str(ts) for ts in args.train_seeds)
+    (out / f"summary_seeds_{seeds}.json").write_text(json.dumps(
         {"groups": {v: list(g) for v, g in chosen.items()}, "rows": rows, "summary": summary},
         indent=1))
 
