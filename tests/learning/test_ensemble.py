@@ -61,7 +61,12 @@ def test_untrained_ensemble_is_tfs_plus_offset(trained):
 
 
 def test_members_average_and_spread_enter_p(trained):
-    res, va, _ = trained
+    _, va, _ = trained
+    # Without validation flights each member keeps its last epoch, so the members differ
+    # (on these samples no checkpoint beats tfs+offset on position: all would keep epoch 0).
+    tr = zone_samples(1, 3)
+    res = train_ensemble(tr, [], TINY, fit_offset({s.name: (s.zone, [s]) for s in tr}),
+                         members=2)
     ens = res.ensemble
     dx_m, P_m, _, _ = ens.member_outputs(va[0])
     assert dx_m.shape[0] == 2 and not np.allclose(dx_m[0], dx_m[1])
