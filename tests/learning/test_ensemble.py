@@ -60,14 +60,16 @@ def test_untrained_ensemble_is_tfs_plus_offset(trained):
     np.testing.assert_allclose(pred.spread_m, 0.0, atol=1e-12)
 
 
-def test_members_average_and_spread_enter_p(trained):
+def test_members_average_and_spread_enter_p(trained, tmp_path):
     _, va, _ = trained
     # Without validation flights each member keeps its last epoch, so the members differ
     # (on these samples no checkpoint beats tfs+offset on position: all would keep epoch 0).
     tr = zone_samples(1, 3)
     res = train_ensemble(tr, [], TINY, fit_offset({s.name: (s.zone, [s]) for s in tr}),
-                         members=2)
+                         members=2, out_dir=tmp_path)
     ens = res.ensemble
+    # Saved although its criterion is NaN (no validation), and loads back the same.
+    assert BlendsEnsemble.load(tmp_path).training["members"][0]["best_val_criterion"] is None
     dx_m, P_m, _, _ = ens.member_outputs(va[0])
     assert dx_m.shape[0] == 2 and not np.allclose(dx_m[0], dx_m[1])
     # Without shrinkage, BLENDS is the members' mean and P holds their spread.

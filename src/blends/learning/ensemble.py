@@ -34,6 +34,7 @@ from blends.config import BlendsConfig, Config
 from blends.learning.checkpoint import (
     META_FILE,
     CheckpointError,
+    _jsonable,
     load_checkpoint,
     metadata_digest,
     read_description,
@@ -189,7 +190,8 @@ class BlendsEnsemble:
                "member_metadata_sha256": digests,
                "offset": None if self.offset is None else self.offset.to_dict(),
                "calibration": self.calibration, "training": self.training}
-        doc = json.loads(json.dumps(doc, default=float))
+        # NaN (the criterion of a run without validation flights) is stored as null.
+        doc = _jsonable(json.loads(json.dumps(doc, default=float)))
         doc["metadata_sha256"] = metadata_digest(doc)
         path = directory / ENSEMBLE_FILE
         tmp = path.with_suffix(".tmp")
