@@ -34,6 +34,7 @@ from blends.config import BlendsConfig, Config
 from blends.learning.checkpoint import (
     META_FILE,
     CheckpointError,
+    _jsonable,
     load_checkpoint,
     metadata_digest,
     read_description,
@@ -215,7 +216,8 @@ class BlendsEnsemble:
                "offset": None if self.offset is None else self.offset.to_dict(),
                "calibration": self.calibration, "training": self.training,
                "gnss_error_state": self.gnss_error_state}
-        doc = json.loads(json.dumps(doc, default=float))
+        # NaN (the criterion of a run without validation flights) is stored as null.
+        doc = _jsonable(json.loads(json.dumps(doc, default=float)))
         doc["metadata_sha256"] = metadata_digest(doc)
         path = directory / ENSEMBLE_FILE
         tmp = path.with_suffix(".tmp")
@@ -303,7 +305,7 @@ def train_ensemble(train_samples: Sequence[BlendsSample], val_samples: Sequence[
         models.append(model)
         seconds += t_train
         summaries.append({"member": i, "seed": seed, "best_epoch": best_epoch,
-                          "best_val_loss": best_val, "epochs_run": len(history) - 1,
+                          "best_val_criterion": best_val, "epochs_run": len(history) - 1,
                           "stopped_early": stopped, "steps": steps, "train_seconds": t_train,
                           "history": history_summary(history)})
     bases = {"gauss_markov" if s.n_error == NE_GNSS_ERROR else "off"
