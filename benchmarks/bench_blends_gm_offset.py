@@ -19,6 +19,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from bench_blends_offset_nees import offset_study
 
 
 def keep_generic_prior(dx: np.ndarray, P: np.ndarray, m: np.ndarray, var: np.ndarray):
@@ -40,27 +41,17 @@ def main() -> None:
 
     from blends.config import Config
     from blends.evaluation.metrics import evaluate_methods
-    from blends.experiment import campaign_runs, flight_samples, load_flights, training_outages
     from blends.learning.ensemble import fit_offset
-    from blends.learning.samples import blends_trajectory, build_sample, random_outages
+    from blends.learning.samples import blends_trajectory
     from blends.learning.training import tfs_fusion
-    from blends.pipeline import run_classical
 
     cfg = Config()
-    cfg = dataclasses.replace(
-        cfg, experiment=dataclasses.replace(cfg.experiment, train_realizations=1),
-        filter=dataclasses.replace(cfg.filter, gnss_error_state="gauss_markov"))
-    runs = campaign_runs(args.campaign)
-    rng = np.random.default_rng(args.seed)
-    by_flight = {f.name: (f.zone, flight_samples(f, cfg, training_outages(f, cfg, rng)))
-                 for f in load_flights(runs, runs.splits["train"])}
+    cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter,
+                                                              gnss_error_state="gauss_markov"))
+    by_flight, tests = offset_study(args.campaign, args.seed, cfg)
     offset = fit_offset(by_flight)
     rows = {}
-    for f in load_flights(runs, runs.splits["test"]):
-        outs = random_outages(f, 1, cfg.experiment.test_outage_s, rng,
-                              cfg.experiment.outage_margin_s)
-        res = run_classical(f, cfg.filter, outs, ("ekf", "tfs"))
-        s = build_sample(res)
+    for f, outs, _, s in tests:
         m, var, _ = offset.correction(f.zone)
         dx, P = tfs_fusion(s)
         variants = {"tfs": (dx, P), "replace": tfs_fusion(s, (m, var)),
