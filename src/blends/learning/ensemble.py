@@ -163,8 +163,14 @@ class BlendsEnsemble:
                 dxs.append(dx.numpy())
                 Ps.append(P.numpy())
             tfs = model.base([dataclasses.replace(prep, **offset_terms(sample, None))])
-            offset = (None if corr is None else
-                      model.base([dataclasses.replace(prep, **offset_terms(sample, corr))]))
+            with_offset = (None if corr is None else
+                           [dataclasses.replace(prep, **offset_terms(sample, corr))])
+            if with_offset is None:
+                offset = None
+            elif sample.n_error == NE_GNSS_ERROR:  # the offset is b's prior in the fusion
+                offset = model.base(with_offset)
+            else:  # the TFS shifted: the same fusion, not a second inverse
+                offset = model.add_offset(with_offset, *tfs)
         return (np.stack(dxs), np.stack(Ps), prep.u.numpy().astype(np.float64),
                 tuple(a.numpy() for a in tfs),
                 None if offset is None else tuple(a.numpy() for a in offset))

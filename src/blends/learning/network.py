@@ -261,15 +261,17 @@ class BlendsModel:
         with the GNSS error states the offset is inside the fusion (:func:`offset_terms`).
         """
         dx_s, P_s = self._fuse(batch, *self.heads(self.raw_outputs(batch)))
-        return self._add_offset(batch, dx_s, P_s)
+        return self.add_offset(batch, dx_s, P_s)
 
     def base(self, batch: list[Prepared]) -> tuple[torch.Tensor, torch.Tensor]:
         """The base the network starts from (TFS or tfs+offset, as prepared): :meth:`fuse`
         with s = 0 and c = 0, without running the network."""
         zeros = torch.zeros((sum(p.k for p in batch), NE), dtype=torch.float64)
-        return self._add_offset(batch, *self._fuse(batch, zeros, zeros, zeros))
+        return self.add_offset(batch, *self._fuse(batch, zeros, zeros, zeros))
 
-    def _add_offset(self, batch, dx_s, P_s):
+    def add_offset(self, batch, dx_s, P_s):
+        """dx_s + offset, P_s + diag(variance) for samples prepared with a 15-state offset
+        (:func:`offset_terms`); unchanged otherwise."""
         if all(p.offset_dx is None for p in batch):
             return dx_s, P_s
         zero = torch.zeros(NE, dtype=torch.float64)
