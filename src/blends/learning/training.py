@@ -136,10 +136,6 @@ def checkpoint_score(zones: dict, base: dict, overconfidence_weight: float
     return float(np.mean(list(per_zone.values()))), per_zone
 
 
-def _position_nees_t(err: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-    return (err * torch.linalg.solve(P, err[..., None])[..., 0]).sum(-1)
-
-
 def _evaluate_prepared(model: BlendsModel, prepared: list[Prepared],
                        scales: LossScales | None = None) -> dict:
     """Loss (mean over all epochs) and its terms, the position RMSE, and per zone the mean
@@ -152,9 +148,8 @@ def _evaluate_prepared(model: BlendsModel, prepared: list[Prepared],
         for p in prepared:
             dx_s, P_s = model.fuse([p])
             loss, parts = bcl_loss(p.d_label, dx_s, P_s, model.config, scales)
-            err = p.d_label[:, DP] - dx_s[:, DP]
-            sq = float((err ** 2).sum())
-            ne = float(_position_nees_t(err, P_s[:, DP, DP]).sum())
+            sq = float(((p.d_label[:, DP] - dx_s[:, DP]) ** 2).sum())
+            ne = float(nees(p.d_label.numpy(), dx_s.numpy(), P_s.numpy())["position"].sum())
             z = by_zone.setdefault(str(p.zone), np.zeros(4))
             z += (float(loss) * p.k, sq, ne, p.k)
             tot += float(loss) * p.k
