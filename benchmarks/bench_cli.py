@@ -12,7 +12,8 @@ architecture, which costs what a trained one does), evaluates against the truth 
 writes ekf/tfs/rtss(/blends).csv and summary.json. Every command runs in a fresh
 process on one core (``taskset -c 0`` where available; BLAS, OpenMP and numba threads 1):
 
-* cold: an empty NUMBA_CACHE_DIR, so the kernels compile;
+* cold: an empty cache folder (XDG_CACHE_HOME), so the kernels compile (the
+  ahead-of-time build, or numba's JIT with ``--kernels jit``);
 * warm: the same cache afterwards, ``--repeats`` runs, median (min in brackets);
 * split: one more warm run under cProfile, cumulative seconds of the stages (imports:
   every import statement; reading: ``load_insane``; checks: the input plausibility
@@ -79,11 +80,14 @@ print("SPLIT " + json.dumps(split))
 """
 
 
+KERNELS = {"BLENDS_KERNELS": "auto"}  # set by --kernels
+
+
 def _env(cache_dir: Path | None) -> dict:
-    """One thread; the given numba cache, or (None) the package's own kernel cache."""
-    env = {**os.environ, **THREADS}
+    """One thread; the given cache folder, or (None) the package's own kernel caches."""
+    env = {**os.environ, **THREADS, **KERNELS}
     env.pop("NUMBA_CACHE_DIR", None)
-    return env if cache_dir is None else {**env, "NUMBA_CACHE_DIR": str(cache_dir)}
+    return env if cache_dir is None else {**env, "XDG_CACHE_HOME": str(cache_dir)}
 
 
 def _one_core() -> list[str]:
@@ -173,7 +177,10 @@ def main() -> None:
     p.add_argument("--commands", default="filter,smooth")
     p.add_argument("--no-cold", action="store_true",
                    help="skip the cold-cache figure (a compile takes minutes on a busy box)")
+    p.add_argument("--kernels", default="auto", choices=("auto", "jit"),
+                   help="BLENDS_KERNELS: the ahead-of-time kernels (auto) or numba's JIT")
     args = p.parse_args()
+    KERNELS["BLENDS_KERNELS"] = args.kernels
     data = args.data or Path(tempfile.mkdtemp(prefix="bench_cli_"))
     data.mkdir(parents=True, exist_ok=True)
     durations = [float(d) for d in args.durations.split(",")]
@@ -181,7 +188,8 @@ def main() -> None:
     runs = {d: make_run(d, data) for d in durations}
     model = make_model(data, runs[durations[0]]) if "smooth" in commands else None
     print(f"load: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} (1, 5 min); "
-          f"cpus {os.cpu_count()}; one core: {'taskset -c 0' if _one_core() else 'no'}")
+          f"cpus {os.cpu_count()}; one core: {'taskset -c 0' if _one_core() else 'no'}; "
+          f"kernels: {args.kernels}")
     floor = floor_seconds(args.repeats)
     print(f"floor (imports and loading every compiled kernel, no flight): {floor:.2f} s "
           "median", flush=True)
@@ -192,7 +200,7 @@ def main() -> None:
             cli_args = [command, str(runs[duration]), "--out", str(out)]
             if command == "smooth":
                 cli_args += ["--model", str(model)]
-            with tempfile.TemporaryDirectory(prefix="numba_cold_") as cache:
+            with tempfile.TemporaryDirectory(prefix="kernels_cold_") as cache:
                 # --no-cold: the package's own cache (warm after any earlier run); the
                 # first run only makes sure of that and is not shown.
                 cache = None if args.no_cold else Path(cache)

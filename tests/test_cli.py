@@ -1,6 +1,7 @@
 """The command line on the small INSANE fixture: help, version, filter, clear errors."""
 
 import json
+import os
 
 import numpy as np
 from click.testing import CliRunner
@@ -71,22 +72,26 @@ def test_filter_shows_the_dropped_truncated_line_on_the_console(insane_run, tmp_
     assert f"warning: px4_imu.csv, line {lines}: the last line was cut off" in res.output
 
 
-def test_filter_command_imports_neither_torch_nor_scipy_submodules(tmp_path):
-    """The whole-process cost: blends filter must not pay for torch or scipy's special
-    functions and statistics (numba itself imports scipy and its BLAS bindings)."""
+def test_filter_command_imports_neither_torch_nor_scipy_nor_numba(tmp_path):
+    """The whole-process cost: blends filter must not pay for torch, scipy or (with the
+    ahead-of-time kernels) numba, whose start-up imports scipy.linalg for its BLAS."""
     import subprocess
     import sys
 
+    from blends import kernels
+
+    heavy = ("torch", "scipy", "matplotlib", "numba")
+    if kernels.aot_module() is None:  # no C compiler here: the JIT serves, as it may
+        heavy = ("torch", "scipy.special", "scipy.stats", "matplotlib")
     code = ("import sys\n"
             "from blends.cli import cli\n"
             f"sys.argv = ['blends', 'filter', {str(INSANE_FIXTURE / 'mars_fx')!r}, '--out', "
             f"{str(tmp_path)!r}]\n"
             "try:\n    cli()\nexcept SystemExit as exc:\n    assert not exc.code, exc.code\n"
-            "print(sorted(m for m in ('torch', 'scipy.special', 'scipy.stats', "
-            "'matplotlib') "
-            "if m in sys.modules))\n")
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules))\n")
+    env = {k: v for k, v in os.environ.items() if k != "BLENDS_KERNELS"}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=600)
+                         timeout=600, env=env)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().splitlines()[-1] == "[]"
     assert (tmp_path / "summary.json").exists()  # the metrics (truth) path ran too

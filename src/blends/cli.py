@@ -192,7 +192,7 @@ def _report_job(console, job, force):
     for name, path in job.paths.items():
         console.print(f"{name:>6}: {path}  ({job.timings.get(name, 0.0):.2f} s)")
     if "warm_up_s" in job.timings:
-        console.print(f"(numba kernels compiled or loaded first: {job.timings['warm_up_s']:.1f} "
+        console.print(f"(kernels compiled or loaded first: {job.timings['warm_up_s']:.1f} "
                       "s, charged to no method)")
     quality = job.summary["quality"]
     for warning in quality["warnings"]:

@@ -318,7 +318,7 @@ def paper_outage_rng(seed: int, flight: Flight) -> np.random.Generator:
 
 
 def warm_up(model: BlendsModel | None, config: Config) -> float:
-    """One pass of the whole chain on a tiny flight, so the numba kernels' compile (or cache
+    """One pass of the whole chain on a tiny flight, so the kernels' compile (or cache
     load) and torch's first call are not charged to the first method timed; returns the
     seconds it took."""
     start = time.perf_counter()
@@ -362,7 +362,7 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, confi
     runs_by_length: dict[float, list] = {float(L): [] for L in lengths}
     map_tracks = []
     if flights:
-        progress("warming up (numba kernels, first BLENDS call)")
+        progress("warming up (compiled kernels, first BLENDS call)")
         timings["warm_up_s"] = warm_up(model, config)
     trained_zones = (model.offset.zones if isinstance(model, BlendsEnsemble)
                      and model.offset is not None else None)

@@ -78,10 +78,10 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
     warm_up_s = None
     if model is None:
         if warm_up:
-            report("warming up (numba kernels)")
+            report("warming up (compiled kernels)")
             warm_up_s = warm_up_kernels(config.filter)
     else:
-        report("warming up (numba kernels)")
+        report("warming up (compiled kernels)")
         from blends.experiment import warm_up as warm_up_blends
 
         warm_up_s = warm_up_blends(model, config)

@@ -227,7 +227,7 @@ def _run_segment(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
 
 def warm_up_flight() -> Flight:
     """Four seconds at rest with a fix every 0.2 s: the smallest flight the whole chain
-    runs on, to compile (or load from the cache) the numba kernels before timing."""
+    runs on, to compile (or load from the cache) the kernels before timing."""
     t = np.arange(0.0, 4.0, 0.005)
     imu = ImuData(t, np.zeros((t.size, 3)), np.tile([0.0, 0.0, -9.80665], (t.size, 1)))
     tf = np.arange(0.1, 4.0, 0.2)

@@ -17,7 +17,8 @@ started from the stationary distribution, so the sigma holds at any sample rate.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from blends.kernels import kernel
 
 
 def _as_axes(value, n_axes: int) -> np.ndarray:
@@ -54,7 +55,7 @@ def white(n: int, sigma, rng: np.random.Generator, n_axes: int = 3) -> np.ndarra
     return s[None, :] * rng.standard_normal((n, n_axes))
 
 
-@njit(cache=True)
+@kernel(signatures=("f8:1, f8:1, f8:1, f8:1, f8:2 -> f8:2",))
 def _gm_recursion(dt, tau, sigma, x0, innov):
     n = innov.shape[0]
     m = innov.shape[1]

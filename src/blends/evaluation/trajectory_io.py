@@ -28,8 +28,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
+from blends.kernels import kernel
 from blends.navigation import earth
 from blends.navigation import state as st
 from blends.navigation.records import Trajectory
@@ -121,7 +121,7 @@ _SPLIT = 134217729.0  # 2**27 + 1, Dekker's splitting constant
 _MAX_FIELD = 32  # ", " + sign + 16 integer digits + "." + 10 decimals, rounded up
 
 
-@njit(cache=True)
+@kernel(signatures=("u1:2r, f8:2, i8:1, u1:1 -> i8",))
 def _format_kernel(t_text, body, decimals, out):
     """Rows "t, v1, ..., v15\n" into ``out``; returns the byte count, or -1 when a value
     is too large to round exactly here (the caller then formats the block in Python).

@@ -23,8 +23,8 @@ With ``NUMBA_DISABLE_JIT=1`` this same source runs as plain numpy (the tested tw
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from blends.kernels import kernel
 from blends.navigation.error_model import (
     NE_NAV,
     compose_into,
@@ -42,7 +42,7 @@ from blends.navigation.mechanization import (
 )
 
 
-@njit(cache=True)
+@kernel
 def boxplus1(x, dx):
     """Twin of blends.navigation.state.boxplus for one state (any additive tail)."""
     out = x.copy()
@@ -59,7 +59,7 @@ def boxplus1(x, dx):
     return out
 
 
-@njit(cache=True)
+@kernel
 def joseph_update(dx, P, z, H, var, gate):
     """Gated Kalman update in Joseph form with diagonal measurement noise ``var``.
 
@@ -79,7 +79,75 @@ def joseph_update(dx, P, z, H, var, gate):
     return dx + corr, 0.5 * (P_new + P_new.T), corr, nu, S, True
 
 
-@njit(cache=True)
+@kernel
+def cholesky_lower(a, out):
+    """Lower factor of sym(a) into ``out``; False if a is not finite and positive definite."""
+    n = a.shape[0]
+    for i in range(n):
+        for j in range(n):
+            if not np.isfinite(a[i, j]):
+                return False
+    for j in range(n):
+        s = a[j, j]
+        for m in range(j):
+            s -= out[j, m] * out[j, m]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        out[j, j] = d
+        for i in range(j + 1, n):
+            s = 0.5 * (a[i, j] + a[j, i])
+            for m in range(j):
+                s -= out[i, m] * out[j, m]
+            out[i, j] = s / d
+        for i in range(j):
+            out[i, j] = 0.0
+    return True
+
+
+@kernel
+def cho_solve_vec(chol, b, out):
+    """(L L^T) x = b, forward then backward substitution."""
+    n = b.size
+    for i in range(n):
+        s = b[i]
+        for m in range(i):
+            s -= chol[i, m] * out[m]
+        out[i] = s / chol[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for m in range(i + 1, n):
+            s -= chol[m, i] * out[m]
+        out[i] = s / chol[i, i]
+
+
+@kernel
+def cho_solve_mat(chol, b, out):
+    """(L L^T) X = B for a matrix B (columns solved together, row by row)."""
+    n, k = b.shape
+    for i in range(n):
+        for c in range(k):
+            out[i, c] = b[i, c]
+        for m in range(i):
+            lim = chol[i, m]
+            if lim != 0.0:
+                for c in range(k):
+                    out[i, c] -= lim * out[m, c]
+        d = chol[i, i]
+        for c in range(k):
+            out[i, c] /= d
+    for i in range(n - 1, -1, -1):
+        for m in range(i + 1, n):
+            lmi = chol[m, i]
+            if lmi != 0.0:
+                for c in range(k):
+                    out[i, c] -= lmi * out[m, c]
+        d = chol[i, i]
+        for c in range(k):
+            out[i, c] /= d
+
+
+@kernel
 def joseph_update_into(dx, P, z, H, var, gate, corr, nu, S, work):
     """In-place twin of :func:`joseph_update`: same Joseph-form arithmetic, skipping the
     all-zero columns of H (for the GNSS position model 9 of 15), without allocations
@@ -120,11 +188,24 @@ def joseph_update_into(dx, P, z, H, var, gate, corr, nu, S, work):
             v = 0.5 * (S[r, q] + S[q, r])
             S[r, q] = v
             S[q, r] = v
-    if nu @ np.linalg.solve(S, nu) > gate:
+    # S = H P H^T + R is positive definite; a hand-written Cholesky keeps LAPACK (and the
+    # scipy that numba reaches it through) out of the compiled filter.
+    chol = np.empty((m_dim, m_dim))
+    s_nu = np.empty(m_dim)
+    accepted = cholesky_lower(S, chol)
+    if accepted:
+        cho_solve_vec(chol, nu, s_nu)
+        maha = 0.0
+        for r in range(m_dim):
+            maha += nu[r] * s_nu[r]
+        accepted = maha <= gate
+    if not accepted:
         for j in range(n):
             corr[j] = 0.0
         return False
-    gain = np.linalg.solve(S, hp).T  # K = P H^T S^-1 (n x m)
+    s_hp = np.empty((m_dim, n))
+    cho_solve_mat(chol, hp, s_hp)
+    gain = s_hp.T  # K = P H^T S^-1 (n x m)
     for j in range(n):
         v = 0.0
         for r in range(m_dim):
@@ -164,7 +245,7 @@ def joseph_update_into(dx, P, z, H, var, gate, corr, nu, S, work):
     return True
 
 
-@njit(cache=True)
+@kernel
 def _feedback(x, dx, P, feedback_sigma, x_out):
     """Feed back every block whose sigmas are all below the thresholds; reset it in dx."""
     n = dx.size
@@ -181,7 +262,10 @@ def _feedback(x, dx, P, feedback_sigma, x_out):
         dx[j] = dx[j] * (1.0 - fb[j])
 
 
-@njit(cache=True)
+@kernel(signatures=(
+    "f8:1, f8:2, f8:2, i8:1, i8, b1:1, f8:1, f8:1, f8:1, f8:2, f8:1, f8:1, f8:2, f8:1, f8:1,"
+    " f8, f8, f8:1, f8:2, f8, f8:1"
+    " -> (f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:3, f8:3, f8:2, f8:2, f8:3, b1:1, i8)",))
 def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
                x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma, extra_noise,
                reset_after, gnss_error):

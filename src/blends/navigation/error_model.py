@@ -28,12 +28,12 @@ and write the 15-state part exactly as without the extra states.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from blends.kernels import kernel
 from blends.navigation.mechanization import _A, _E2, _F, _GAMMA_E, _K_SOM, _M, _OMEGA
 
 
-@njit(cache=True)
+@kernel
 def error_dynamics(x, dcm_nb, f_n):
     """F (15x15) at state x with the interval-averaged R_nb and specific force in n."""
     F = np.zeros((15, 15))
@@ -41,7 +41,7 @@ def error_dynamics(x, dcm_nb, f_n):
     return F
 
 
-@njit(cache=True)
+@kernel
 def error_dynamics_into(x, dcm_nb, f_n, F):
     """Write the non-zero entries of F into ``F`` (its other entries are left untouched).
 
@@ -136,7 +136,7 @@ def error_dynamics_into(x, dcm_nb, f_n, F):
             F[6 + r, 12 + c] = -dcm_nb[r, c]
 
 
-@njit(cache=True)
+@kernel
 def _gravity(sin_l, w, h):
     """Normal gravity from sin(lat) and sqrt(1 - e^2 sin^2 lat) (twin of gravity1)."""
     s2 = sin_l * sin_l
@@ -144,7 +144,7 @@ def _gravity(sin_l, w, h):
     return g0 * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h + 3.0 / _A**2 * h * h)
 
 
-@njit(cache=True)
+@kernel
 def discretize(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg):
     """(Phi, Qd) over a signed interval tau for continuous F (bias decay set here)."""
     for i in range(9, 12):
@@ -188,7 +188,7 @@ NAV = 9
 NE_NAV = 15  # the navigation error states; any further states are diagonal Gauss-Markov
 
 
-@njit(cache=True)
+@kernel
 def _times_a(left, a, d_a, d_g, out):
     """out = left @ A for the nav rows, where A's bias rows are diagonal (d_a, d_g)."""
     for i in range(NAV):
@@ -205,7 +205,7 @@ def _times_a(left, a, d_a, d_g, out):
             out[i, j] += left[i, j] * d_g
 
 
-@njit(cache=True)
+@kernel
 def discretize_into(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg, phi, qd, work):
     """(Phi, Qd) of :func:`discretize` written into ``phi`` and ``qd``, exploiting F's form.
 
@@ -282,7 +282,7 @@ def discretize_into(F, tau, arw, vrw, sig_ba, tau_ba, sig_bg, tau_bg, phi, qd, w
         qd[i, i] = q_g
 
 
-@njit(cache=True)
+@kernel
 def gnss_error_block_into(tau, gnss_error, phi, qd):
     """The GNSS error block of (Phi, Qd) over a signed interval tau, at indices 15-17.
 
@@ -297,7 +297,7 @@ def gnss_error_block_into(tau, gnss_error, phi, qd):
         qd[NE_NAV + j, NE_NAV + j] = gnss_error[j] * gnss_error[j] * q
 
 
-@njit(cache=True)
+@kernel
 def compose_into(phi, phi_acc, out):
     """out = phi @ phi_acc for two transitions of the model's form (bias rows diagonal).
 
@@ -317,7 +317,7 @@ def compose_into(phi, phi_acc, out):
         out[i, i] = phi[i, i] * phi_acc[i, i]
 
 
-@njit(cache=True)
+@kernel
 def congruence_into(phi, P, Q, out, work):
     """out = phi P phi^T + Q (upper triangle, mirrored: exactly symmetric).
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
-from numba import njit
 
+from blends.kernels import kernel
 from blends.navigation.mechanization import quat_to_dcm1, radii1, skew3
 
 
@@ -24,7 +24,7 @@ class MeasurementModel(Protocol):
         ...
 
 
-@njit(cache=True)
+@kernel
 def gnss_position_residual(x, lever_b, lat, lon, h, n_error=15):
     """Antenna position residual in NED metres at the nominal state x, and its H (3 x n).
 
@@ -34,7 +34,11 @@ def gnss_position_residual(x, lever_b, lat, lon, h, n_error=15):
     p + R_nb l_b + b + v: z also subtracts the nominal b and H holds I in columns 15-17.
     """
     r_m, r_n = radii1(x[0])
-    lever_n = quat_to_dcm1(x[6:10]) @ lever_b
+    dcm = quat_to_dcm1(x[6:10])
+    lever_n = np.zeros(3)  # written out: numba's matmul goes through scipy's BLAS
+    for i in range(3):
+        for j in range(3):
+            lever_n[i] += dcm[i, j] * lever_b[j]
     z = np.empty(3)
     z[0] = (lat - x[0]) * (r_m + x[2]) - lever_n[0]
     z[1] = (lon - x[1]) * (r_n + x[2]) * np.cos(x[0]) - lever_n[1]

@@ -17,8 +17,8 @@ same source runs as plain numpy, which is the twin the tests compare against.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from blends.kernels import kernel
 from blends.navigation import earth
 
 _A = earth.A
@@ -32,7 +32,7 @@ _M = earth.OMEGA_IE**2 * earth.A**2 * earth.B / earth.GM
 
 # --- scalar helpers (single vectors), twins of blends.navigation.rotation / earth ---------
 
-@njit(cache=True)
+@kernel
 def cross3(a, b):
     out = np.empty(3)
     out[0] = a[1] * b[2] - a[2] * b[1]
@@ -41,7 +41,7 @@ def cross3(a, b):
     return out
 
 
-@njit(cache=True)
+@kernel
 def skew3(v):
     m = np.zeros((3, 3))
     m[0, 1] = -v[2]
@@ -53,7 +53,7 @@ def skew3(v):
     return m
 
 
-@njit(cache=True)
+@kernel
 def quat_mul(p, q):
     out = np.empty(4)
     out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
@@ -63,7 +63,7 @@ def quat_mul(p, q):
     return out
 
 
-@njit(cache=True)
+@kernel(signatures=("f8:2 -> f8:2",))
 def chain_midpoints(dq_half):
     """Attitude at the middle of each of a sequence of rotations, each given by its half
     (q_half): q_mid[b] = q_start[b] * q_half[b], q_start[b + 1] = q_mid[b] * q_half[b]."""
@@ -75,7 +75,7 @@ def chain_midpoints(dq_half):
     return out
 
 
-@njit(cache=True)
+@kernel
 def quat_from_rotvec1(rv):
     theta = np.sqrt(rv[0] ** 2 + rv[1] ** 2 + rv[2] ** 2)
     out = np.empty(4)
@@ -90,7 +90,7 @@ def quat_from_rotvec1(rv):
     return out
 
 
-@njit(cache=True)
+@kernel
 def quat_to_dcm1(q):
     w, x, y, z = q[0], q[1], q[2], q[3]
     m = np.empty((3, 3))
@@ -106,21 +106,21 @@ def quat_to_dcm1(q):
     return m
 
 
-@njit(cache=True)
+@kernel
 def radii1(lat):
     s2 = np.sin(lat) ** 2
     w = np.sqrt(1.0 - _E2 * s2)
     return _A * (1.0 - _E2) / w**3, _A / w
 
 
-@njit(cache=True)
+@kernel
 def gravity1(lat, h):
     s2 = np.sin(lat) ** 2
     g0 = _GAMMA_E * (1.0 + _K_SOM * s2) / np.sqrt(1.0 - _E2 * s2)
     return g0 * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h + 3.0 / _A**2 * h * h)
 
 
-@njit(cache=True)
+@kernel
 def nav_rates(lat, h, v):
     """Earth rate and transport rate in NED at (lat, h) moving with v."""
     r_m, r_n = radii1(lat)
@@ -131,7 +131,7 @@ def nav_rates(lat, h, v):
 
 # --- the strapdown step -------------------------------------------------------------------
 
-@njit(cache=True)
+@kernel
 def strapdown_into(x, gyro_a, gyro_b, accel_a, accel_b, dt, out):
     """Write into ``out`` the state after one step from ``x`` (see :func:`strapdown_step`).
 
@@ -242,7 +242,7 @@ def strapdown_into(x, gyro_a, gyro_b, accel_a, accel_b, dt, out):
     out[9] = nz / norm
 
 
-@njit(cache=True)
+@kernel
 def _quat_exp(r0, r1, r2):
     """Scalar twin of quat_from_rotvec1."""
     theta = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
@@ -253,7 +253,7 @@ def _quat_exp(r0, r1, r2):
     return np.cos(0.5 * theta), s * r0, s * r1, s * r2
 
 
-@njit(cache=True)
+@kernel
 def strapdown_step(x, gyro_a, gyro_b, accel_a, accel_b, dt):
     """Nominal state after integrating raw IMU readings from node a to node b.
 
@@ -265,7 +265,7 @@ def strapdown_step(x, gyro_a, gyro_b, accel_a, accel_b, dt):
     return out
 
 
-@njit(cache=True)
+@kernel(signatures=("f8:1, f8:1, f8:2, f8:2 -> f8:2",))
 def integrate(x0, t, gyro, accel):
     """States at every sample when integrating from ``x0`` at ``t[0]`` along ``t``.
 

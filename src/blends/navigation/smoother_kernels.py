@@ -18,10 +18,11 @@ epochs. With ``NUMBA_DISABLE_JIT=1`` the same source runs as plain Python (the t
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
-from blends.navigation.engine import boxplus1
+from blends.kernels import kernel
+from blends.navigation.engine import boxplus1, cho_solve_mat, cho_solve_vec, cholesky_lower
 from blends.navigation.mechanization import radii1
+from blends.navigation.state import NE, NE_GNSS_ERROR
 
 _SMALL_ANGLE = 1e-8
 
@@ -33,7 +34,7 @@ def size_token(n: int) -> tuple:
     return (0,) * n
 
 
-@njit(cache=True)
+@kernel
 def boxminus1(x1, x2):
     """Twin of blends.navigation.state.boxminus for one pair of states (any additive tail)."""
     dx = np.empty(x2.size - 1)
@@ -73,75 +74,7 @@ def boxminus1(x1, x2):
     return dx
 
 
-@njit(cache=True)
-def _cholesky(a, out):
-    """Lower factor of sym(a) into ``out``; False if a is not finite and positive definite."""
-    n = a.shape[0]
-    for i in range(n):
-        for j in range(n):
-            if not np.isfinite(a[i, j]):
-                return False
-    for j in range(n):
-        s = a[j, j]
-        for m in range(j):
-            s -= out[j, m] * out[j, m]
-        if not s > 0.0:
-            return False
-        d = np.sqrt(s)
-        out[j, j] = d
-        for i in range(j + 1, n):
-            s = 0.5 * (a[i, j] + a[j, i])
-            for m in range(j):
-                s -= out[i, m] * out[j, m]
-            out[i, j] = s / d
-        for i in range(j):
-            out[i, j] = 0.0
-    return True
-
-
-@njit(cache=True)
-def _cho_solve_vec(chol, b, out):
-    """(L L^T) x = b, forward then backward substitution."""
-    n = b.size
-    for i in range(n):
-        s = b[i]
-        for m in range(i):
-            s -= chol[i, m] * out[m]
-        out[i] = s / chol[i, i]
-    for i in range(n - 1, -1, -1):
-        s = out[i]
-        for m in range(i + 1, n):
-            s -= chol[m, i] * out[m]
-        out[i] = s / chol[i, i]
-
-
-@njit(cache=True)
-def _cho_solve_mat(chol, b, out):
-    """(L L^T) X = B for a matrix B (columns solved together, row by row)."""
-    n, k = b.shape
-    for i in range(n):
-        for c in range(k):
-            out[i, c] = b[i, c]
-        for m in range(i):
-            lim = chol[i, m]
-            if lim != 0.0:
-                for c in range(k):
-                    out[i, c] -= lim * out[m, c]
-        d = chol[i, i]
-        for c in range(k):
-            out[i, c] /= d
-    for i in range(n - 1, -1, -1):
-        for m in range(i + 1, n):
-            lmi = chol[m, i]
-            if lmi != 0.0:
-                for c in range(k):
-                    out[i, c] -= lmi * out[m, c]
-        d = chol[i, i]
-        for c in range(k):
-            out[i, c] /= d
-
-
-@njit(cache=True)
+@kernel
 def _spd_inverse_from_chol(chol, linv, out):
     """inv(L L^T) = L^-T L^-1 into ``out`` (exactly symmetric); ``linv`` is scratch."""
     n = chol.shape[0]
@@ -163,7 +96,7 @@ def _spd_inverse_from_chol(chol, linv, out):
             out[j, i] = s
 
 
-@njit(cache=True)
+@kernel(signatures=("f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:1 -> (f8:2, f8:3, i8, i8)",))
 def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info):
     """Two-filter fusion per epoch, covariance-form backward records (see smoothers.tfs).
 
@@ -187,17 +120,17 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info):
     y = np.empty(n)
     dx_s = np.empty(n)
     for k in range(n_ep):
-        if not _cholesky(P_f[k], chol):
+        if not cholesky_lower(P_f[k], chol):
             return x_s, P_s, 1, k
         _spd_inverse_from_chol(chol, linv, info_f)
-        _cho_solve_vec(chol, dx_f[k], vec)
-        if not _cholesky(P_b[k], chol):
+        cho_solve_vec(chol, dx_f[k], vec)
+        if not cholesky_lower(P_b[k], chol):
             return x_s, P_s, 2, k
         _spd_inverse_from_chol(chol, linv, info_s)
         d_b = boxminus1(x_b[k], x_ref[k])
         for j in range(n):
             d_b[j] += dx_b_carried[k, j]
-        _cho_solve_vec(chol, d_b, y)
+        cho_solve_vec(chol, d_b, y)
         for j in range(n):
             vec[j] += y[j]
         for i in range(n):
@@ -206,15 +139,17 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info):
         for j in range(15, n):  # the prior counted by both filters, removed once
             info_s[j, j] -= prior_info[j]
             vec[j] += prior_info[j] * x_ref[k, j + 1]
-        if not _cholesky(info_s, chol):
+        if not cholesky_lower(info_s, chol):
             return x_s, P_s, 3, k
         _spd_inverse_from_chol(chol, linv, P_s[k])
-        _cho_solve_vec(chol, vec, dx_s)
+        cho_solve_vec(chol, vec, dx_s)
         x_s[k] = boxplus1(x_ref[k], dx_s)
     return x_s, P_s, 0, -1
 
 
-@njit(cache=True)
+@kernel(signatures=tuple(  # the 15 navigation states, and 18 with the GNSS error states
+    f"f8:2, f8:2, f8:2, f8:2, f8:3, f8:3, f8:3, i8*{n} -> (f8:2, f8:3, i8, i8)"
+    for n in (NE, NE_GNSS_ERROR)))
 def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size):
     """Closed-loop RTS recursion, k = K-2 .. 0 (see smoothers.rtss for the equations).
 
@@ -237,7 +172,7 @@ def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size):
     gd = np.zeros((n, n))
     dx = np.empty(n)
     for k in range(n_ep - 2, -1, -1):
-        if not _cholesky(P_prior[k + 1], chol):
+        if not cholesky_lower(P_prior[k + 1], chol):
             return x_s, P_s, 1, k
         phi = Phi[k + 1]
         pp = P_post[k]
@@ -249,7 +184,7 @@ def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size):
                 if c != 0.0:
                     for j in range(n):
                         b[i, j] += c * pp[m, j]
-        _cho_solve_mat(chol, b, gt)  # G^T
+        cho_solve_mat(chol, b, gt)  # G^T
         r = boxminus1(x_s[k + 1], x_prior[k + 1])
         for j in range(n):
             r[j] -= dx_prior[k + 1, j]
