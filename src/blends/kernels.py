@@ -58,6 +58,7 @@ KERNEL_MODULES = (
 MODE_ENV = "BLENDS_KERNELS"  # "auto" (default), "jit" or "aot" (AOT or an error)
 _AOT_NAME = "_blends_kernels_aot"
 _FAILED = "FAILED"
+_BUILD_TIMEOUT_S = 1800
 
 _registry: list[Kernel] = []
 _jit_active = False
@@ -206,11 +207,11 @@ def _call_aot(k: Kernel, compiled, *args):
 def _source_files() -> list[Path]:
     root = Path(__file__).parent
     names = [m.split(".", 1)[1].replace(".", "/") + ".py" for m in KERNEL_MODULES]
-    return [root / n for n in names] + [Path(__file__)]
+    return [root / n for n in names]
 
 
 def source_digest() -> str:
-    """Hash of every kernel source file (and of this module)."""
+    """Hash of every kernel source file."""
     digest = hashlib.sha256()
     for path in _source_files():
         digest.update(path.read_bytes())
@@ -281,8 +282,9 @@ def _numba_version() -> str:
 def aot_key() -> str:
     import numpy
 
+    # this module too: the build's options and the signatures' reading live here
     versions = "|".join((_numba_version(), numpy.__version__, sys.version, _cpu_identity(),
-                         source_digest()))
+                         source_digest(), Path(__file__).read_text()))
     return hashlib.sha256(versions.encode()).hexdigest()[:16]
 
 
@@ -351,13 +353,18 @@ def _build_locked(folder: Path) -> Path | None:
             return path
         print("blends: compiling the navigation kernels ahead of time, once for this "
               "version (about a minute) ...", file=sys.stderr, flush=True)
-        res = subprocess.run([sys.executable, "-m", "blends.kernels", str(folder)],
-                             capture_output=True, text=True, env=_build_env())
+        try:
+            res = subprocess.run([sys.executable, "-m", "blends.kernels", str(folder)],
+                                 capture_output=True, text=True, env=_build_env(),
+                                 timeout=_BUILD_TIMEOUT_S)
+            log, failed = res.stdout + res.stderr, res.returncode != 0
+        except subprocess.TimeoutExpired:
+            log, failed = f"the build took over {_BUILD_TIMEOUT_S} s", True
         path = _find_extension(folder)
-        if res.returncode != 0 or path is None:
-            (folder / _FAILED).write_text(res.stdout + res.stderr)
-            print("blends: the ahead-of-time build failed (see "
-                  f"{folder / _FAILED}); using numba's JIT.", file=sys.stderr, flush=True)
+        if failed or path is None:
+            (folder / _FAILED).write_text(log)
+            print(f"blends: the ahead-of-time build failed (see {folder / _FAILED}; delete "
+                  "it to try again); using numba's JIT.", file=sys.stderr, flush=True)
             return None
         return path
 
