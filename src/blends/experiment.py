@@ -42,7 +42,7 @@ from blends.evaluation.trajectory_io import (
 )
 from blends.learning.dataset import BlendsSample
 from blends.learning.ensemble import BlendsEnsemble, EnsembleResult, fit_offset, train_ensemble
-from blends.learning.network import BlendsModel
+from blends.learning.inference import InferenceModel
 from blends.learning.samples import (
     blends_trajectory,
     build_sample,
@@ -275,7 +275,7 @@ class SmoothedFlight:
     classical: ClassicalResult
 
 
-def smooth_flight(flight: Flight, model: BlendsEnsemble | BlendsModel | None, config: Config,
+def smooth_flight(flight: Flight, model: BlendsEnsemble | InferenceModel | None, config: Config,
                   outages: Sequence[tuple[float, float]],
                   progress: Progress = _quiet) -> SmoothedFlight:
     """EKF, TFS, RTSS and, with a model, tfs+offset (when the model has one) and BLENDS on
@@ -287,7 +287,7 @@ def smooth_flight(flight: Flight, model: BlendsEnsemble | BlendsModel | None, co
     if model is not None:
         sample = build_sample(result)
         progress("BLENDS")
-        if isinstance(model, BlendsModel):
+        if not isinstance(model, BlendsEnsemble):  # one network (or training's BlendsModel)
             model = BlendsEnsemble([model])
         start = time.perf_counter()
         pred = model.predict(sample)
@@ -317,16 +317,17 @@ def paper_outage_rng(seed: int, flight: Flight) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(flight.name.encode())])
 
 
-def warm_up(model: BlendsModel | None, config: Config) -> float:
+def warm_up(model: BlendsEnsemble | InferenceModel | None, config: Config) -> float:
     """One pass of the whole chain on a tiny flight, so the numba kernels' compile (or cache
-    load) and torch's first call are not charged to the first method timed; returns the
+    load) and the network's first call are not charged to the first method timed; returns the
     seconds it took."""
     start = time.perf_counter()
     smooth_flight(warm_up_flight(), model, config, ())
     return time.perf_counter() - start
 
 
-def evaluate_flights(flights: Sequence[Flight], model: BlendsModel | None, config: Config,
+def evaluate_flights(flights: Sequence[Flight], model: BlendsEnsemble | InferenceModel | None,
+                     config: Config,
                      report_dir: str | Path, *, oracle_flights: dict[str, Flight] | None = None,
                      monte_carlo: int | None = None,
                      outage_lengths: Sequence[float] | None = None, seed: int | None = None,

@@ -8,12 +8,9 @@ import torch
 from blends.config import BlendsConfig
 from blends.learning.dataset import synthetic_sample
 from blends.learning.features import FeatureNormalizer, compute_features, feature_names
-from blends.learning.fusion import (
-    blends_fusion,
-    blends_fusion_cov,
-    information_from_covariance,
-    to_state,
-)
+from blends.learning import fusion as np_fusion
+from blends.learning.fusion import information_from_covariance, to_state
+from blends.learning.fusion_torch import blends_fusion, blends_fusion_cov
 from blends.learning.network import BlendsModel
 from blends.learning.training import predict, smooth_sample, torch_settings
 from blends.navigation.state import boxminus
@@ -125,8 +122,12 @@ def test_literal_and_information_paths_agree():
     pt_b = d_b[:, :, None] * P_b * d_b[:, None, :]
     dx_ref, P_ref = tfs_reference(dx_f, pt_f, dx_b, pt_b)
     dx_ref = dx_ref + c.numpy()
-    for dx_s, P_s in (a, b):
-        assert max(scaled_errors(dx_s.numpy(), P_s.numpy(), dx_ref, P_ref)) < 1e-9
+    # The numpy fusion (inference) too.
+    n = np_fusion.blends_fusion(dx_f, information_from_covariance(P_f), dx_b,
+                                information_from_covariance(P_b), s_f.numpy(), s_b.numpy(),
+                                c.numpy())
+    for dx_s, P_s in (a, b, n):
+        assert max(scaled_errors(np.asarray(dx_s), np.asarray(P_s), dx_ref, P_ref)) < 1e-9
 
 
 def test_scaling_semantics():
@@ -179,7 +180,7 @@ def test_information_of_diffuse_and_singular_covariances():
     r = a @ a.T + 15 * np.eye(15)
     sig = np.r_[np.ones(3), 1e6 * np.ones(12)]  # sigma 1e6: variance 1e12
     P = sig[:, None] * r * sig[None, :]
-    info = information_from_covariance(P[None]).numpy()[0]
+    info = information_from_covariance(P[None])[0]
     ref = np.linalg.inv(r) / np.outer(sig, sig)
     np.testing.assert_allclose(info, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
     # Rank-deficient (one exactly dependent state) and slightly indefinite: bounded, no error.
@@ -187,7 +188,7 @@ def test_information_of_diffuse_and_singular_covariances():
     P_sing[:, 1] = P_sing[:, 0]
     P_sing[1, :] = P_sing[0, :]
     P_neg = r - (np.linalg.eigvalsh(r)[0] + 1e-9) * np.eye(15)
-    out = information_from_covariance(np.stack([P_sing, P_neg, r])).numpy()
+    out = information_from_covariance(np.stack([P_sing, P_neg, r]))
     assert np.all(np.isfinite(out))
     np.testing.assert_allclose(out, out.transpose(0, 2, 1), rtol=0, atol=0)
     np.testing.assert_allclose(out[2], np.linalg.inv(r), rtol=1e-10, atol=1e-14)

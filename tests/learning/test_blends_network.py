@@ -10,7 +10,8 @@ import torch
 from blends.config import BlendsConfig
 from blends.learning.dataset import synthetic_sample
 from blends.learning.features import FeatureNormalizer, compute_features, feature_names
-from blends.learning.network import BlendsModel, window_plan, window_weights
+from blends.learning.inference import window_plan, window_weights
+from blends.learning.network import BlendsModel
 from blends.learning.training import predict, tfs_fusion
 
 SMALL = BlendsConfig(d_model=32, num_layers=2, num_heads=4, dim_feedforward=64,
@@ -59,7 +60,8 @@ def test_window_covering_sequence_equals_full(samples):
     assert p.windows == [(0, 200)]
     with torch.no_grad():
         windowed = m.raw_outputs([p])
-        full = m.net(p.u[None], (p.t - p.t[0])[None])[0].to(torch.float64)
+        full = m.net(torch.as_tensor(p.u[None]), torch.as_tensor(p.t - p.t[0])[None]
+                     )[0].to(torch.float64)
     np.testing.assert_allclose(windowed.numpy(), full.numpy(), rtol=0, atol=1e-6)
     assert float(full.abs().max()) > 0.1  # the heads are live
 
@@ -101,7 +103,8 @@ def test_outputs_continuous_across_seams(samples):
     p = model.prepare(samples[2])  # 992 epochs, 10 windows of 128 sharing 32
     with torch.no_grad():
         y = model.raw_outputs([p]).numpy()
-        per_window = [model.net(p.u[None, s:e], (p.t[s:e] - p.t[s])[None])[0].double().numpy()
+        per_window = [model.net(torch.as_tensor(p.u[None, s:e]),
+                                torch.as_tensor(p.t[s:e] - p.t[s])[None])[0].double().numpy()
                       for s, e in p.windows]
     intra = max(np.abs(np.diff(w, axis=0)).max() for w in per_window)
     gaps, hard = [], []
@@ -128,7 +131,7 @@ def test_absolute_time_offset_invariance(samples):
     shifted = type(s)(**{**s.__dict__, "t": s.t + 1.7e9})  # INSANE: absolute Unix time
     pa, ps = model.prepare(s), model.prepare(shifted)
     # Relative times survive the offset to float64 rounding of 1.7e9 s (2.4e-7 s) ...
-    np.testing.assert_allclose((ps.t - ps.t[0]).numpy(), (pa.t - pa.t[0]).numpy(), atol=5e-7)
+    np.testing.assert_allclose(ps.t - ps.t[0], pa.t - pa.t[0], atol=5e-7)
     a, P = predict(model, s)
     b, _ = predict(model, shifted)
     # ... so the outputs agree to a tiny fraction of sigma (the heads are random, large).

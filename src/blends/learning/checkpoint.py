@@ -12,7 +12,9 @@ A checkpoint is a folder holding
 files, another format or format version, an edited JSON, a weights file whose hash
 differs, a feature set other than the one expected, feature names the current code
 no longer produces, and tensors whose names or shapes do not fit the configured network.
-The hashes detect accidents and naive edits; they are not a signature.
+The hashes detect accidents and naive edits; they are not a signature. Reading and writing
+go through numpy (no torch): a checkpoint loads as an
+:class:`blends.learning.inference.InferenceModel`.
 """
 
 from __future__ import annotations
@@ -25,14 +27,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.numpy import load_file, save_file
 
 from blends import __version__
 from blends.config import BlendsConfig, ConfigError
 from blends.learning.features import FeatureNormalizer, feature_names
-from blends.learning.network import BlendsModel, BlendsNet
+from blends.learning.inference import InferenceModel, tensor_mismatch, tensor_shapes
 
 FORMAT = "blends-checkpoint"
 FORMAT_VERSION = 1
@@ -72,12 +73,13 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def save_checkpoint(model: BlendsModel, directory: str | Path, extra: dict | None = None) -> Path:
-    """Write the checkpoint folder; returns the JSON path."""
+def save_checkpoint(model, directory: str | Path, extra: dict | None = None) -> Path:
+    """Write the checkpoint folder of ``model`` (an InferenceModel, or training's BlendsModel:
+    anything with ``inference()``); returns the JSON path."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().to("cpu").contiguous().clone()
-               for k, v in model.net.state_dict().items()}
+    model = model.inference()
+    tensors = model.weights
     weights_path = directory / WEIGHTS_FILE
     save_file(tensors, str(weights_path), metadata={"format": FORMAT,
                                                     "format_version": str(FORMAT_VERSION)})
@@ -142,8 +144,9 @@ def read_metadata(directory: str | Path) -> dict:
     return meta
 
 
-def load_checkpoint(directory: str | Path, expected_feature_set: str | None = None) -> BlendsModel:
-    """The model saved by :func:`save_checkpoint`, in eval mode; see the module docstring."""
+def load_checkpoint(directory: str | Path, expected_feature_set: str | None = None
+                    ) -> InferenceModel:
+    """The model saved by :func:`save_checkpoint`; see the module docstring."""
     directory = Path(directory)
     meta = read_metadata(directory)
     where = directory / META_FILE
@@ -176,20 +179,10 @@ def load_checkpoint(directory: str | Path, expected_feature_set: str | None = No
         tensors = load_file(str(weights_path))
     except (SafetensorError, OSError) as exc:
         raise CheckpointError(f"{weights_path}: unreadable weights: {exc}") from exc
-    net = BlendsNet(len(names), config)
-    expected = {k: tuple(v.shape) for k, v in net.state_dict().items()}
     found = {k: tuple(v.shape) for k, v in tensors.items()}
-    if expected != found:
-        missing = sorted(set(expected) - set(found))
-        unexpected = sorted(set(found) - set(expected))
-        wrong = sorted(k for k in set(expected) & set(found) if expected[k] != found[k])
-        raise CheckpointError(
-            f"{weights_path}: tensors do not fit the configured network "
-            f"(missing {missing[:3]}, unexpected {unexpected[:3]}, wrong shape {wrong[:3]})"
-        )
+    problem = tensor_mismatch(tensor_shapes(len(names), config), found)
+    if problem is not None:
+        raise CheckpointError(f"{weights_path}: {problem}")
     if {k: list(v) for k, v in found.items()} != meta.get("tensors"):
         raise CheckpointError(f"{where}: tensor list disagrees with the weights file")
-    with torch.no_grad():
-        net.load_state_dict(tensors, strict=True)
-    net.eval()
-    return BlendsModel(config, names, normalizer, net)
+    return InferenceModel(config, names, normalizer, tensors)

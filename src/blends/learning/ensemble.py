@@ -18,6 +18,10 @@ Saved as a folder: ``ensemble.json`` (offset, calibration, training summary, eac
 member's description hash, and its own SHA-256) and one checkpoint per member in
 ``member_<i>/`` (safetensors + JSON, :mod:`blends.learning.checkpoint`). A folder that
 holds a single checkpoint loads as a one-member ensemble without offset or shrinkage.
+
+Prediction is numpy (:mod:`blends.learning.inference`) and imports no torch; the training
+functions at the end of this module import it (through :mod:`blends.learning.training`)
+when called.
 """
 
 from __future__ import annotations
@@ -28,7 +32,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from blends.config import BlendsConfig, Config
 from blends.learning.checkpoint import (
@@ -43,16 +46,8 @@ from blends.learning.checkpoint import (
 )
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import compute_features, window_mean
-from blends.learning.network import BlendsModel, offset_terms
+from blends.learning.inference import InferenceModel, offset_terms
 from blends.learning.offset import OffsetCorrector, flight_residuals, residual_quantity
-from blends.learning.training import (
-    _blends_config,
-    history_summary,
-    prepare_training,
-    tfs_fusion,
-    torch_settings,
-    train_member,
-)
 from blends.navigation.state import DP, NE_GNSS_ERROR
 
 FORMAT = "blends-ensemble"
@@ -109,7 +104,7 @@ class EnsemblePrediction:
 class BlendsEnsemble:
     """K BLENDS networks sharing one normalization, with the offset and calibration."""
 
-    def __init__(self, members: Sequence[BlendsModel], offset: OffsetCorrector | None = None,
+    def __init__(self, members: Sequence, offset: OffsetCorrector | None = None,
                  calibration: dict | None = None, training: dict | None = None,
                  gnss_error_state: str = "off"):
         if not members:
@@ -119,7 +114,8 @@ class BlendsEnsemble:
                              f"filter.gnss_error_state {gnss_error_state!r} base")
         # The filter base it was trained on (filter.gnss_error_state): "off" = 15 states.
         self.gnss_error_state = gnss_error_state
-        self.members = list(members)
+        # InferenceModels; a trained BlendsModel (torch) contributes a copy of its weights.
+        self.members: list[InferenceModel] = [m.inference() for m in members]
         self.offset = offset
         self.calibration = dict(calibration or {})
         self.training = dict(training or {})
@@ -154,26 +150,22 @@ class BlendsEnsemble:
         feats = compute_features(sample, self.config)
         corr = self._correction(sample)
         dxs, Ps = [], []
-        with torch_settings(self.config.num_threads), torch.no_grad():
-            model = self.members[0]
-            prep = model.prepare(sample, feats, corr if self.config.offset_base else None)
-            for m in self.members:
-                m.net.eval()
-                dx, P = m.fuse([prep])
-                dxs.append(dx.numpy())
-                Ps.append(P.numpy())
-            tfs = model.base([dataclasses.replace(prep, **offset_terms(sample, None))])
-            with_offset = (None if corr is None else
-                           [dataclasses.replace(prep, **offset_terms(sample, corr))])
-            if with_offset is None:
-                offset = None
-            elif sample.n_error == NE_GNSS_ERROR:  # the offset is b's prior in the fusion
-                offset = model.base(with_offset)
-            else:  # the TFS shifted: the same fusion, not a second inverse
-                offset = model.add_offset(with_offset, *tfs)
-        return (np.stack(dxs), np.stack(Ps), prep.u.numpy().astype(np.float64),
-                tuple(a.numpy() for a in tfs),
-                None if offset is None else tuple(a.numpy() for a in offset))
+        model = self.members[0]
+        prep = model.prepare(sample, feats, corr if self.config.offset_base else None)
+        for m in self.members:
+            dx, P = m.fuse([prep])
+            dxs.append(dx)
+            Ps.append(P)
+        tfs = model.base([dataclasses.replace(prep, **offset_terms(sample, None))])
+        with_offset = (None if corr is None else
+                       [dataclasses.replace(prep, **offset_terms(sample, corr))])
+        if with_offset is None:
+            offset = None
+        elif sample.n_error == NE_GNSS_ERROR:  # the offset is b's prior in the fusion
+            offset = model.base(with_offset)
+        else:  # the TFS shifted: the same fusion, not a second inverse
+            offset = model.add_offset(with_offset, *tfs)
+        return np.stack(dxs), np.stack(Ps), prep.u.astype(np.float64), tfs, offset
 
     def predict(self, sample: BlendsSample) -> EnsemblePrediction:
         dx_m, P_m, u, (dx_t, P_t), offset = self.member_outputs(sample)
@@ -282,6 +274,8 @@ def fit_offset(samples_by_flight: dict[str, tuple[int | None, list[BlendsSample]
                ) -> OffsetCorrector:
     """The tfs+offset corrector from labelled samples grouped by flight (the quantity its
     offsets are, from the samples' base: :func:`residual_quantity`)."""
+    from blends.learning.training import tfs_fusion
+
     quantities = {residual_quantity(s) for _, samples in samples_by_flight.values()
                   for s in samples}
     if len(quantities) != 1:
@@ -298,6 +292,13 @@ def train_ensemble(train_samples: Sequence[BlendsSample], val_samples: Sequence[
                    members: int | None = None) -> EnsembleResult:
     """Train ``members`` (default config) networks with seeds seed, seed+1, ...; calibrate
     the shrinkage; save to ``out_dir``. ``progress(member, epoch, train, val)``."""
+    from blends.learning.training import (
+        _blends_config,
+        history_summary,
+        prepare_training,
+        train_member,
+    )
+
     cfg = _blends_config(config)
     n = cfg.ensemble_members if members is None else int(members)
     data = prepare_training(train_samples, val_samples, cfg,
@@ -320,7 +321,7 @@ def train_ensemble(train_samples: Sequence[BlendsSample], val_samples: Sequence[
         raise ValueError("train: samples with and without the GNSS error states")
     ens = BlendsEnsemble(models, offset, gnss_error_state=bases.pop())
     # Calibration: feature score over training epochs, members' spread on validation.
-    train_scores = np.concatenate([feature_score(p.u.numpy().astype(np.float64))
+    train_scores = np.concatenate([feature_score(p.u.astype(np.float64))
                                    for p in data.train_prep])
     spreads = [ens.predict(s).spread_m for s in (val_samples or train_samples)]
     ens.calibration = {

@@ -1,4 +1,4 @@
-"""Differentiable BLENDS fusion (seed paper, DESIGN §8), float64 torch.
+"""BLENDS fusion (seed paper, DESIGN §8) in numpy float64: the inference path.
 
 With D = diag(exp(s)):
 
@@ -7,10 +7,10 @@ With D = diag(exp(s)):
     P~_s = inv(I~_f + I~_b)     dx_s = P~_s (I~_f dx_f + I~_b dx_b) + c
 
 For diagonal D the two expressions of I~_f are the same matrix, so :func:`blends_fusion`
-takes the information matrices computed once per sample (data, no gradient needed) and
-only rescales them by exp(-s) per step; :func:`blends_fusion_cov` is the literal path
-(Cholesky of D_f P_f D_f) and is tested equal. With s = 0 and c = 0 both are the classical
-two-filter smoother of DESIGN §5.
+takes the information matrices computed once per sample and only rescales them by
+exp(-s). With s = 0 and c = 0 it is the classical two-filter smoother of DESIGN §5.
+Training differentiates the same fusion in torch (:mod:`blends.learning.fusion_torch`,
+tested equal); the information matrices are data and come from here in both cases.
 
 Every symmetric positive definite inverse goes through a Jacobi-scaled Cholesky
 (``A = S B S`` with S = sqrt(diag A), B of unit diagonal), which keeps matrices whose
@@ -20,32 +20,44 @@ entries span 1e-10..1e12 (metres next to rad/s, or a diffuse P_b) accurate.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from blends.navigation.state import boxplus
 
 EIG_FLOOR = 1e-12  # relative eigenvalue floor for the correlation matrix of a covariance
 
 
-def _as_t(x) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        return x.to(torch.float64)
-    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+def _jacobi(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, outer) with B = a * outer of unit diagonal, outer = 1 / (sigma_i sigma_j)."""
+    inv_d = 1.0 / np.sqrt(np.diagonal(a, axis1=-2, axis2=-1))
+    outer = inv_d[..., :, None] * inv_d[..., None, :]
+    return a * outer, outer
 
 
-def spd_inverse(a: torch.Tensor) -> torch.Tensor:
-    """Inverse of stacked symmetric positive definite matrices (differentiable).
+def _cholesky_inverse(chol: np.ndarray) -> np.ndarray:
+    """inv(L L^T) from the lower Cholesky factors L, exactly symmetric."""
+    l_inv = np.linalg.inv(chol)
+    inv = np.swapaxes(l_inv, -1, -2) @ l_inv
+    return 0.5 * (inv + np.swapaxes(inv, -1, -2))
 
-    Only the lower triangle is read. Raises ``torch.linalg.LinAlgError`` if a matrix is
+
+def spd_inverse(a: np.ndarray) -> np.ndarray:
+    """Inverse of stacked symmetric positive definite matrices.
+
+    Only the lower triangle is read. Raises ``numpy.linalg.LinAlgError`` if a matrix is
     not positive definite.
     """
-    inv_d = torch.rsqrt(torch.diagonal(a, dim1=-2, dim2=-1))
-    outer = inv_d[..., :, None] * inv_d[..., None, :]
-    chol = torch.linalg.cholesky(a * outer)
-    return torch.cholesky_inverse(chol) * outer
+    b, outer = _jacobi(np.asarray(a, dtype=np.float64))
+    return _cholesky_inverse(np.linalg.cholesky(b)) * outer
 
 
-def information_from_covariance(P, eig_floor: float = EIG_FLOOR) -> torch.Tensor:
+def _cholesky_or_none(r: np.ndarray) -> np.ndarray | None:
+    try:
+        return np.linalg.cholesky(r)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def information_from_covariance(P, eig_floor: float = EIG_FLOOR) -> np.ndarray:
     """Information matrices inv(P) of stacked covariances, float64, never exploding.
 
     P is first reduced to its correlation matrix R (P = S R S); R is inverted by
@@ -54,32 +66,46 @@ def information_from_covariance(P, eig_floor: float = EIG_FLOOR) -> torch.Tensor
     simply gives a tiny information; a numerically singular or slightly indefinite one
     gives a bounded information instead of a failure.
     """
-    P = _as_t(P)
-    P = 0.5 * (P + P.transpose(-1, -2))
-    inv_d = torch.rsqrt(torch.diagonal(P, dim1=-2, dim2=-1))
-    outer = inv_d[..., :, None] * inv_d[..., None, :]
-    r = P * outer
+    P = np.asarray(P, dtype=np.float64)
+    P = 0.5 * (P + np.swapaxes(P, -1, -2))
+    r, outer = _jacobi(P)
     n = r.shape[-1]
     flat = r.reshape(-1, n, n)
-    chol, info = torch.linalg.cholesky_ex(flat)
-    pivots = torch.diagonal(chol, dim1=-2, dim2=-1)
-    # Pivots bound the smallest eigenvalue from above; well above the floor, Cholesky is exact.
-    ok = (info == 0) & torch.all(pivots**2 > 10.0 * eig_floor, dim=-1)
-    if bool(ok.all()):
-        inv = torch.cholesky_inverse(chol)
+    chol = _cholesky_or_none(flat)
+    if chol is None:  # numpy refuses the whole stack: find the matrices that fail
+        ok = np.zeros(len(flat), dtype=bool)
+        chol = np.zeros_like(flat)
+        for i, m in enumerate(flat):
+            c = _cholesky_or_none(m)
+            if c is not None:
+                ok[i], chol[i] = True, c
     else:
-        inv = torch.empty_like(flat)
-        if bool(ok.any()):
-            inv[ok] = torch.cholesky_inverse(chol[ok])
-        w, v = torch.linalg.eigh(flat[~ok])
-        w = torch.clamp(w, min=eig_floor * w.amax(dim=-1, keepdim=True))
-        bad = (v / w[..., None, :]) @ v.transpose(-1, -2)
-        inv[~ok] = 0.5 * (bad + bad.transpose(-1, -2))
+        ok = np.ones(len(flat), dtype=bool)
+    pivots = np.diagonal(chol, axis1=-2, axis2=-1)
+    # Pivots bound the smallest eigenvalue from above; well above the floor, Cholesky is exact.
+    ok &= np.all(pivots**2 > 10.0 * eig_floor, axis=-1)
+    inv = np.empty_like(flat)
+    if ok.any():
+        inv[ok] = _cholesky_inverse(chol[ok])
+    if not ok.all():
+        w, v = np.linalg.eigh(flat[~ok])
+        w = np.maximum(w, eig_floor * w.max(axis=-1, keepdims=True))
+        bad = (v / w[..., None, :]) @ np.swapaxes(v, -1, -2)
+        inv[~ok] = 0.5 * (bad + np.swapaxes(bad, -1, -2))
     return inv.reshape(r.shape) * outer
 
 
+def pad_states(a: np.ndarray, n: int) -> np.ndarray:
+    """(..., m) zero-padded to (..., n)."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape[-1] == n:
+        return a
+    pad = np.zeros(a.shape[:-1] + (n - a.shape[-1],))
+    return np.concatenate([a, pad], axis=-1)
+
+
 def blends_fusion(dx_f, I_f, dx_b, I_b, s_f, s_b, c, info_add=None, vec_add=None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """BLENDS fusion from information matrices; returns (dx_s, P~_s), float64.
 
     Shapes (..., n) for dx_f, dx_b and (..., n, n) for I_f, I_b; s_f, s_b, c (..., m) with
@@ -89,37 +115,22 @@ def blends_fusion(dx_f, I_f, dx_b, I_b, s_f, s_b, c, info_add=None, vec_add=None
     (the GNSS error's shared prior, or the learned offset in its place, see
     :func:`blends.learning.offset.gnss_error_terms`).
     """
-    dx_f, I_f, dx_b, I_b = _as_t(dx_f), _as_t(I_f), _as_t(dx_b), _as_t(I_b)
-    s_f, s_b, c = (_pad(_as_t(a), dx_f.shape[-1]) for a in (s_f, s_b, c))
-    e_f = torch.exp(-s_f)
-    e_b = torch.exp(-s_b)
+    dx_f, dx_b = np.asarray(dx_f, dtype=np.float64), np.asarray(dx_b, dtype=np.float64)
+    n = dx_f.shape[-1]
+    s_f, s_b, c = (pad_states(a, n) for a in (s_f, s_b, c))
+    e_f, e_b = np.exp(-s_f), np.exp(-s_b)
     it_f = I_f * (e_f[..., :, None] * e_f[..., None, :])
     it_b = I_b * (e_b[..., :, None] * e_b[..., None, :])
     info = it_f + it_b
-    rhs = (it_f @ dx_f[..., None] + it_b @ dx_b[..., None])
+    rhs = it_f @ dx_f[..., None] + it_b @ dx_b[..., None]
     if info_add is not None:
-        info = info + torch.diag_embed(_as_t(info_add).expand(info.shape[:-1]))
-        rhs = rhs + _as_t(vec_add)[..., None]
+        diag = np.broadcast_to(np.asarray(info_add, dtype=np.float64), info.shape[:-1])
+        idx = np.arange(n)
+        info[..., idx, idx] += diag
+        rhs = rhs + np.asarray(vec_add, dtype=np.float64)[..., None]
     P_s = spd_inverse(info)
     dx_s = (P_s @ rhs)[..., 0] + c
     return dx_s, P_s
-
-
-def _pad(a: torch.Tensor, n: int) -> torch.Tensor:
-    """(..., m) zero-padded to (..., n)."""
-    if a.shape[-1] == n:
-        return a
-    return torch.cat([a, a.new_zeros(a.shape[:-1] + (n - a.shape[-1],))], dim=-1)
-
-
-def blends_fusion_cov(dx_f, P_f, dx_b, P_b, s_f, s_b, c) -> tuple[torch.Tensor, torch.Tensor]:
-    """The literal path: I~_f = inv(D_f P_f D_f) by Cholesky, I~_b = D_b^-1 I_b D_b^-1."""
-    P_f, s_f, s_b = _as_t(P_f), _as_t(s_f), _as_t(s_b)
-    d_f = torch.exp(s_f)
-    it_f = spd_inverse(P_f * (d_f[..., :, None] * d_f[..., None, :]))
-    zeros = torch.zeros_like(s_f)
-    # it_f already carries D_f, so the scaled fusion runs with s_f = 0.
-    return blends_fusion(dx_f, it_f, dx_b, information_from_covariance(P_b), zeros, s_b, c)
 
 
 def to_state(x_ref: np.ndarray, dx_s: np.ndarray) -> np.ndarray:

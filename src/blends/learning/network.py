@@ -15,12 +15,12 @@ are blended with cosine (Hann) ramps over the overlaps, normalized to sum to one
 outputs are continuous across seams. A flight no longer than one window is one window.
 Training uses the same windowing, so the network never sees longer contexts at test time
 than it was trained on.
+
+This module is the training implementation (torch, differentiable). Prediction runs the
+same network in numpy (:mod:`blends.learning.inference`, tested equal), without torch.
 """
 
 from __future__ import annotations
-
-import dataclasses
-import math
 
 import numpy as np
 import torch
@@ -28,9 +28,9 @@ from torch import nn
 
 from blends.config import BlendsConfig
 from blends.learning.dataset import BlendsSample
-from blends.learning.features import FeatureNormalizer, compute_features
-from blends.learning.fusion import blends_fusion, information_from_covariance
-from blends.learning.offset import gnss_error_terms
+from blends.learning.features import FeatureNormalizer
+from blends.learning.fusion_torch import blends_fusion
+from blends.learning.inference import InferenceModel, Prepared, prepare_sample, time_frequencies
 from blends.navigation.state import NE, NE_GNSS_ERROR
 
 INFERENCE_WINDOWS_PER_BATCH = 16
@@ -41,12 +41,9 @@ class TimeEncoding(nn.Module):
 
     def __init__(self, d_model: int, min_period_s: float, max_period_s: float):
         super().__init__()
-        n = d_model // 2
-        periods = min_period_s * (max_period_s / min_period_s) ** (
-            np.arange(n) / max(n - 1, 1)
-        )
+        omega = time_frequencies(d_model, min_period_s, max_period_s)
         # Kept as a float64 buffer: t * omega reaches 1e4 rad on long flights.
-        self.register_buffer("omega", torch.as_tensor(2.0 * math.pi / periods), persistent=False)
+        self.register_buffer("omega", torch.as_tensor(omega), persistent=False)
 
     def forward(self, t_rel: torch.Tensor) -> torch.Tensor:
         ang = t_rel.to(torch.float64)[..., None] * self.omega
@@ -90,77 +87,11 @@ class BlendsNet(nn.Module):
         return torch.cat([self.head_sf(h), self.head_sb(h), self.head_c(h)], dim=-1)
 
 
-def window_plan(k: int, window_len: int, overlap: int) -> list[tuple[int, int]]:
-    """[(start, end)] windows covering 0..k-1; the last one is aligned to the end."""
-    if k <= window_len:
-        return [(0, k)]
-    stride = window_len - overlap
-    starts = list(range(0, k - window_len, stride)) + [k - window_len]
-    return [(s, s + window_len) for s in starts]
-
-
-def window_weights(windows: list[tuple[int, int]], k: int, overlap: int) -> list[np.ndarray]:
-    """Blend weights per window: cosine ramps over the overlaps, 1 inside, never 0."""
-    ramp = np.sin(0.5 * np.pi * (np.arange(overlap) + 0.5) / max(overlap, 1)) ** 2
-    out = []
-    for s, e in windows:
-        w = np.ones(e - s)
-        if overlap > 0 and s > 0:
-            w[:overlap] = ramp
-        if overlap > 0 and e < k:
-            w[-overlap:] = np.minimum(w[-overlap:], ramp[::-1])
-        out.append(w)
-    return out
-
-
-@dataclasses.dataclass
-class Prepared:
-    """One sample as tensors, with everything that does not depend on the weights."""
-
-    name: str
-    u: torch.Tensor  # (K, F) float32, normalized features
-    t: torch.Tensor  # (K,) float64
-    dx_f: torch.Tensor  # (K, 15) float64
-    dx_b: torch.Tensor
-    I_f: torch.Tensor  # (K, 15, 15) float64
-    I_b: torch.Tensor
-    d_label: torch.Tensor | None
-    windows: list[tuple[int, int]]
-    weights: list[np.ndarray]
-    zone: int | None = None
-    # tfs+offset base: added to dx_s (15,) and to the diagonal of P_s (15,); None = TFS base
-    offset_dx: torch.Tensor | None = None
-    offset_var: torch.Tensor | None = None
-    # With the GNSS error states: diagonal information (18,) and information vector
-    # (K, 18) the fusion adds (the shared prior of b once, or the learned offset in its
-    # place: blends.learning.offset.gnss_error_terms); None on the 15-state base.
-    base_info: torch.Tensor | None = None
-    base_vec: torch.Tensor | None = None
-
-    @property
-    def k(self) -> int:
-        return self.t.shape[0]
-
-
-def offset_terms(sample: BlendsSample, correction: tuple[np.ndarray, np.ndarray] | None
-                 ) -> dict:
-    """The :class:`Prepared` fields of the base a sample's fusion works on: the TFS
-    (``correction`` None) or tfs+offset with ``correction = (offset (3,), variance (3,))``
-    (:meth:`OffsetCorrector.correction`): added to the position on the 15-state base, fused
-    as the learned prior of the GNSS error b with the GNSS error states."""
-    out = dict(offset_dx=None, offset_var=None, base_info=None, base_vec=None)
-    if sample.n_error == NE_GNSS_ERROR:
-        info, vec = gnss_error_terms(sample, correction)
-        out.update(base_info=torch.as_tensor(info), base_vec=torch.as_tensor(vec))
-    elif correction is not None:
-        dx, var = np.zeros(NE), np.zeros(NE)
-        dx[:3], var[:3] = correction
-        out.update(offset_dx=torch.as_tensor(dx), offset_var=torch.as_tensor(var))
-    return out
-
-
 class BlendsModel:
-    """The trained artefact: configuration, feature normalization and network."""
+    """The trainable model: configuration, feature normalization and network (torch).
+
+    Its :meth:`fuse` is differentiable, for the loss; prediction runs its numpy twin,
+    :meth:`inference` (:class:`blends.learning.inference.InferenceModel`)."""
 
     def __init__(
         self,
@@ -181,36 +112,21 @@ class BlendsModel:
     def feature_set(self) -> str:
         return self.config.feature_set
 
+    def inference(self) -> InferenceModel:
+        """The numpy model with a copy of the current weights."""
+        weights = {k: v.detach().cpu().numpy().copy() for k, v in self.net.state_dict().items()}
+        return InferenceModel(self.config, self.feature_names, self.normalizer, weights)
+
     def prepare(self, sample: BlendsSample, features: np.ndarray | None = None,
                 offset: tuple[np.ndarray, np.ndarray] | None = None) -> Prepared:
-        """Features, normalization and information matrices of a sample (no weights).
-
-        ``offset`` (offset (3,), variance (3,)): the ``tfs+offset`` correction the network
-        works on top of (see :func:`offset_terms` and :meth:`fuse`)."""
-        if features is None:
-            features = compute_features(sample, self.config)
-        u = self.normalizer.apply(features)
-        windows = window_plan(len(sample), self.config.window_len, self.config.window_overlap)
-        return Prepared(
-            name=sample.name,
-            u=torch.as_tensor(u, dtype=torch.float32),
-            t=torch.as_tensor(sample.t),
-            dx_f=torch.as_tensor(sample.dx_f),
-            dx_b=torch.as_tensor(sample.dx_b),
-            I_f=information_from_covariance(sample.P_f),
-            I_b=information_from_covariance(sample.P_b),
-            d_label=None if sample.d_label is None else torch.as_tensor(sample.d_label),
-            windows=windows,
-            weights=window_weights(windows, len(sample), self.config.window_overlap),
-            zone=sample.zone,
-            **offset_terms(sample, offset),
-        )
+        """:func:`blends.learning.inference.prepare_sample` with this model's settings."""
+        return prepare_sample(sample, self.config, self.normalizer, features, offset)
 
     def raw_outputs(self, batch: list[Prepared]) -> torch.Tensor:
         """Blended raw head outputs (sum K, 45) float64 for samples concatenated in order."""
         offsets = np.cumsum([0] + [p.k for p in batch])
-        u_all = torch.cat([p.u for p in batch], dim=0)
-        t_all = torch.cat([p.t for p in batch], dim=0)
+        u_all = torch.cat([torch.as_tensor(p.u) for p in batch], dim=0)
+        t_all = torch.cat([torch.as_tensor(p.t) for p in batch], dim=0)
         wins = [
             (off + s, e - s, w)
             for p, off in zip(batch, offsets[:-1], strict=True)
@@ -253,51 +169,40 @@ class BlendsModel:
         return s_f, s_b, c
 
     def fuse(self, batch: list[Prepared]) -> tuple[torch.Tensor, torch.Tensor]:
-        """BLENDS (dx_s, P~_s) on the 15 navigation states for the concatenated epochs of
-        the batch (differentiable).
-
-        Samples prepared with an offset get it added: dx_s + offset, P~_s + diag(variance)
-        (the network then learns the residual of ``tfs+offset``, and starts equal to it);
-        with the GNSS error states the offset is inside the fusion (:func:`offset_terms`).
-        """
+        """:meth:`InferenceModel.fuse`, differentiable: BLENDS (dx_s, P~_s) on the 15
+        navigation states for the concatenated epochs of the batch, the offset added."""
         dx_s, P_s = self._fuse(batch, *self.heads(self.raw_outputs(batch)))
         return self.add_offset(batch, dx_s, P_s)
 
-    def base(self, batch: list[Prepared]) -> tuple[torch.Tensor, torch.Tensor]:
-        """The base the network starts from (TFS or tfs+offset, as prepared): :meth:`fuse`
-        with s = 0 and c = 0, without running the network."""
-        zeros = torch.zeros((sum(p.k for p in batch), NE), dtype=torch.float64)
-        return self.add_offset(batch, *self._fuse(batch, zeros, zeros, zeros))
-
-    def add_offset(self, batch, dx_s, P_s):
+    @staticmethod
+    def add_offset(batch, dx_s, P_s):
         """dx_s + offset, P_s + diag(variance) for samples prepared with a 15-state offset
-        (:func:`offset_terms`); unchanged otherwise."""
+        (:func:`blends.learning.inference.offset_terms`); unchanged otherwise."""
         if all(p.offset_dx is None for p in batch):
             return dx_s, P_s
-        zero = torch.zeros(NE, dtype=torch.float64)
-        add = torch.cat([(zero if p.offset_dx is None else p.offset_dx).expand(p.k, NE)
-                         for p in batch])
-        var = torch.cat([(zero if p.offset_var is None else p.offset_var).expand(p.k, NE)
-                         for p in batch])
+        zero = np.zeros(NE)
+        add = torch.cat([torch.as_tensor(zero if p.offset_dx is None else p.offset_dx
+                                         ).expand(p.k, NE) for p in batch])
+        var = torch.cat([torch.as_tensor(zero if p.offset_var is None else p.offset_var
+                                         ).expand(p.k, NE) for p in batch])
         return dx_s + add, P_s + torch.diag_embed(var)
 
-    def _fuse(self, batch: list[Prepared], s_f, s_b, c) -> tuple[torch.Tensor, torch.Tensor]:
+    @staticmethod
+    def _fuse(batch: list[Prepared], s_f, s_b, c) -> tuple[torch.Tensor, torch.Tensor]:
         sizes = {p.dx_f.shape[-1] for p in batch}
         if len(sizes) != 1:
             raise ValueError("a batch mixes samples with and without the GNSS error states")
         extra = {}
         if sizes == {NE_GNSS_ERROR}:
-            extra = dict(info_add=torch.cat([p.base_info.expand(p.k, -1) for p in batch]),
-                         vec_add=torch.cat([p.base_vec for p in batch]))
-        dx_s, P_s = blends_fusion(
-            torch.cat([p.dx_f for p in batch]),
-            torch.cat([p.I_f for p in batch]),
-            torch.cat([p.dx_b for p in batch]),
-            torch.cat([p.I_b for p in batch]),
-            s_f,
-            s_b,
-            c,
-            **extra,
-        )
+            extra = dict(
+                info_add=torch.cat([torch.as_tensor(p.base_info).expand(p.k, -1)
+                                    for p in batch]),
+                vec_add=torch.cat([torch.as_tensor(p.base_vec) for p in batch]))
+
+        def cat(field: str) -> torch.Tensor:
+            return torch.cat([torch.as_tensor(getattr(p, field)) for p in batch])
+
+        dx_s, P_s = blends_fusion(cat("dx_f"), cat("I_f"), cat("dx_b"), cat("I_b"),
+                                  s_f, s_b, c, **extra)
         # The learned quantities and the labels are navigation states: b is marginalized.
         return dx_s[..., :NE], P_s[..., :NE, :NE]

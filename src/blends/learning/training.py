@@ -41,8 +41,9 @@ from blends.learning.checkpoint import save_checkpoint
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import FeatureNormalizer, compute_features, feature_names
 from blends.learning.fusion import blends_fusion, information_from_covariance, to_state
+from blends.learning.inference import Prepared, offset_terms, prepare_sample
 from blends.learning.loss import LossScales, bcl_loss, nees
-from blends.learning.network import BlendsModel, Prepared, offset_terms
+from blends.learning.network import BlendsModel
 from blends.learning.offset import OffsetCorrector
 from blends.navigation.state import DP
 
@@ -147,9 +148,10 @@ def _evaluate_prepared(model: BlendsModel, prepared: list[Prepared],
     with torch.no_grad():
         for p in prepared:
             dx_s, P_s = model.fuse([p])
-            loss, parts = bcl_loss(p.d_label, dx_s, P_s, model.config, scales)
-            sq = float(((p.d_label[:, DP] - dx_s[:, DP]) ** 2).sum())
-            ne = float(nees(p.d_label.numpy(), dx_s.numpy(), P_s.numpy())["position"].sum())
+            label = torch.as_tensor(p.d_label)
+            loss, parts = bcl_loss(label, dx_s, P_s, model.config, scales)
+            sq = float(((label[:, DP] - dx_s[:, DP]) ** 2).sum())
+            ne = float(nees(p.d_label, dx_s.numpy(), P_s.numpy())["position"].sum())
             z = by_zone.setdefault(str(p.zone), np.zeros(4))
             z += (float(loss) * p.k, sq, ne, p.k)
             tot += float(loss) * p.k
@@ -216,14 +218,13 @@ def prepare_training(train_samples: Sequence[BlendsSample], val_samples: Sequenc
     names = feature_names(cfg.feature_set, cfg.context_groups)
     feats = [compute_features(s, cfg) for s in train_samples]
     normalizer = FeatureNormalizer.fit(feats, cfg.feature_clip)
-    with torch.random.fork_rng(devices=[]):  # the throwaway network must not draw globally
-        model = BlendsModel(cfg, names, normalizer)
     off_train = sample_offsets(train_samples, offset, leave_one_out=True)
     off_val = sample_offsets(val_samples, offset, leave_one_out=False)
-    train_prep = [model.prepare(s, f, o)
+    train_prep = [prepare_sample(s, cfg, normalizer, f, o)
                   for s, f, o in zip(train_samples, feats, off_train, strict=True)]
     del feats
-    val_prep = [model.prepare(s, offset=o) for s, o in zip(val_samples, off_val, strict=True)]
+    val_prep = [prepare_sample(s, cfg, normalizer, offset=o)
+                for s, o in zip(val_samples, off_val, strict=True)]
     return TrainingData(normalizer, names, train_prep, val_prep,
                         loss_scales(train_samples), [s.name for s in train_samples],
                         int(sum(len(s) for s in train_samples)))
@@ -281,7 +282,7 @@ def train_member(data: TrainingData, config: BlendsConfig | Config, seed: int,
             for b in range(steps_per_epoch):
                 batch = [train_prep[i] for i in order[b * cfg.batch_size:(b + 1) * cfg.batch_size]]
                 dx_s, P_s = model.fuse(batch)
-                label = torch.cat([p.d_label for p in batch])
+                label = torch.cat([torch.as_tensor(p.d_label) for p in batch])
                 loss, _ = bcl_loss(label, dx_s, P_s, cfg, data.scales)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"non-finite training loss at epoch {epoch}")
@@ -369,15 +370,14 @@ def train(
     return TrainResult(model, history, best_epoch, best_val, ckpt, steps, t_train, summary)
 
 
-def predict(model: BlendsModel, sample: BlendsSample) -> tuple[np.ndarray, np.ndarray]:
-    """BLENDS (dx_s (K, 15), P_s (K, 15, 15)) relative to sample.x_ref, numpy float64."""
-    with torch_settings(model.config.num_threads), torch.no_grad():
-        model.net.eval()
-        dx_s, P_s = model.fuse([model.prepare(sample)])
-    return dx_s.numpy(), P_s.numpy()
+def predict(model, sample: BlendsSample) -> tuple[np.ndarray, np.ndarray]:
+    """BLENDS (dx_s (K, 15), P_s (K, 15, 15)) relative to sample.x_ref, numpy float64, by
+    the numpy inference path (``model``: a BlendsModel or an InferenceModel)."""
+    model = model.inference()
+    return model.fuse([model.prepare(sample)])
 
 
-def smooth_sample(model: BlendsModel, sample: BlendsSample) -> tuple[np.ndarray, np.ndarray]:
+def smooth_sample(model, sample: BlendsSample) -> tuple[np.ndarray, np.ndarray]:
     """BLENDS smoothed nominal states x_s (K, 16) = boxplus(x_ref, dx_s), and P_s."""
     dx_s, P_s = predict(model, sample)
     return to_state(sample.x_ref, dx_s), P_s
@@ -388,26 +388,23 @@ def tfs_fusion(sample: BlendsSample, correction: tuple[np.ndarray, np.ndarray] |
     """The classical TFS (dx_s, P_s) of a sample through the same fusion code (D = I, c = 0),
     on all its error states (18 with the GNSS error states, whose shared prior is counted
     once); with ``correction`` (:meth:`OffsetCorrector.correction`'s offset and variance)
-    tfs+offset instead (:func:`blends.learning.network.offset_terms`)."""
+    tfs+offset instead (:func:`blends.learning.inference.offset_terms`)."""
     terms = offset_terms(sample, correction)
-    dx_f, dx_b = torch.as_tensor(sample.dx_f), torch.as_tensor(sample.dx_b)
-    zeros = torch.zeros_like(dx_f)
-    with torch.no_grad():
-        dx_s, P_s = blends_fusion(
-            dx_f,
-            information_from_covariance(sample.P_f),
-            dx_b,
-            information_from_covariance(sample.P_b),
-            zeros,
-            zeros,
-            zeros,
-            terms["base_info"],
-            terms["base_vec"],
-        )
-    dx_s, P_s = dx_s.numpy(), P_s.numpy()
+    zeros = np.zeros_like(sample.dx_f)
+    dx_s, P_s = blends_fusion(
+        sample.dx_f,
+        information_from_covariance(sample.P_f),
+        sample.dx_b,
+        information_from_covariance(sample.P_b),
+        zeros,
+        zeros,
+        zeros,
+        terms["base_info"],
+        terms["base_vec"],
+    )
     if terms["offset_dx"] is not None:
-        dx_s = dx_s + terms["offset_dx"].numpy()
-        P_s = P_s + np.diag(terms["offset_var"].numpy())
+        dx_s = dx_s + terms["offset_dx"]
+        P_s = P_s + np.diag(terms["offset_var"])
     return dx_s, P_s
 
 

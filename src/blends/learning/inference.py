@@ -1,0 +1,355 @@
+"""BLENDS inference in numpy, without torch: the network forward, its windows and the fusion.
+
+Smoothing a flight with a model imports no torch (importing it costs seconds of a
+command's start-up). :class:`InferenceModel` is the trained artefact as prediction uses it
+(configuration, feature normalization, the network's weights as float32 arrays under the
+names of :class:`blends.learning.network.BlendsNet`'s state dict) and what checkpoints
+load into; training's :class:`blends.learning.network.BlendsModel` (torch) gives one with
+``inference()``.
+
+:class:`NetForward` is ``BlendsNet.forward`` in eval mode (no dropout), in float32 as torch
+runs it, the time encoding in float64 as there:
+
+    h = embed(u) + [sin(t_rel w), cos(t_rel w)]
+    per layer (pre-norm): h += SelfAttention(LN1(h))
+                          h += W2 relu(W1 LN2(h) + b1) + b2
+    h = LN(h);  raw = [head_sf(h), head_sb(h), head_c(h)]   (B, T, 45)
+
+The pure numpy pieces both implementations use live here too: the window plan and blend
+weights (:func:`window_plan`, :func:`window_weights`), the time
+encoding's frequencies, the prepared sample (:class:`Prepared`) and the tfs+offset terms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from blends.config import BlendsConfig
+from blends.learning.dataset import BlendsSample
+from blends.learning.features import FeatureNormalizer, compute_features
+from blends.learning.fusion import blends_fusion, information_from_covariance
+from blends.learning.offset import gnss_error_terms
+from blends.navigation.state import NE, NE_GNSS_ERROR
+
+# One window per forward: its attention scores (heads x T^2) stay in cache (measured 0.8 s
+# per hour of flight and member, against 1.4 s with 16 windows at a time), and no padding.
+LAYER_NORM_EPS = 1e-5  # torch's default, in nn.TransformerEncoderLayer and nn.LayerNorm
+HEADS = ("head_sf", "head_sb", "head_c")
+
+
+def time_frequencies(d_model: int, min_period_s: float, max_period_s: float) -> np.ndarray:
+    """Angular frequencies (rad/s, float64) of the sinusoidal time encoding: d_model / 2
+    geometric periods in [min, max]."""
+    n = d_model // 2
+    periods = min_period_s * (max_period_s / min_period_s) ** (np.arange(n) / max(n - 1, 1))
+    return 2.0 * math.pi / periods
+
+
+def window_plan(k: int, window_len: int, overlap: int) -> list[tuple[int, int]]:
+    """[(start, end)] windows covering 0..k-1; the last one is aligned to the end."""
+    if k <= window_len:
+        return [(0, k)]
+    stride = window_len - overlap
+    starts = list(range(0, k - window_len, stride)) + [k - window_len]
+    return [(s, s + window_len) for s in starts]
+
+
+def window_weights(windows: list[tuple[int, int]], k: int, overlap: int) -> list[np.ndarray]:
+    """Blend weights per window: cosine ramps over the overlaps, 1 inside, never 0."""
+    ramp = np.sin(0.5 * np.pi * (np.arange(overlap) + 0.5) / max(overlap, 1)) ** 2
+    out = []
+    for s, e in windows:
+        w = np.ones(e - s)
+        if overlap > 0 and s > 0:
+            w[:overlap] = ramp
+        if overlap > 0 and e < k:
+            w[-overlap:] = np.minimum(w[-overlap:], ramp[::-1])
+        out.append(w)
+    return out
+
+
+@dataclasses.dataclass
+class Prepared:
+    """One sample with everything that does not depend on the weights (numpy)."""
+
+    name: str
+    u: np.ndarray  # (K, F) float32, normalized features
+    t: np.ndarray  # (K,) float64
+    dx_f: np.ndarray  # (K, 15) float64 (18 with the GNSS error states)
+    dx_b: np.ndarray
+    I_f: np.ndarray  # (K, 15, 15) float64
+    I_b: np.ndarray
+    d_label: np.ndarray | None
+    windows: list[tuple[int, int]]
+    weights: list[np.ndarray]
+    zone: int | None = None
+    # tfs+offset base: added to dx_s (15,) and to the diagonal of P_s (15,); None = TFS base
+    offset_dx: np.ndarray | None = None
+    offset_var: np.ndarray | None = None
+    # With the GNSS error states: diagonal information (18,) and information vector
+    # (K, 18) the fusion adds (the shared prior of b once, or the learned offset in its
+    # place: blends.learning.offset.gnss_error_terms); None on the 15-state base.
+    base_info: np.ndarray | None = None
+    base_vec: np.ndarray | None = None
+
+    @property
+    def k(self) -> int:
+        return self.t.shape[0]
+
+
+def offset_terms(sample: BlendsSample, correction: tuple[np.ndarray, np.ndarray] | None
+                 ) -> dict:
+    """The :class:`Prepared` fields of the base a sample's fusion works on: the TFS
+    (``correction`` None) or tfs+offset with ``correction = (offset (3,), variance (3,))``
+    (:meth:`OffsetCorrector.correction`): added to the position on the 15-state base, fused
+    as the learned prior of the GNSS error b with the GNSS error states."""
+    out = dict(offset_dx=None, offset_var=None, base_info=None, base_vec=None)
+    if sample.n_error == NE_GNSS_ERROR:
+        info, vec = gnss_error_terms(sample, correction)
+        out.update(base_info=info, base_vec=vec)
+    elif correction is not None:
+        dx, var = np.zeros(NE), np.zeros(NE)
+        dx[:3], var[:3] = correction
+        out.update(offset_dx=dx, offset_var=var)
+    return out
+
+
+def prepare_sample(sample: BlendsSample, config: BlendsConfig, normalizer: FeatureNormalizer,
+                   features: np.ndarray | None = None,
+                   offset: tuple[np.ndarray, np.ndarray] | None = None) -> Prepared:
+    """Features, normalization, information matrices and windows of a sample.
+
+    ``offset`` (offset (3,), variance (3,)): the ``tfs+offset`` correction the network
+    works on top of (see :func:`offset_terms`)."""
+    if features is None:
+        features = compute_features(sample, config)
+    windows = window_plan(len(sample), config.window_len, config.window_overlap)
+    return Prepared(
+        name=sample.name,
+        u=normalizer.apply(features).astype(np.float32),
+        t=np.asarray(sample.t, dtype=np.float64),
+        dx_f=np.asarray(sample.dx_f, dtype=np.float64),
+        dx_b=np.asarray(sample.dx_b, dtype=np.float64),
+        I_f=information_from_covariance(sample.P_f),
+        I_b=information_from_covariance(sample.P_b),
+        d_label=None if sample.d_label is None else np.asarray(sample.d_label, dtype=np.float64),
+        windows=windows,
+        weights=window_weights(windows, len(sample), config.window_overlap),
+        zone=sample.zone,
+        **offset_terms(sample, offset),
+    )
+
+
+# ------------------------------------------------------------------------ the network
+
+
+def tensor_shapes(n_features: int, config: BlendsConfig) -> dict[str, tuple[int, ...]]:
+    """Names and shapes of :class:`blends.learning.network.BlendsNet`'s state dict."""
+    d, ff = config.d_model, config.dim_feedforward
+    shapes = {"embed.weight": (d, n_features), "embed.bias": (d,)}
+    for i in range(config.num_layers):
+        p = f"encoder.layers.{i}."
+        shapes.update({
+            p + "self_attn.in_proj_weight": (3 * d, d), p + "self_attn.in_proj_bias": (3 * d,),
+            p + "self_attn.out_proj.weight": (d, d), p + "self_attn.out_proj.bias": (d,),
+            p + "linear1.weight": (ff, d), p + "linear1.bias": (ff,),
+            p + "linear2.weight": (d, ff), p + "linear2.bias": (d,),
+            p + "norm1.weight": (d,), p + "norm1.bias": (d,),
+            p + "norm2.weight": (d,), p + "norm2.bias": (d,),
+        })
+    shapes.update({"encoder.norm.weight": (d,), "encoder.norm.bias": (d,)})
+    for head in HEADS:
+        shapes.update({f"{head}.weight": (NE, d), f"{head}.bias": (NE,)})
+    return shapes
+
+
+def tensor_mismatch(expected: dict[str, tuple], found: dict[str, tuple]) -> str | None:
+    """Why tensors of shapes ``found`` do not fit a network expecting ``expected``."""
+    if expected == found:
+        return None
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    wrong = sorted(k for k in set(expected) & set(found) if expected[k] != found[k])
+    return (f"tensors do not fit the configured network (missing {missing[:3]}, "
+            f"unexpected {unexpected[:3]}, wrong shape {wrong[:3]})")
+
+
+def _linear(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """x (..., in) @ weight.T (out, in) + bias, as one 2-D product (a BLAS call)."""
+    y = x.reshape(-1, x.shape[-1]) @ weight.T
+    y += bias
+    return y.reshape(x.shape[:-1] + (weight.shape[0],))
+
+
+def _layer_norm(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    xc = x - x.mean(axis=-1, keepdims=True)
+    var = np.mean(np.square(xc), axis=-1, keepdims=True)
+    xc /= np.sqrt(var + np.float32(LAYER_NORM_EPS))
+    xc *= weight
+    xc += bias
+    return xc
+
+
+class NetForward:
+    """``BlendsNet.forward`` in eval mode without padding, numpy: u (B, T, F) float32,
+    t_rel (B, T) [s] float64 -> (B, T, 45) float32."""
+
+    def __init__(self, weights: dict[str, np.ndarray], config: BlendsConfig):
+        self.w = weights
+        self.num_layers = config.num_layers
+        self.num_heads = config.num_heads
+        self.omega = time_frequencies(config.d_model, config.pe_min_period_s,
+                                      config.pe_max_period_s)
+        # The three heads as one product: each output is the same dot product.
+        self.head_weight = np.concatenate([weights[f"{h}.weight"] for h in HEADS])
+        self.head_bias = np.concatenate([weights[f"{h}.bias"] for h in HEADS])
+
+    def time_encoding(self, t_rel: np.ndarray) -> np.ndarray:
+        # float64: t * omega reaches 1e4 rad on long flights.
+        ang = np.asarray(t_rel, dtype=np.float64)[..., None] * self.omega
+        return np.concatenate([np.sin(ang), np.cos(ang)], axis=-1).astype(np.float32)
+
+    def attention(self, x: np.ndarray, prefix: str) -> np.ndarray:
+        w = self.w
+        b, t, d = x.shape
+        hd = d // self.num_heads
+        qkv = _linear(x, w[prefix + "in_proj_weight"], w[prefix + "in_proj_bias"])
+        qkv = qkv.reshape(b, t, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
+        q, k, v = (np.ascontiguousarray(a) for a in qkv)  # (B, H, T, hd) each
+        q *= np.float32(1.0 / math.sqrt(hd))
+        scores = q @ np.swapaxes(k, -1, -2)  # (B, H, T, T)
+        # Softmax in place: the scores are the largest array of the forward.
+        np.subtract(scores, scores.max(axis=-1, keepdims=True), out=scores)
+        np.exp(scores, out=scores)
+        scores *= 1.0 / scores.sum(axis=-1, keepdims=True)
+        out = (scores @ v).transpose(0, 2, 1, 3).reshape(b, t, d)
+        return _linear(out, w[prefix + "out_proj.weight"], w[prefix + "out_proj.bias"])
+
+    def __call__(self, u: np.ndarray, t_rel: np.ndarray) -> np.ndarray:
+        w = self.w
+        h = _linear(np.asarray(u, dtype=np.float32), w["embed.weight"], w["embed.bias"])
+        h += self.time_encoding(t_rel)
+        for i in range(self.num_layers):
+            p = f"encoder.layers.{i}."
+            x = _layer_norm(h, w[p + "norm1.weight"], w[p + "norm1.bias"])
+            h += self.attention(x, p + "self_attn.")
+            x = _layer_norm(h, w[p + "norm2.weight"], w[p + "norm2.bias"])
+            x = _linear(x, w[p + "linear1.weight"], w[p + "linear1.bias"])
+            np.maximum(x, 0.0, out=x)  # ReLU, nn.TransformerEncoderLayer's activation
+            h += _linear(x, w[p + "linear2.weight"], w[p + "linear2.bias"])
+        h = _layer_norm(h, w["encoder.norm.weight"], w["encoder.norm.bias"])
+        return _linear(h, self.head_weight, self.head_bias)
+
+
+def _cat(arrays: list[np.ndarray]) -> np.ndarray:
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+
+
+class InferenceModel:
+    """The trained artefact as prediction uses it: configuration, feature normalization and
+    the network's weights (float32 arrays named as BlendsNet's state dict)."""
+
+    def __init__(self, config: BlendsConfig, feature_names: list[str],
+                 normalizer: FeatureNormalizer, weights: dict[str, np.ndarray]):
+        if normalizer.size != len(feature_names):
+            raise ValueError("normalizer size does not match the feature names")
+        problem = tensor_mismatch(tensor_shapes(len(feature_names), config),
+                                  {k: tuple(np.shape(v)) for k, v in weights.items()})
+        if problem is not None:
+            raise ValueError(problem)
+        self.config = config
+        self.feature_names = list(feature_names)
+        self.normalizer = normalizer
+        # float32 as the torch parameters a state dict is loaded into.
+        self.weights = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in weights.items()}
+        self.net = NetForward(self.weights, config)
+        self.correction_scale = np.asarray(config.correction_scale_si, dtype=np.float64)
+
+    @property
+    def feature_set(self) -> str:
+        return self.config.feature_set
+
+    def inference(self) -> InferenceModel:
+        return self
+
+    def prepare(self, sample: BlendsSample, features: np.ndarray | None = None,
+                offset: tuple[np.ndarray, np.ndarray] | None = None) -> Prepared:
+        return prepare_sample(sample, self.config, self.normalizer, features, offset)
+
+    def raw_outputs(self, batch: list[Prepared]) -> np.ndarray:
+        """Blended raw head outputs (sum K, 45) float64 for samples concatenated in order."""
+        offsets = np.cumsum([0] + [p.k for p in batch])
+        acc = np.zeros((int(offsets[-1]), 3 * NE))
+        wsum = np.zeros(int(offsets[-1]))
+        # BLAS threads as torch's (blends.num_threads): two threads on a busy 2-core
+        # machine made the attention products several times slower.
+        with threadpool_limits(max(1, min(2, self.config.num_threads)), user_api="blas"):
+            for p, off in zip(batch, offsets[:-1], strict=True):
+                for (s, e), w in zip(p.windows, p.weights, strict=True):
+                    out = self.net(p.u[None, s:e], (p.t[s:e] - p.t[s])[None])[0]
+                    acc[off + s:off + e] += out.astype(np.float64) * w[:, None]
+                    wsum[off + s:off + e] += w
+        return acc / wsum[:, None]
+
+    def heads(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s_f, s_b, c) in float64 from the raw outputs (..., 45)."""
+        m = self.config.log_scale_max
+        s_f = m * np.tanh(raw[..., :NE] / m)
+        s_b = m * np.tanh(raw[..., NE:2 * NE] / m)
+        c = raw[..., 2 * NE:] * self.correction_scale
+        return s_f, s_b, c
+
+    def fuse(self, batch: list[Prepared]) -> tuple[np.ndarray, np.ndarray]:
+        """BLENDS (dx_s, P~_s) on the 15 navigation states for the concatenated epochs of
+        the batch.
+
+        Samples prepared with an offset get it added: dx_s + offset, P~_s + diag(variance)
+        (the network then learns the residual of ``tfs+offset``, and starts equal to it);
+        with the GNSS error states the offset is inside the fusion (:func:`offset_terms`).
+        """
+        dx_s, P_s = self._fuse(batch, *self.heads(self.raw_outputs(batch)))
+        return self.add_offset(batch, dx_s, P_s)
+
+    def base(self, batch: list[Prepared]) -> tuple[np.ndarray, np.ndarray]:
+        """The base the network starts from (TFS or tfs+offset, as prepared): :meth:`fuse`
+        with s = 0 and c = 0, without running the network."""
+        zeros = np.zeros((sum(p.k for p in batch), NE))
+        return self.add_offset(batch, *self._fuse(batch, zeros, zeros, zeros))
+
+    @staticmethod
+    def add_offset(batch: list[Prepared], dx_s: np.ndarray, P_s: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """dx_s + offset, P_s + diag(variance) for samples prepared with a 15-state offset
+        (:func:`offset_terms`); unchanged otherwise."""
+        if all(p.offset_dx is None for p in batch):
+            return dx_s, P_s
+        zero = np.zeros(NE)
+        add = _cat([np.broadcast_to(zero if p.offset_dx is None else p.offset_dx, (p.k, NE))
+                    for p in batch])
+        var = _cat([np.broadcast_to(zero if p.offset_var is None else p.offset_var, (p.k, NE))
+                    for p in batch])
+        P = P_s.copy()
+        diag = np.arange(NE)
+        P[:, diag, diag] += var
+        return dx_s + add, P
+
+    @staticmethod
+    def _fuse(batch: list[Prepared], s_f, s_b, c) -> tuple[np.ndarray, np.ndarray]:
+        sizes = {p.dx_f.shape[-1] for p in batch}
+        if len(sizes) != 1:
+            raise ValueError("a batch mixes samples with and without the GNSS error states")
+        extra = {}
+        if sizes == {NE_GNSS_ERROR}:
+            extra = dict(info_add=_cat([np.broadcast_to(p.base_info, (p.k, NE_GNSS_ERROR))
+                                        for p in batch]),
+                         vec_add=_cat([p.base_vec for p in batch]))
+        dx_s, P_s = blends_fusion(
+            _cat([p.dx_f for p in batch]), _cat([p.I_f for p in batch]),
+            _cat([p.dx_b for p in batch]), _cat([p.I_b for p in batch]),
+            s_f, s_b, c, **extra)
+        # The learned quantities and the labels are navigation states: b is marginalized.
+        return dx_s[..., :NE], P_s[..., :NE, :NE]
