@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from blends.config import BlendsConfig
+from blends.learning import fusion as np_fusion
 from blends.learning.dataset import synthetic_sample
 from blends.learning.features import FeatureNormalizer, compute_features, feature_names
-from blends.learning import fusion as np_fusion
 from blends.learning.fusion import information_from_covariance, to_state
 from blends.learning.fusion_torch import blends_fusion, blends_fusion_cov
 from blends.learning.network import BlendsModel
