@@ -10,8 +10,8 @@ Training is the project's own orchestration, ``blends.experiment.train_campaign`
 ``blends train`` runs): the classical chain on every outage realization of every
 training and validation flight, the RTK-TFS labels, then the network epochs with
 validation-based checkpointing, for every ensemble member (``blends.ensemble_members``).
-It reports the two parts separately. Torch uses ``blends.num_threads`` of the default
-configuration; numba kernels one core.
+It reports the two parts separately. Torch (training) and BLAS (the numpy inference) use
+``blends.num_threads`` of the default configuration; numba kernels one core.
 
 Inference: a one-hour ``consistent_flight`` (200 Hz IMU, 5 Hz GNSS, 18000 record epochs)
 with one 10 s outage; the classical chain (forward, backward) builds the BLENDS sample
@@ -64,8 +64,9 @@ def main() -> None:
     config = Config()
     if args.quick:
         config = quick_config(config)
-    lines = [f"BLENDS benchmark (torch {torch.__version__}, {config.blends.num_threads} torch "
-             f"thread(s), d_model {config.blends.d_model}, {config.blends.num_layers} layers, "
+    lines = [f"BLENDS benchmark (training: torch {torch.__version__}; inference: numpy "
+             f"{np.__version__}; {config.blends.num_threads} thread(s), d_model "
+             f"{config.blends.d_model}, {config.blends.num_layers} layers, "
              f"window {config.blends.window_len} epochs)"]
 
     with tempfile.TemporaryDirectory(prefix="bench_blends_") as tmp:
@@ -118,7 +119,7 @@ def main() -> None:
             names = feature_names(config.blends.feature_set, config.blends.context_groups)
             model = BlendsEnsemble([BlendsModel(config.blends, names, norm)
                                     for _ in range(config.blends.ensemble_members)])
-        model.predict(sample)  # first call: torch kernels and allocator warm
+        model.predict(sample)  # first call: allocator warm
         med, times = _median_time(lambda: model.predict(sample), args.repeats)
         k = len(sample)
         lines.append(f"inference flight: consistent_flight 'mixed' {duration:.0f} s "
