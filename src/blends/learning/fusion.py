@@ -33,27 +33,62 @@ def _jacobi(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a * outer, outer
 
 
-def _tril_inverse(chol: np.ndarray) -> np.ndarray:
-    """Inverses X of stacked lower triangular matrices L (..., n, n), by forward
-    substitution with every step vectorized over the stack (numpy's inv solves each small
-    matrix by LU on its own: 3-4x slower on 18000 matrices of 15 x 15)."""
-    n = chol.shape[-1]
-    lt = np.ascontiguousarray(np.moveaxis(chol.reshape(-1, n, n), 0, -1))  # (n, n, K)
-    x = np.zeros_like(lt)
-    inv_diag = 1.0 / np.diagonal(lt, axis1=0, axis2=1).T  # (n, K)
+# The stacked factorizations below keep the stack on the last axis, (n, n, K): every step is
+# one vectorized operation over all K matrices. numpy's own per-matrix LAPACK calls were
+# slower on 18000 matrices of 15 x 15 (its inv 3-4x; cholesky + inv + product 2x).
+
+
+def _cholesky_t(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lower Cholesky factors of (n, n, K) stacked matrices and their squared pivots d
+    (n, K); d <= 0 marks a matrix that is not positive definite (its factor is then
+    meaningless)."""
+    n = a.shape[0]
+    chol = np.zeros_like(a)
+    d = np.empty(a.shape[1:])
+    for j in range(n):
+        row = chol[j, :j]
+        d[j] = a[j, j] - np.einsum("mk,mk->k", row, row)
+        chol[j, j] = np.sqrt(np.maximum(d[j], np.finfo(np.float64).tiny))
+        if j + 1 < n:
+            below = a[j + 1:, j] - np.einsum("imk,mk->ik", chol[j + 1:, :j], row)
+            chol[j + 1:, j] = below / chol[j, j]
+    return chol, d
+
+
+def _tril_inverse_t(chol: np.ndarray) -> np.ndarray:
+    """Inverses X of (n, n, K) stacked lower triangular L, by forward substitution."""
+    n = chol.shape[0]
+    x = np.zeros_like(chol)
+    inv_diag = 1.0 / np.diagonal(chol, axis1=0, axis2=1).T  # (n, K)
     for r in range(n):
         # Row r of L X = I: L[r, r] X[r, j] + sum_{m < r} L[r, m] X[m, j] = delta_rj.
         x[r, r] = inv_diag[r]
         if r:
-            x[r, :r] = -np.einsum("mk,mjk->jk", lt[r, :r], x[:r, :r]) * inv_diag[r]
-    return np.ascontiguousarray(np.moveaxis(x, -1, 0)).reshape(chol.shape)
+            x[r, :r] = -np.einsum("mk,mjk->jk", chol[r, :r], x[:r, :r]) * inv_diag[r]
+    return x
 
 
-def _cholesky_inverse(chol: np.ndarray) -> np.ndarray:
-    """inv(L L^T) from the lower Cholesky factors L, exactly symmetric."""
-    l_inv = _tril_inverse(chol)
-    inv = np.swapaxes(l_inv, -1, -2) @ l_inv
-    return 0.5 * (inv + np.swapaxes(inv, -1, -2))
+def _gram_t(x: np.ndarray) -> np.ndarray:
+    """X^T X of (n, n, K) stacked lower triangular X, exactly symmetric (the lower
+    triangle is computed, the upper one copied from it)."""
+    out = np.empty_like(x)
+    for i in range(x.shape[0]):
+        # (X^T X)[i, j] = sum_{m >= i} X[m, i] X[m, j] for j <= i (X[m, i] = 0 for m < i).
+        out[i, :i + 1] = np.einsum("mk,mjk->jk", x[i:, i], x[i:, :i + 1])
+        out[:i, i] = out[i, :i]
+    return out
+
+
+def _spd_inverse_and_pivots(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """inv(B) of stacked (..., n, n) symmetric matrices through their Cholesky factors
+    (the lower triangle is read), and the squared pivots (..., n): all > 0 when B is
+    positive definite; the inverse of a matrix with a pivot <= 0 is meaningless."""
+    shape, n = b.shape, b.shape[-1]
+    bt = np.ascontiguousarray(np.moveaxis(b.reshape(-1, n, n), 0, -1))
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        chol, d = _cholesky_t(bt)
+        inv = _gram_t(_tril_inverse_t(chol))
+    return np.ascontiguousarray(np.moveaxis(inv, -1, 0)).reshape(shape), d.T.reshape(shape[:-1])
 
 
 def spd_inverse(a: np.ndarray) -> np.ndarray:
@@ -63,14 +98,10 @@ def spd_inverse(a: np.ndarray) -> np.ndarray:
     not positive definite.
     """
     b, outer = _jacobi(np.asarray(a, dtype=np.float64))
-    return _cholesky_inverse(np.linalg.cholesky(b)) * outer
-
-
-def _cholesky_or_none(r: np.ndarray) -> np.ndarray | None:
-    try:
-        return np.linalg.cholesky(r)
-    except np.linalg.LinAlgError:
-        return None
+    inv, d = _spd_inverse_and_pivots(b)
+    if not np.all(d > 0.0):
+        raise np.linalg.LinAlgError("matrix is not positive definite")
+    return inv * outer
 
 
 def information_from_covariance(P, eig_floor: float = EIG_FLOOR) -> np.ndarray:
@@ -87,22 +118,9 @@ def information_from_covariance(P, eig_floor: float = EIG_FLOOR) -> np.ndarray:
     r, outer = _jacobi(P)
     n = r.shape[-1]
     flat = r.reshape(-1, n, n)
-    chol = _cholesky_or_none(flat)
-    if chol is None:  # numpy refuses the whole stack: find the matrices that fail
-        ok = np.zeros(len(flat), dtype=bool)
-        chol = np.zeros_like(flat)
-        for i, m in enumerate(flat):
-            c = _cholesky_or_none(m)
-            if c is not None:
-                ok[i], chol[i] = True, c
-    else:
-        ok = np.ones(len(flat), dtype=bool)
-    pivots = np.diagonal(chol, axis1=-2, axis2=-1)
+    inv, d = _spd_inverse_and_pivots(flat)
     # Pivots bound the smallest eigenvalue from above; well above the floor, Cholesky is exact.
-    ok &= np.all(pivots**2 > 10.0 * eig_floor, axis=-1)
-    inv = np.empty_like(flat)
-    if ok.any():
-        inv[ok] = _cholesky_inverse(chol[ok])
+    ok = np.all(d > 10.0 * eig_floor, axis=-1)
     if not ok.all():
         w, v = np.linalg.eigh(flat[~ok])
         w = np.maximum(w, eig_floor * w.max(axis=-1, keepdims=True))
