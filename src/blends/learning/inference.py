@@ -37,6 +37,8 @@ from blends.navigation.state import NE, NE_GNSS_ERROR
 
 # One window per forward: its attention scores (heads x T^2) stay in cache (measured 0.8 s
 # per hour of flight and member, against 1.4 s with 16 windows at a time), and no padding.
+# Query rows per softmax block: its scores (heads x block x T) stay in the core's cache.
+QUERY_BLOCK = 64
 LAYER_NORM_EPS = 1e-5  # torch's default, in nn.TransformerEncoderLayer and nn.LayerNorm
 HEADS = ("head_sf", "head_sb", "head_c")
 
@@ -216,17 +218,25 @@ class NetForward:
     def attention(self, x: np.ndarray, prefix: str) -> np.ndarray:
         w = self.w
         b, t, d = x.shape
-        hd = d // self.num_heads
+        heads = self.num_heads
+        hd = d // heads
         qkv = _linear(x, w[prefix + "in_proj_weight"], w[prefix + "in_proj_bias"])
-        qkv = qkv.reshape(b, t, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
-        q, k, v = (np.ascontiguousarray(a) for a in qkv)  # (B, H, T, hd) each
-        q *= np.float32(1.0 / math.sqrt(hd))
-        scores = q @ np.swapaxes(k, -1, -2)  # (B, H, T, T)
-        # Softmax in place: the scores are the largest array of the forward.
-        np.subtract(scores, scores.max(axis=-1, keepdims=True), out=scores)
-        np.exp(scores, out=scores)
-        scores *= 1.0 / scores.sum(axis=-1, keepdims=True)
-        out = (scores @ v).transpose(0, 2, 1, 3).reshape(b, t, d)
+        qkv = qkv.reshape(b, t, 3, heads, hd).transpose(2, 0, 3, 1, 4)  # (3, B, H, T, hd)
+        # softmax(z) with exp(z) = 2^(z log2 e): numpy's exp2 is twice as fast as its exp,
+        # and log2 e goes into the scale of q.
+        q = qkv[0] * np.float32(math.log2(math.e) / math.sqrt(hd))
+        k_t = np.ascontiguousarray(np.swapaxes(qkv[1], -1, -2))  # (B, H, hd, T)
+        # v with a column of ones: the product with the weights also gives their row sums.
+        v1 = np.ones((b, heads, t, hd + 1), dtype=np.float32)
+        v1[..., :hd] = qkv[2]
+        out = np.empty((b, heads, t, hd), dtype=np.float32)
+        for i in range(0, t, QUERY_BLOCK):
+            scores = q[:, :, i:i + QUERY_BLOCK] @ k_t  # (B, H, block, T), in cache
+            np.subtract(scores, scores.max(axis=-1, keepdims=True), out=scores)
+            np.exp2(scores, out=scores)
+            weighted = scores @ v1
+            out[:, :, i:i + QUERY_BLOCK] = weighted[..., :hd] / weighted[..., hd:]
+        out = out.transpose(0, 2, 1, 3).reshape(b, t, d)
         return _linear(out, w[prefix + "out_proj.weight"], w[prefix + "out_proj.bias"])
 
     def __call__(self, u: np.ndarray, t_rel: np.ndarray) -> np.ndarray:
