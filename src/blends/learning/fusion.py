@@ -43,7 +43,7 @@ def _cholesky_t(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     (n, K); d <= 0 marks a matrix that is not positive definite (its factor is then
     meaningless)."""
     n = a.shape[0]
-    chol = np.zeros_like(a)
+    chol = np.empty_like(a)  # its upper triangle is never written nor read
     d = np.empty(a.shape[1:])
     for j in range(n):
         row = chol[j, :j]
