@@ -14,13 +14,15 @@ tested equal); the information matrices are data and come from here in both case
 
 Every symmetric positive definite inverse goes through a Jacobi-scaled Cholesky
 (``A = S B S`` with S = sqrt(diag A), B of unit diagonal), which keeps matrices whose
-entries span 1e-10..1e12 (metres next to rad/s, or a diffuse P_b) accurate.
+entries span 1e-10..1e12 (metres next to rad/s, or a diffuse P_b) accurate; a compiled
+kernel of the navigation core does it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from blends.navigation.smoother_kernels import spd_inverse_stack
 from blends.navigation.state import boxplus
 
 EIG_FLOOR = 1e-12  # relative eigenvalue floor for the correlation matrix of a covariance
@@ -33,75 +35,27 @@ def _jacobi(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a * outer, outer
 
 
-# The stacked factorizations below keep the stack on the last axis, (n, n, K): every step is
-# one vectorized operation over all K matrices. numpy's own per-matrix LAPACK calls were
-# slower on 18000 matrices of 15 x 15 (its inv 3-4x; cholesky + inv + product 2x).
-
-
-def _cholesky_t(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Lower Cholesky factors of (n, n, K) stacked matrices and their squared pivots d
-    (n, K); d <= 0 marks a matrix that is not positive definite (its factor is then
-    meaningless)."""
-    n = a.shape[0]
-    chol = np.empty_like(a)  # its upper triangle is never written nor read
-    d = np.empty(a.shape[1:])
-    for j in range(n):
-        row = chol[j, :j]
-        d[j] = a[j, j] - np.einsum("mk,mk->k", row, row)
-        chol[j, j] = np.sqrt(np.maximum(d[j], np.finfo(np.float64).tiny))
-        if j + 1 < n:
-            below = a[j + 1:, j] - np.einsum("imk,mk->ik", chol[j + 1:, :j], row)
-            chol[j + 1:, j] = below / chol[j, j]
-    return chol, d
-
-
-def _tril_inverse_t(chol: np.ndarray) -> np.ndarray:
-    """Inverses X of (n, n, K) stacked lower triangular L, by forward substitution."""
-    n = chol.shape[0]
-    x = np.zeros_like(chol)
-    inv_diag = 1.0 / np.diagonal(chol, axis1=0, axis2=1).T  # (n, K)
-    for r in range(n):
-        # Row r of L X = I: L[r, r] X[r, j] + sum_{m < r} L[r, m] X[m, j] = delta_rj.
-        x[r, r] = inv_diag[r]
-        if r:
-            x[r, :r] = -np.einsum("mk,mjk->jk", chol[r, :r], x[:r, :r]) * inv_diag[r]
-    return x
-
-
-def _gram_t(x: np.ndarray) -> np.ndarray:
-    """X^T X of (n, n, K) stacked lower triangular X, exactly symmetric (the lower
-    triangle is computed, the upper one copied from it)."""
-    out = np.empty_like(x)
-    for i in range(x.shape[0]):
-        # (X^T X)[i, j] = sum_{m >= i} X[m, i] X[m, j] for j <= i (X[m, i] = 0 for m < i).
-        out[i, :i + 1] = np.einsum("mk,mjk->jk", x[i:, i], x[i:, :i + 1])
-        out[:i, i] = out[i, :i]
-    return out
-
-
-def _spd_inverse_and_pivots(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """inv(B) of stacked (..., n, n) symmetric matrices through their Cholesky factors
-    (the lower triangle is read), and the squared pivots (..., n): all > 0 when B is
-    positive definite; the inverse of a matrix with a pivot <= 0 is meaningless."""
-    shape, n = b.shape, b.shape[-1]
-    bt = np.ascontiguousarray(np.moveaxis(b.reshape(-1, n, n), 0, -1))
-    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        chol, d = _cholesky_t(bt)
-        inv = _gram_t(_tril_inverse_t(chol))
-    return np.ascontiguousarray(np.moveaxis(inv, -1, 0)).reshape(shape), d.T.reshape(shape[:-1])
+def _spd_inverse_and_pivots(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """inv(A) of stacked (..., n, n) symmetric matrices (Jacobi-scaled Cholesky, see
+    :func:`~blends.navigation.smoother_kernels.spd_inverse_stack`) and the squared pivots
+    (..., n) of the scaled matrices: all > 0 when A is positive definite, else 0 and the
+    inverse meaningless. A compiled loop: numpy's per-matrix LAPACK calls, or its
+    operations vectorized over the stack, took 4-10x longer on 18000 matrices of 15 x 15."""
+    shape, n = a.shape, a.shape[-1]
+    flat = np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, n, n))
+    inv = np.zeros_like(flat)
+    pivots = np.empty(flat.shape[:2])
+    spd_inverse_stack(flat, inv, pivots)
+    return inv.reshape(shape), pivots.reshape(shape[:-1])
 
 
 def spd_inverse(a: np.ndarray) -> np.ndarray:
-    """Inverse of stacked symmetric positive definite matrices.
-
-    Only the lower triangle is read. Raises ``numpy.linalg.LinAlgError`` if a matrix is
-    not positive definite.
-    """
-    b, outer = _jacobi(np.asarray(a, dtype=np.float64))
-    inv, d = _spd_inverse_and_pivots(b)
+    """Inverse of stacked symmetric positive definite matrices. Raises
+    ``numpy.linalg.LinAlgError`` if a matrix is not positive definite."""
+    inv, d = _spd_inverse_and_pivots(a)
     if not np.all(d > 0.0):
         raise np.linalg.LinAlgError("matrix is not positive definite")
-    return inv * outer
+    return inv
 
 
 def information_from_covariance(P, eig_floor: float = EIG_FLOOR) -> np.ndarray:
@@ -114,19 +68,17 @@ def information_from_covariance(P, eig_floor: float = EIG_FLOOR) -> np.ndarray:
     gives a bounded information instead of a failure.
     """
     P = np.asarray(P, dtype=np.float64)
-    P = 0.5 * (P + np.swapaxes(P, -1, -2))
-    r, outer = _jacobi(P)
-    n = r.shape[-1]
-    flat = r.reshape(-1, n, n)
-    inv, d = _spd_inverse_and_pivots(flat)
+    inv, d = _spd_inverse_and_pivots(P)  # reads sym(P)
     # Pivots bound the smallest eigenvalue from above; well above the floor, Cholesky is exact.
     ok = np.all(d > 10.0 * eig_floor, axis=-1)
     if not ok.all():
-        w, v = np.linalg.eigh(flat[~ok])
+        bad = P[~ok]
+        r, outer = _jacobi(0.5 * (bad + np.swapaxes(bad, -1, -2)))
+        w, v = np.linalg.eigh(r)
         w = np.maximum(w, eig_floor * w.max(axis=-1, keepdims=True))
-        bad = (v / w[..., None, :]) @ np.swapaxes(v, -1, -2)
-        inv[~ok] = 0.5 * (bad + np.swapaxes(bad, -1, -2))
-    return inv.reshape(r.shape) * outer
+        floored = (v / w[..., None, :]) @ np.swapaxes(v, -1, -2)
+        inv[~ok] = 0.5 * (floored + np.swapaxes(floored, -1, -2)) * outer
+    return inv
 
 
 def pad_states(a: np.ndarray, n: int) -> np.ndarray:

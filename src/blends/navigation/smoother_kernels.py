@@ -96,6 +96,48 @@ def _spd_inverse_from_chol(chol, linv, out):
             out[j, i] = s
 
 
+@kernel(signatures=("f8:3, f8:3, f8:2 -> i8",))
+def spd_inverse_stack(a, out, pivots):
+    """inv(A_k) of stacked (K, n, n) symmetric matrices into ``out``, by the Cholesky
+    factor of the Jacobi-scaled B = S A S (S = diag(A)^-1/2, so B has a unit diagonal and
+    entries spanning 1e-10..1e12, metres beside rad/s or a diffuse P_b, stay accurate).
+    ``pivots`` (K, n): B's squared pivots, which bound its smallest eigenvalue from above.
+    A matrix that is not finite and positive definite gets pivots 0 and no inverse;
+    returns how many there were."""
+    n = a.shape[1]
+    b = np.empty((n, n))
+    chol = np.empty((n, n))
+    linv = np.empty((n, n))
+    b_inv = np.empty((n, n))
+    scale = np.empty(n)
+    failed = 0
+    for k in range(a.shape[0]):
+        ok = True
+        for i in range(n):
+            d = a[k, i, i]
+            if not (d > 0.0 and np.isfinite(d)):
+                ok = False
+                break
+            scale[i] = 1.0 / np.sqrt(d)
+        if ok:
+            for i in range(n):
+                for j in range(n):
+                    b[i, j] = a[k, i, j] * (scale[i] * scale[j])
+            ok = cholesky_lower(b, chol)
+        if not ok:
+            failed += 1
+            for j in range(n):
+                pivots[k, j] = 0.0
+            continue
+        for j in range(n):
+            pivots[k, j] = chol[j, j] * chol[j, j]
+        _spd_inverse_from_chol(chol, linv, b_inv)
+        for i in range(n):
+            for j in range(n):
+                out[k, i, j] = b_inv[i, j] * (scale[i] * scale[j])
+    return failed
+
+
 @kernel(signatures=("f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:1 -> (f8:2, f8:3, i8, i8)",))
 def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info):
     """Two-filter fusion per epoch, covariance-form backward records (see smoothers.tfs).
