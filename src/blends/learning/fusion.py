@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from blends.navigation.smoother_kernels import spd_inverse_stack
+from blends.navigation.smoother_kernels import fusion_stack, spd_inverse_stack
 from blends.navigation.state import boxplus
 
 EIG_FLOOR = 1e-12  # relative eigenvalue floor for the correlation matrix of a covariance
@@ -101,22 +101,28 @@ def blends_fusion(dx_f, I_f, dx_b, I_b, s_f, s_b, c, info_add=None, vec_add=None
     (the GNSS error's shared prior, or the learned offset in its place, see
     :func:`blends.learning.offset.gnss_error_terms`).
     """
-    dx_f, dx_b = np.asarray(dx_f, dtype=np.float64), np.asarray(dx_b, dtype=np.float64)
+    dx_f, dx_b, I_f, I_b = (np.asarray(a, dtype=np.float64) for a in (dx_f, dx_b, I_f, I_b))
     n = dx_f.shape[-1]
     s_f, s_b, c = (pad_states(a, n) for a in (s_f, s_b, c))
-    e_f, e_b = np.exp(-s_f), np.exp(-s_b)
-    it_f = I_f * (e_f[..., :, None] * e_f[..., None, :])
-    it_b = I_b * (e_b[..., :, None] * e_b[..., None, :])
-    info = it_f + it_b
-    rhs = it_f @ dx_f[..., None] + it_b @ dx_b[..., None]
-    if info_add is not None:
-        diag = np.broadcast_to(np.asarray(info_add, dtype=np.float64), info.shape[:-1])
-        idx = np.arange(n)
-        info[..., idx, idx] += diag
-        rhs = rhs + np.asarray(vec_add, dtype=np.float64)[..., None]
-    P_s = spd_inverse(info)
-    dx_s = (P_s @ rhs)[..., 0] + c
-    return dx_s, P_s
+    info_add = np.zeros(n) if info_add is None else np.asarray(info_add, dtype=np.float64)
+    vec_add = np.zeros(n) if vec_add is None else np.asarray(vec_add, dtype=np.float64)
+    batch = np.broadcast_shapes(*(a.shape[:-1] for a in (dx_f, dx_b, s_f, s_b, c, info_add,
+                                                          vec_add)),
+                                *(a.shape[:-2] for a in (I_f, I_b)))
+    shape = batch + (n,)
+
+    def flat(x, *tail):  # the stack as (K, *tail), contiguous, broadcast first
+        return np.ascontiguousarray(np.broadcast_to(x, batch + tail).reshape((-1,) + tail))
+
+    dx_s = np.empty((int(np.prod(shape[:-1])), n))
+    P_s = np.empty(dx_s.shape + (n,))
+    failed = fusion_stack(flat(dx_f, n), flat(I_f, n, n), flat(dx_b, n), flat(I_b, n, n),
+                          flat(np.exp(-s_f), n), flat(np.exp(-s_b), n), flat(c, n),
+                          flat(info_add, n), flat(vec_add, n), dx_s, P_s)
+    if failed:
+        raise np.linalg.LinAlgError(f"fused information not positive definite at {failed} "
+                                    "epochs")
+    return dx_s.reshape(shape), P_s.reshape(shape + (n,))
 
 
 def to_state(x_ref: np.ndarray, dx_s: np.ndarray) -> np.ndarray:

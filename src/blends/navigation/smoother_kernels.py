@@ -96,45 +96,86 @@ def _spd_inverse_from_chol(chol, linv, out):
             out[j, i] = s
 
 
+@kernel
+def _spd_inverse_scaled(a, out, pivots, work, scale):
+    """inv(a) into ``out`` by the Cholesky factor of the Jacobi-scaled B = S a S
+    (S = diag(a)^-1/2, so B has a unit diagonal and entries spanning 1e-10..1e12, metres
+    beside rad/s or a diffuse P_b, stay accurate); ``pivots`` (n,): B's squared pivots,
+    which bound its smallest eigenvalue from above. False, with pivots 0 and no inverse,
+    when a is not finite and positive definite. ``work``: (4, n, n) scratch."""
+    n = a.shape[0]
+    b, chol, linv, b_inv = work[0], work[1], work[2], work[3]
+    ok = True
+    for i in range(n):
+        d = a[i, i]
+        if not (d > 0.0 and np.isfinite(d)):
+            ok = False
+            break
+        scale[i] = 1.0 / np.sqrt(d)
+    if ok:
+        for i in range(n):
+            for j in range(n):
+                b[i, j] = a[i, j] * (scale[i] * scale[j])
+        ok = cholesky_lower(b, chol)
+    if not ok:
+        for j in range(n):
+            pivots[j] = 0.0
+        return False
+    for j in range(n):
+        pivots[j] = chol[j, j] * chol[j, j]
+    _spd_inverse_from_chol(chol, linv, b_inv)
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = b_inv[i, j] * (scale[i] * scale[j])
+    return True
+
+
 @kernel(signatures=("f8:3, f8:3, f8:2 -> i8",))
 def spd_inverse_stack(a, out, pivots):
-    """inv(A_k) of stacked (K, n, n) symmetric matrices into ``out``, by the Cholesky
-    factor of the Jacobi-scaled B = S A S (S = diag(A)^-1/2, so B has a unit diagonal and
-    entries spanning 1e-10..1e12, metres beside rad/s or a diffuse P_b, stay accurate).
-    ``pivots`` (K, n): B's squared pivots, which bound its smallest eigenvalue from above.
-    A matrix that is not finite and positive definite gets pivots 0 and no inverse;
-    returns how many there were."""
+    """inv(A_k) of stacked (K, n, n) symmetric matrices into ``out`` and their scaled
+    squared pivots (K, n) (:func:`_spd_inverse_scaled`); returns how many were not
+    positive definite (pivots 0, no inverse)."""
     n = a.shape[1]
-    b = np.empty((n, n))
-    chol = np.empty((n, n))
-    linv = np.empty((n, n))
-    b_inv = np.empty((n, n))
+    work = np.empty((4, n, n))
     scale = np.empty(n)
     failed = 0
     for k in range(a.shape[0]):
-        ok = True
-        for i in range(n):
-            d = a[k, i, i]
-            if not (d > 0.0 and np.isfinite(d)):
-                ok = False
-                break
-            scale[i] = 1.0 / np.sqrt(d)
-        if ok:
-            for i in range(n):
-                for j in range(n):
-                    b[i, j] = a[k, i, j] * (scale[i] * scale[j])
-            ok = cholesky_lower(b, chol)
-        if not ok:
+        if not _spd_inverse_scaled(a[k], out[k], pivots[k], work, scale):
             failed += 1
-            for j in range(n):
-                pivots[k, j] = 0.0
-            continue
-        for j in range(n):
-            pivots[k, j] = chol[j, j] * chol[j, j]
-        _spd_inverse_from_chol(chol, linv, b_inv)
+    return failed
+
+
+@kernel(signatures=("f8:2, f8:3, f8:2, f8:3, f8:2, f8:2, f8:2, f8:2, f8:2, f8:2, f8:3 -> i8",))
+def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_s):
+    """BLENDS's fusion per epoch k (see blends.learning.fusion.blends_fusion), with
+    E = diag(e): I = E_f I_f E_f + E_b I_b E_b + diag(info_add), P_s = inv(I),
+    dx_s = P_s (E_f I_f E_f dx_f + E_b I_b E_b dx_b + vec_add) + c. Returns how many
+    epochs' I was not positive definite (their P_s and dx_s are not written)."""
+    n = dx_f.shape[1]
+    info = np.empty((n, n))
+    rhs = np.empty(n)
+    work = np.empty((4, n, n))
+    scale = np.empty(n)
+    pivots = np.empty(n)
+    failed = 0
+    for k in range(dx_f.shape[0]):
         for i in range(n):
+            r = vec_add[k, i]
             for j in range(n):
-                out[k, i, j] = b_inv[i, j] * (scale[i] * scale[j])
+                a_f = I_f[k, i, j] * (e_f[k, i] * e_f[k, j])
+                a_b = I_b[k, i, j] * (e_b[k, i] * e_b[k, j])
+                info[i, j] = a_f + a_b
+                r += a_f * dx_f[k, j] + a_b * dx_b[k, j]
+            info[i, i] += info_add[k, i]
+            rhs[i] = r
+        if not _spd_inverse_scaled(info, P_s[k], pivots, work, scale):
+            failed += 1
+            continue
+        for i in range(n):
+            v = c[k, i]
+            for j in range(n):
+                v += P_s[k, i, j] * rhs[j]
+            dx_s[k, i] = v
     return failed
 
 
