@@ -21,9 +21,10 @@ set to 1):
   /proc/self/clear_refs; ru_maxrss where that is unavailable) in a worker that holds the
   flight and every stage's output, as the pipeline does. "stage" is the peak growth
   during that stage over the memory held before it; "process" is the process peak.
-* compile: first call of every stage in a fresh process with an empty NUMBA_CACHE_DIR
-  (cold compile) and again in a second fresh process on that cache (cached load), each
-  minus the warm call time.
+* compile: first call of every stage in a fresh process with an empty cache folder
+  (XDG_CACHE_HOME: the ahead-of-time build of blends.kernels, or numba's JIT compile with
+  BLENDS_KERNELS=jit set by the caller) and again in a second fresh process on that cache
+  (the cached load), each minus the warm call time.
 """
 
 from __future__ import annotations
@@ -362,7 +363,7 @@ def report(info, compiled, numpy_twin, memory, compile_cold, compile_cached, arg
       f"code) {m['held_after_chain_mb']:.0f}; process peak {m['process_peak_mb']:.0f}")
     w("")
     w("compile (first call minus warm call, 60 s slice, fresh processes)")
-    for label, c in (("cold, empty NUMBA_CACHE_DIR", compile_cold),
+    for label, c in (("cold, empty cache folder", compile_cold),
                      ("cached, second process", compile_cached)):
         parts = {s: c["first"][s] - c["second"][s] for s in STAGES}
         w(f"  {label:<28} total {sum(parts.values()):6.2f} s  ("
@@ -407,10 +408,10 @@ def main() -> None:
         print(f"simulating a {args.duration:.0f} s flight ...", file=sys.stderr)
         info = make_flight(args.duration, args.seed, Path(args.flight))
         print("compile: cold and cached ...", file=sys.stderr)
-        cache = Path(tmp) / "numba_cache"
+        cache = Path(tmp) / "kernel_cache"
         cache.mkdir()
-        cold = run_worker("compile", args, {"NUMBA_CACHE_DIR": str(cache)})
-        cached = run_worker("compile", args, {"NUMBA_CACHE_DIR": str(cache)})
+        cold = run_worker("compile", args, {"XDG_CACHE_HOME": str(cache)})
+        cached = run_worker("compile", args, {"XDG_CACHE_HOME": str(cache)})
         print("compiled timings ...", file=sys.stderr)
         compiled = run_worker("compiled", args)
         print("memory ...", file=sys.stderr)

@@ -43,7 +43,7 @@ def _spd_inverse_and_pivots(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     operations vectorized over the stack, took 4-10x longer on 18000 matrices of 15 x 15."""
     shape, n = a.shape, a.shape[-1]
     flat = np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, n, n))
-    inv = np.zeros_like(flat)
+    inv = np.empty_like(flat)  # a failed matrix's is replaced or refused by the caller
     pivots = np.empty(flat.shape[:2])
     spd_inverse_stack(flat, inv, pivots)
     return inv.reshape(shape), pivots.reshape(shape[:-1])
