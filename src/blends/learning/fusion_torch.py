@@ -32,15 +32,8 @@ def spd_inverse(a: torch.Tensor) -> torch.Tensor:
 
 def blends_fusion(dx_f, I_f, dx_b, I_b, s_f, s_b, c, info_add=None, vec_add=None
                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """BLENDS fusion from information matrices; returns (dx_s, P~_s), float64.
-
-    Shapes (..., n) for dx_f, dx_b and (..., n, n) for I_f, I_b; s_f, s_b, c (..., m) with
-    m <= n act on the first m states (the 15 navigation states; the GNSS error states
-    past them are neither scaled nor corrected). ``info_add`` (..., n) and ``vec_add``
-    (..., n): a diagonal information and an information vector added to the fused ones
-    (the GNSS error's shared prior, or the learned offset in its place, see
-    :func:`blends.learning.offset.gnss_error_terms`).
-    """
+    """:func:`blends.learning.fusion.blends_fusion` in torch, differentiable for training
+    (same arguments, shapes and meaning); returns (dx_s, P~_s), float64 tensors."""
     dx_f, I_f, dx_b, I_b = _as_t(dx_f), _as_t(I_f), _as_t(dx_b), _as_t(I_b)
     s_f, s_b, c = (_pad(_as_t(a), dx_f.shape[-1]) for a in (s_f, s_b, c))
     e_f = torch.exp(-s_f)
