@@ -39,6 +39,14 @@ q = rng.normal(size=(20, 4))
 out["midpoints"] = chain_midpoints(q / np.linalg.norm(q, axis=1, keepdims=True))
 out["gm"] = gauss_markov(np.arange(100) * 0.1, 1.0, 5.0, np.random.default_rng(1))
 out["csv"] = np.frombuffer(_format_rows(np.arange(5) * 0.1, rng.normal(size=(5, 15))), np.uint8)
+# the BLENDS fusion as training and inference call it: broadcast (read-only) inputs
+from blends.learning.fusion import blends_fusion, information_from_covariance
+P = fwd.records.P_post[:, :15, :15]
+info = information_from_covariance(P)
+zeros = np.zeros((P.shape[0], 15))
+dx_s, P_s = blends_fusion(zeros + 0.1, info, zeros, info[::-1], zeros, np.full(15, 0.1), zeros,
+                          np.ones(15), np.zeros(15))
+out |= {"fusion_info": info, "fusion_dx": dx_s, "fusion_P": P_s}
 # numba is imported only where the JIT served a call
 out["numba_imported"] = np.array("numba" in sys.modules)
 np.savez(sys.argv[1], **out)

@@ -130,7 +130,8 @@ def _spd_inverse_scaled(a, out, pivots, work, scale):
     return True
 
 
-@kernel(signatures=("f8:3, f8:3, f8:2 -> i8",))
+# Inputs read-only ("r"): the callers pass broadcast views, which numpy makes read-only.
+@kernel(signatures=("f8:3r, f8:3, f8:2 -> i8",))
 def spd_inverse_stack(a, out, pivots):
     """inv(A_k) of stacked (K, n, n) symmetric matrices into ``out`` and their scaled
     squared pivots (K, n) (:func:`_spd_inverse_scaled`); returns how many were not
@@ -145,7 +146,8 @@ def spd_inverse_stack(a, out, pivots):
     return failed
 
 
-@kernel(signatures=("f8:2, f8:3, f8:2, f8:3, f8:2, f8:2, f8:2, f8:2, f8:2, f8:2, f8:3 -> i8",))
+@kernel(signatures=(
+    "f8:2r, f8:3r, f8:2r, f8:3r, f8:2r, f8:2r, f8:2r, f8:2r, f8:2r, f8:2, f8:3 -> i8",))
 def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_s):
     """BLENDS's fusion per epoch k (see blends.learning.fusion.blends_fusion), with
     E = diag(e): I = E_f I_f E_f + E_b I_b E_b + diag(info_add), P_s = inv(I),
