@@ -191,3 +191,21 @@ def test_checkpoint_score_without_gain_keeps_the_base():
     # A gain in one zone paid for by a larger loss in the other does not win either: each
     # zone counts alike, whatever its number of validation epochs.
     assert checkpoint_score(_zones([2.4, 18.0], [8.0, 2.0]), BASE, 1.0)[0] > 0.0
+
+
+def test_batch_order_does_not_follow_the_string_hash_seed():
+    """The same seed must give the same batches in every process: iterating a set of
+    flight names follows PYTHONHASHSEED, which differs per process (two trainings of the
+    same campaign and seed diverged from epoch 1)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\n"
+            "from blends.learning.training import batch_order\n"
+            "names = [f'mars_{i % 7}' for i in range(40)]\n"
+            "print(batch_order(names, np.random.default_rng(3)).tolist())\n")
+    orders = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             check=True, env=dict(os.environ, PYTHONHASHSEED=str(h))
+                             ).stdout for h in (0, 1, 2, 3)}
+    assert len(orders) == 1

@@ -236,7 +236,7 @@ def batch_order(flights: Sequence[str], rng: np.random.Generator) -> np.ndarray:
     batch mixes flights (and zones) instead of repeating one flight's outages."""
     flights = list(flights)
     rank = np.zeros(len(flights))
-    for name in set(flights):
+    for name in dict.fromkeys(flights):  # first-seen order: a set's follows PYTHONHASHSEED
         idx = [i for i, f in enumerate(flights) if f == name]
         rank[idx] = rng.permutation(len(idx))
     return np.lexsort((rng.random(len(flights)), rank))
