@@ -75,7 +75,6 @@ class Signature:
         args, sep, ret = text.partition("->")
         if not sep:
             raise ValueError(f"kernel signature {text!r}: expected 'ARGS -> RESULT'")
-        self.text = text
         self.args = [_parse(a) for a in args.split(",") if a.strip()]
         ret = ret.strip()
         if ret.startswith("("):

@@ -39,8 +39,8 @@ def _spd_inverse_and_pivots(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """inv(A) of stacked (..., n, n) symmetric matrices (Jacobi-scaled Cholesky, see
     :func:`~blends.navigation.smoother_kernels.spd_inverse_stack`) and the squared pivots
     (..., n) of the scaled matrices: all > 0 when A is positive definite, else 0 and the
-    inverse meaningless. A compiled loop: numpy's per-matrix LAPACK calls, or its
-    operations vectorized over the stack, took 4-10x longer on 18000 matrices of 15 x 15."""
+    inverse meaningless. A compiled loop: numpy's operations vectorized over the stack
+    took 2.5-4x longer on 18000 matrices of 15 x 15 (0.59 s against 0.15-0.24 s)."""
     shape, n = a.shape, a.shape[-1]
     flat = np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, n, n))
     inv = np.empty_like(flat)  # a failed matrix's is replaced or refused by the caller
