@@ -82,7 +82,16 @@ def chi2_ppf(probability, dof) -> np.ndarray:
         raise ValueError(f"probability must lie in [0, 1], got {probability}")
     # Callers ask for a few distinct quantiles many times over (a band per window).
     pairs, inverse = np.unique(np.stack([p.ravel(), k.ravel()]), axis=1, return_inverse=True)
-    return _ppf(pairs[0], pairs[1].astype(np.int64))[inverse.ravel()].reshape(p.shape)
+    quantiles = _ppf_cached(tuple(pairs[0].tolist()), tuple(pairs[1].astype(np.int64).tolist()))
+    return quantiles[inverse.ravel()].reshape(p.shape)
+
+
+@functools.lru_cache(maxsize=64)
+def _ppf_cached(p: tuple[float, ...], k: tuple[int, ...]) -> np.ndarray:
+    """:func:`_ppf` remembered: a command asks for the same bands once per method and per
+    window (an epoch count times 3 degrees of freedom: tens of thousands of terms each).
+    Callers only index the result, so the cached array is never handed out."""
+    return _ppf(np.array(p, dtype=float), np.array(k, dtype=np.int64))
 
 
 def _ppf(p: np.ndarray, k: np.ndarray) -> np.ndarray:

@@ -220,12 +220,23 @@ def _bad_cell(body: bytes, names: tuple[str, ...], first_line: int, rel: str, pa
     return None
 
 
-def _column(chunks) -> np.ndarray:
-    """A null-free float64 arrow column as numpy, read from its buffers (Array.to_numpy
-    would import pandas, a second's start-up)."""
-    parts = [np.frombuffer(c.buffers()[1], dtype=np.float64, count=len(c), offset=c.offset * 8)
-             for c in chunks]
-    return np.concatenate(parts) if len(parts) != 1 else parts[0]
+def _fill_column(out: np.ndarray, chunks) -> None:
+    """Copy a null-free float64 arrow column into ``out``, read from its buffers
+    (Array.to_numpy would import pandas, a second's start-up)."""
+    start = 0
+    for c in chunks:
+        out[start:start + len(c)] = np.frombuffer(c.buffers()[1], dtype=np.float64,
+                                                  count=len(c), offset=c.offset * 8)
+        start += len(c)
+
+
+def _one_cpu() -> bool:
+    """True when this process may run on one CPU only (taskset, a batch worker's
+    affinity): then arrow's reader threads only take turns, about 20 % slower."""
+    try:
+        return len(os.sched_getaffinity(0)) <= 1
+    except AttributeError:  # no affinity on this platform
+        return (os.cpu_count() or 1) <= 1
 
 
 def _fast_values(body, ncol: int) -> np.ndarray | None:
@@ -239,7 +250,7 @@ def _fast_values(body, ncol: int) -> np.ndarray | None:
     try:
         table = pacsv.read_csv(
             pa.py_buffer(body),
-            read_options=pacsv.ReadOptions(column_names=names),
+            read_options=pacsv.ReadOptions(column_names=names, use_threads=not _one_cpu()),
             # Blank lines kept: one is a row of one column, so a failure, as it must be.
             parse_options=pacsv.ParseOptions(quote_char=False, escape_char=False,
                                              ignore_empty_lines=False),
@@ -250,9 +261,10 @@ def _fast_values(body, ncol: int) -> np.ndarray | None:
         return None
     if any(c.null_count for c in table.columns):
         return None
-    values = np.empty((table.num_rows, ncol))
+    # Column-major: each column is filled and later read (Table.col) contiguously.
+    values = np.empty((table.num_rows, ncol), order="F")
     for k, col in enumerate(table.columns):
-        values[:, k] = _column(col.chunks)
+        _fill_column(values[:, k], col.chunks)
     if not np.isfinite(values).all():
         return None
     return values
@@ -638,6 +650,13 @@ def _load_rtk(root: Path, policy: str, max_fix_gap_s: float, t_shift: float, rep
     return _fixes(table, t, var, status)
 
 
+def _quat_norm(table: _Table) -> np.ndarray:
+    """The norm of each row's (q_w, q_x, q_y, q_z), summed in the order of
+    np.linalg.norm(q, axis=1) (the same bits), from the columns without stacking them."""
+    w, x, y, z = (table.col(f"q_{a}") for a in "wxyz")
+    return np.sqrt(((w * w + x * x) + y * y) + z * z)
+
+
 def _load_truth(root: Path, policy: str, max_fix_gap_s: float, report: dict):
     for spec in (GT80_SPEC, GT8_SPEC):
         if (root / spec.rel).exists():
@@ -648,8 +667,7 @@ def _load_truth(root: Path, policy: str, max_fix_gap_s: float, report: dict):
     table = _read_logged(root, spec, report)
     if len(table) == 0:
         return None  # header only: the run has no truth
-    q = np.column_stack([table.col(f"q_{a}") for a in "wxyz"])
-    norm = np.linalg.norm(q, axis=1)
+    norm = _quat_norm(table)
     bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-3)
     if bad.size:
         i = int(bad[0])
@@ -658,9 +676,12 @@ def _load_truth(root: Path, policy: str, max_fix_gap_s: float, report: dict):
     table, t = check_times(table, table.col("t").copy(), policy, report)
     report["truth_source"] = spec.rel
     report["gaps"][spec.rel] = gaps(table, t, max_fix_gap_s)
-    q = np.column_stack([table.col(f"q_{a}") for a in "wxyz"])
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q_nb = quat_multiply(quat_multiply(_Q_ENU2NED, q), _Q_FLU2FRD)
+    # Column-major operands: quat_multiply reads them by component, twice as fast.
+    q = np.empty((len(table), 4), order="F")
+    for k, a in enumerate("wxyz"):
+        q[:, k] = table.col(f"q_{a}")
+    q /= _quat_norm(table)[:, None]
+    q_nb = quat_multiply(np.asfortranarray(quat_multiply(_Q_ENU2NED, q)), _Q_FLU2FRD)
     # rotm2quat may flip the sign between rows; keep q continuous (same rotation),
     # starting in the q_w >= 0 hemisphere.
     if q_nb[0, 0] < 0.0:

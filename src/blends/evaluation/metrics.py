@@ -281,8 +281,10 @@ def covariance_trace(P: np.ndarray, block: str = "position") -> np.ndarray:
 
 def pci(P_ref: np.ndarray, P: np.ndarray, block: str = "position") -> np.ndarray:
     """Percent covariance improvement ``100 (Tr P_ref - Tr P) / Tr P_ref`` per epoch."""
-    tr_ref = covariance_trace(P_ref, block)
-    tr = covariance_trace(P, block)
+    return _pci_of_traces(covariance_trace(P_ref, block), covariance_trace(P, block))
+
+
+def _pci_of_traces(tr_ref: np.ndarray, tr: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(tr_ref > 0, 100.0 * (tr_ref - tr) / tr_ref, np.nan)
 
@@ -306,8 +308,10 @@ def pci_series(reference: Trajectory, trajectory: Trajectory) -> tuple[np.ndarra
     pos = np.full(trajectory.t.shape, np.nan)
     full = np.full(trajectory.t.shape, np.nan)
     m = idx >= 0
-    pos[m] = pci(reference.P[idx[m]], trajectory.P[m], "position")
-    full[m] = pci(reference.P[idx[m]], trajectory.P[m], "full")
+    # The traces of every epoch, then picked: not the (K, 15, 15) matrices of the picks.
+    for out, block in ((pos, "position"), (full, "full")):
+        out[m] = _pci_of_traces(covariance_trace(reference.P, block)[idx[m]],
+                                covariance_trace(trajectory.P, block)[m])
     return pos, full
 
 
