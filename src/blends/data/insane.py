@@ -44,6 +44,7 @@ import codecs
 import dataclasses
 import json
 import math
+import mmap
 import os
 import re
 from pathlib import Path
@@ -166,6 +167,25 @@ def _read_bytes(path: Path, rel: str) -> bytes:
     except OSError as err:
         raise InsaneFormatError(rel, f"expected a readable file, got {err.strerror or err}",
                                 path=path) from None
+
+
+def _table_bytes(path: Path, rel: str) -> bytes | mmap.mmap:
+    """A CSV's bytes: the file mapped, not copied, when it is plain (no BOM, no leading
+    whitespace, no carriage return, a newline at the end), as the writer makes them; else
+    a copy the reader may edit. The mapping lives as long as the object (and its views)."""
+    try:
+        with open(path, "rb") as fh:
+            mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    except ValueError:  # an empty file cannot be mapped
+        return b""
+    except FileNotFoundError:
+        return _read_bytes(path, rel)  # the missing file's message
+    except OSError:
+        return _read_bytes(path, rel)  # not mappable (a pipe, some file systems): read it
+    if (mapped[:1].isspace() or mapped[:len(codecs.BOM_UTF8)] == codecs.BOM_UTF8
+            or mapped[-1:] != b"\n" or mapped.find(b"\r") >= 0):
+        return mapped[:]
+    return mapped
 
 
 def _is_number(token: bytes) -> bool:
@@ -317,13 +337,13 @@ def _read_table(root: Path, spec: _Spec, warnings: list[str] | None = None) -> _
     dropped and a warning naming the file and line is appended to ``warnings``.
     """
     path = root / spec.rel
-    raw = _read_bytes(path, spec.rel)
-    if raw.startswith(codecs.BOM_UTF8):
+    raw = _table_bytes(path, spec.rel)  # a mapping is plain: the edits below skip it
+    if raw[:len(codecs.BOM_UTF8)] == codecs.BOM_UTF8:
         raw = raw[len(codecs.BOM_UTF8):]
-    if not raw or raw.isspace():
+    if not raw or (raw[:1].isspace() and raw.isspace()):
         raise InsaneFormatError(spec.rel, f"expected '{spec.official_header()}' and data rows, "
                                 "got an empty file", line=1, path=path)
-    if not raw.endswith(b"\n"):
+    if raw[-1:] != b"\n":
         # The writer ends every row with a newline; a missing one means a cut-off file.
         cut_line = raw.count(b"\n") + 1
         if cut_line == 1:
@@ -333,9 +353,9 @@ def _read_table(root: Path, spec: _Spec, warnings: list[str] | None = None) -> _
         if warnings is not None:
             warnings.append(f"{spec.rel}, line {cut_line}: the last line was cut off (no "
                             "newline at the end of the file); dropped it")
-    if b"\r" in raw:
+    if raw.find(b"\r") >= 0:
         raw = raw.replace(b"\r\n", b"\n")
-    end = raw.index(b"\n")
+    end = raw.find(b"\n")
     first = raw[:end]
     if _is_number(first.split(b",", 1)[0].strip()):
         # Headerless (ground_truth/*_data*.csv): the first line is data and is kept.
