@@ -33,3 +33,14 @@ def test_broadcasting_edges_and_bad_input():
         chi2_sf(1.0, 0)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         chi2_ppf(1.5, 3)
+
+
+def test_remembered_quantiles_are_the_computed_ones_and_never_shared():
+    from blends.chisquare import _ppf
+
+    first = chi2_ppf([0.025, 0.975], 27000)
+    expected = _ppf(np.array([0.025, 0.975]), np.array([27000, 27000]))
+    np.testing.assert_array_equal(first, expected)
+    first[:] = -1.0  # a caller editing its result must not edit the next caller's
+    np.testing.assert_array_equal(chi2_ppf([0.025, 0.975], 27000), expected)
+    np.testing.assert_array_equal(chi2_ppf([0.975, 0.025], 27000), expected[::-1])

@@ -277,6 +277,54 @@ def test_crlf_spaces_and_trailing_blank_lines_are_accepted(insane_run, flight):
     np.testing.assert_array_equal(f.imu.gyro, flight.imu.gyro)
 
 
+def test_plain_files_are_mapped_and_the_others_read_alike_from_a_copy(insane_run, flight):
+    import mmap
+
+    path = sensors_of(insane_run) / "px4_imu.csv"
+    plain = path.read_bytes()
+    assert isinstance(insane._table_bytes(path, "px4_imu.csv"), mmap.mmap)
+    for text in (b"\xef\xbb\xbf" + plain, plain.replace(b"\n", b"\r\n"), b"  " + plain,
+                 plain + b"0.5,1"):  # BOM, CRLF, leading blanks, a cut-off last line
+        path.write_bytes(text)
+        assert isinstance(insane._table_bytes(path, "px4_imu.csv"), bytes)
+        np.testing.assert_array_equal(load_insane(insane_run).imu.accel, flight.imu.accel)
+
+
+@pytest.mark.parametrize("crlf", [False, True])
+@pytest.mark.parametrize("cell", ["nan", "1.5x", ""])
+def test_a_bad_cell_is_named_on_the_mapped_and_the_copied_path(insane_run, crlf, cell):
+    path = sensors_of(insane_run) / "px4_imu.csv"
+    lines = path.read_text().splitlines()
+    fields = lines[39].split(",")
+    fields[4] = cell
+    lines[39] = ",".join(fields)
+    path.write_bytes((("\r\n" if crlf else "\n").join(lines) + ("\r\n" if crlf else "\n"))
+                     .encode())
+    with pytest.raises(InsaneFormatError) as info:
+        load_insane(insane_run)
+    err = info.value
+    assert (err.file, err.line, err.column) == ("px4_imu.csv", 40, lines[0].split(", ")[4])
+    assert ("a finite number" if cell == "nan" else "a number") in err.message
+
+
+def test_truth_quaternion_norm_has_the_bits_of_numpy_norm():
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(1000, 4)) * rng.uniform(1e-3, 1e3, (1000, 1))
+    q[0] = [-0.0, 0.0, 1e-160, 1.0]
+    table = insane._Table("t.csv", None, tuple(f"q_{a}" for a in "wxyz"), np.asfortranarray(q),
+                          np.arange(1000), 2)
+    np.testing.assert_array_equal(insane._quat_norm(table), np.linalg.norm(q, axis=1))
+
+
+def test_reader_threads_only_with_more_than_one_cpu(monkeypatch):
+    if not hasattr(insane.os, "sched_getaffinity"):
+        pytest.skip("no CPU affinity on this platform")
+    monkeypatch.setattr(insane.os, "sched_getaffinity", lambda pid: {0})
+    assert insane._one_cpu()
+    monkeypatch.setattr(insane.os, "sched_getaffinity", lambda pid: {0, 1})
+    assert not insane._one_cpu()
+
+
 # ----------------------------------------------------------------------------- timestamps
 
 

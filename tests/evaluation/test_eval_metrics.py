@@ -304,6 +304,24 @@ def test_pci_series_matches_epochs_and_summaries():
     assert res["same_epochs"] is False
 
 
+def test_pci_series_equals_pci_of_the_matched_covariances():
+    rng = np.random.default_rng(7)
+    t = T0 + np.arange(0.0, 20.0, 0.2)
+    ref = offset_trajectory("ekf", t, [0, 0, 0])
+    other = offset_trajectory("tfs", np.r_[t[:50], t[50:] + 0.05], [0, 0, 0])  # 50 unmatched
+    for tr in (ref, other):
+        a = rng.normal(size=(tr.t.size, 15, 15))
+        tr.P[:] = a @ np.swapaxes(a, 1, 2)
+    ref.P[3] = 0.0  # a zero reference trace gives NaN, as pci does
+    pos, full = M.pci_series(ref, other)
+    idx = M.match_epochs(ref.t, other.t)
+    m = idx >= 0
+    assert np.count_nonzero(~m) == 50 and np.isnan(pos[~m]).all() and np.isnan(full[~m]).all()
+    np.testing.assert_array_equal(pos[m], M.pci(ref.P[idx[m]], other.P[m], "position"))
+    np.testing.assert_array_equal(full[m], M.pci(ref.P[idx[m]], other.P[m], "full"))
+    assert np.isnan(pos[3]) and np.isfinite(pos[m][4:]).all()
+
+
 def test_no_reference_gives_no_pci_or_improvement():
     flight = make_flight(duration=30.0)
     t = T0 + np.arange(0.0, 30.0, 0.2)

@@ -353,7 +353,7 @@ def _read_table(root: Path, spec: _Spec, warnings: list[str] | None = None) -> _
         if warnings is not None:
             warnings.append(f"{spec.rel}, line {cut_line}: the last line was cut off (no "
                             "newline at the end of the file); dropped it")
-    if raw.find(b"\r") >= 0:
+    if not isinstance(raw, mmap.mmap) and raw.find(b"\r") >= 0:  # a mapping has none
         raw = raw.replace(b"\r\n", b"\n")
     end = raw.find(b"\n")
     first = raw[:end]
