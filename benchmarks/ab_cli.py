@@ -6,8 +6,8 @@
 Each checkout is a folder with its own ``.venv`` (``python3 -m venv
 --system-site-packages .venv && .venv/bin/pip install --no-deps -e .``). The command
 (default ``filter``) runs on RUN in a fresh process on one core (``taskset -c 0`` where
-available, BLAS, OpenMP and numba threads 1), first once per checkout unmeasured (numba
-cache warm), then ``--repeats`` times alternating A and B, so that a machine whose speed
+available, BLAS, OpenMP and numba threads 1, Python's bytecode cache on), first once per
+checkout unmeasured (numba cache and .pyc files warm), then ``--repeats`` times alternating A and B, so that a machine whose speed
 drifts affects both alike. Prints the median wall and CPU (user + system) seconds of each.
 """
 
@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench_cli import THREADS, _one_core
+from bench_cli import _one_core, timing_env
 
 
 def timed_run(checkout: Path, args: list[str]) -> tuple[float, float]:
@@ -32,7 +32,7 @@ def timed_run(checkout: Path, args: list[str]) -> tuple[float, float]:
     start = time.perf_counter()
     subprocess.run(_one_core() + [str(checkout / ".venv" / "bin" / "python"), "-c",
                                   "from blends.cli import main; main()", *args],
-                   env={**os.environ, **THREADS}, check=True, capture_output=True)
+                   env=timing_env(), check=True, capture_output=True)
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)

@@ -44,6 +44,17 @@ from pathlib import Path
 
 THREADS = {v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                             "NUMBA_NUM_THREADS")}
+
+
+def timing_env(extra: dict | None = None) -> dict:
+    """The environment of a timed process: one thread each, and Python's bytecode cache
+    on. An installed package has its .pyc files (pip compiles them); under
+    PYTHONDONTWRITEBYTECODE an editable checkout would compile every module from source
+    in every process instead, some 0.3-0.7 s that no user pays. The first, unmeasured
+    run of a command writes them."""
+    env = {**os.environ, **THREADS, **(extra or {})}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
 TARGETS = {("filter", 1800.0): 1000.0, ("filter", 3600.0): 1500.0,
            ("smooth", 1800.0): 500.0, ("smooth", 3600.0): 500.0}
 
@@ -85,7 +96,7 @@ KERNELS = {"BLENDS_KERNELS": "auto"}  # set by --kernels
 
 def _env(cache_dir: Path | None) -> dict:
     """One thread; the given cache folder, or (None) the package's own kernel caches."""
-    env = {**os.environ, **THREADS, **KERNELS}
+    env = timing_env(KERNELS)
     env.pop("NUMBA_CACHE_DIR", None)
     return env if cache_dir is None else {**env, "XDG_CACHE_HOME": str(cache_dir)}
 
