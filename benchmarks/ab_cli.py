@@ -7,8 +7,9 @@ Each checkout is a folder with its own ``.venv`` (``python3 -m venv
 --system-site-packages .venv && .venv/bin/pip install --no-deps -e .``). The command
 (default ``filter``) runs on RUN in a fresh process on one core (``taskset -c 0`` where
 available, BLAS, OpenMP and numba threads 1, Python's bytecode cache on), first once per
-checkout unmeasured (numba cache and .pyc files warm), then ``--repeats`` times alternating A and B, so that a machine whose speed
-drifts affects both alike. Prints the median wall and CPU (user + system) seconds of each.
+checkout unmeasured (numba cache and .pyc files warm), then ``--repeats`` times
+alternating A and B, so that a machine whose speed drifts affects both alike. Prints the
+median wall and CPU (user + system) seconds of each.
 """
 
 from __future__ import annotations
