@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -320,6 +321,22 @@ def test_pci_series_equals_pci_of_the_matched_covariances():
     np.testing.assert_array_equal(pos[m], M.pci(ref.P[idx[m]], other.P[m], "position"))
     np.testing.assert_array_equal(full[m], M.pci(ref.P[idx[m]], other.P[m], "full"))
     assert np.isnan(pos[3]) and np.isfinite(pos[m][4:]).all()
+
+
+def test_methods_sharing_epochs_are_scored_as_each_alone():
+    flight = make_flight(duration=30.0)
+    t = T0 + np.arange(0.0, 30.0, 0.2)
+    trs = {"ekf": offset_trajectory("ekf", t, [1, 0, 0]),
+           "tfs": offset_trajectory("tfs", t, [0, 2, 0]),
+           "odd": offset_trajectory("odd", t[:-1] + 0.1, [0, 0, 3])}
+    together = M.compute_series(flight, trs)
+    for name, tr in trs.items():
+        alone = M.method_series(flight, tr, trs["ekf"])
+        for field, value in dataclasses.asdict(alone).items():
+            if isinstance(value, np.ndarray):
+                np.testing.assert_array_equal(getattr(together[name], field), value, field)
+            else:
+                assert getattr(together[name], field) == value, field
 
 
 def test_no_reference_gives_no_pci_or_improvement():
