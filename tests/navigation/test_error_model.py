@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from motion import fix_jacobian_fd, synthesize
 
-from blends.navigation.engine import run_kernel
+from blends.navigation.engine import run_records
 from blends.navigation.error_model import discretize, error_dynamics
 from blends.navigation.measurements import GnssPosition
 from blends.navigation.mechanization import integrate
@@ -19,12 +19,12 @@ def _linear_transition(x0, t, gyro, accel, epochs, cov_rate_hz):
     idx = np.searchsorted(t, epochs)
     node_epoch[idx] = np.arange(epochs.size)
     k = epochs.size
-    out = run_kernel(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
-                     np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15),
-                     np.eye(15) * 1e-12, np.zeros(3), np.array([0.0, 0.0, 0.0, HUGE_TAU, 0.0,
-                                                                HUGE_TAU]),
-                     1e9, 1.0 / cov_rate_hz, np.full(15, np.inf),
-                     np.zeros((t.size, 2)), np.inf, np.ones(4))
+    out = run_records(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
+                      np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15),
+                      np.eye(15) * 1e-12, np.zeros(3), np.array([0.0, 0.0, 0.0, HUGE_TAU, 0.0,
+                                                                 HUGE_TAU]),
+                      1e9, 1.0 / cov_rate_hz, np.full(15, np.inf),
+                      np.zeros((t.size, 2)), np.inf, np.ones(4))
     phi_total = np.eye(15)
     for phi in out[6]:
         phi_total = phi @ phi_total
@@ -66,12 +66,12 @@ def test_covariance_at_lower_rate_agrees_with_per_sample():
     def run(rate):
         node_epoch = np.full(t.size, -1)
         node_epoch[np.searchsorted(t, epochs)] = np.arange(k)
-        return run_kernel(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
-                          np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15),
-                          np.diag(np.r_[[1.0] * 3, [0.1] * 3, [1e-3] * 3, [1e-3] * 3,
-                                        [1e-7] * 3]),
-                          np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf),
-                          np.zeros((t.size, 2)), np.inf, np.ones(4))[2]
+        return run_records(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
+                           np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15),
+                           np.diag(np.r_[[1.0] * 3, [0.1] * 3, [1e-3] * 3, [1e-3] * 3,
+                                         [1e-7] * 3]),
+                           np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf),
+                           np.zeros((t.size, 2)), np.inf, np.ones(4))[2]
 
     per_sample = run(1000.0)
     low_rate = run(25.0)

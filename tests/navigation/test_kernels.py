@@ -19,7 +19,7 @@ from twin_scenario import noisy_chain
 
 from blends.config import FilterConfig
 from blends.navigation import rotation, smoothers
-from blends.navigation.engine import joseph_update, joseph_update_into, run_kernel
+from blends.navigation.engine import joseph_update, joseph_update_into, run_records
 from blends.navigation.error_model import (
     compose_into,
     congruence_into,
@@ -122,10 +122,10 @@ def _kernel_priors(t, gyro, accel, x0, epochs, rate):
     k = epochs.size
     noise = np.array([2.4e-4, 3e-3, 2e-3, 300.0, 1e-4, 300.0])
     P0 = np.diag(np.r_[[1.0] * 3, [0.1] * 3, [1e-3] * 3, [1e-3] * 3, [1e-7] * 3])
-    return run_kernel(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
-                      np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15), P0,
-                      np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf),
-                      np.zeros((t.size, 2)), np.inf, np.ones(4))
+    return run_records(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
+                       np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15), P0,
+                       np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf),
+                       np.zeros((t.size, 2)), np.inf, np.ones(4))
 
 
 def test_default_and_record_rate_covariance_agree_with_per_sample():
@@ -167,9 +167,11 @@ def _record_arrays(fwd, bwd):
 
 
 def _run_kernels(arrays):
-    x_t, P_t, status_t, _ = tfs_kernel(*(arrays[k] for k in TFS_ARGS))
-    x_r, P_r, status_r, _ = rtss_kernel(*(arrays[k] for k in RTSS_ARGS),
-                                        size_token(arrays["f_P_post"].shape[-1]))
+    x_t, P_t = (np.empty_like(arrays[k]) for k in ("f_x_post", "f_P_post"))
+    x_r, P_r = (np.empty_like(arrays[k]) for k in ("f_x_post", "f_P_post"))
+    status_t, _ = tfs_kernel(*(arrays[k] for k in TFS_ARGS), x_t, P_t)
+    status_r, _ = rtss_kernel(*(arrays[k] for k in RTSS_ARGS),
+                              size_token(arrays["f_P_post"].shape[-1]), x_r, P_r)
     assert status_t == 0 and status_r == 0
     return {"tfs_x": x_t, "tfs_P": P_t, "rtss_x": x_r, "rtss_P": P_r}
 

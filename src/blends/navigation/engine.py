@@ -262,15 +262,44 @@ def _feedback(x, dx, P, feedback_sigma, x_out):
         dx[j] = dx[j] * (1.0 - fb[j])
 
 
+# The record fields, in the order run_kernel takes them (see FilterRecords).
+RECORD_FIELDS = ("x_prior", "dx_prior", "P_prior", "x_post", "dx_post", "P_post", "Phi", "Qd",
+                 "correction", "innovation", "S", "rejected")
+
+
+def run_records(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, fix_h,
+                fix_var, x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma,
+                extra_noise, reset_after, gnss_error) -> tuple:
+    """:func:`run_kernel` on record arrays allocated here: returns them in RECORD_FIELDS
+    order, then ``stop_k``. Records the loop does not reach stay NaN (zero corrections,
+    not rejected).
+
+    numpy allocates them, not the kernel: numpy maps large arrays on transparent huge
+    pages, numba's allocator does not, and the page faults of a fresh 4 kB-paged record
+    set (70 MB for 30 minutes) cost a pass more than its stores.
+    """
+    K, nx, ne = int(n_epochs), np.shape(x0)[0], np.shape(P0)[0]
+    records = tuple(np.full(shape, np.nan) for shape in (
+        (K, nx), (K, ne), (K, ne, ne), (K, nx), (K, ne), (K, ne, ne), (K, ne, ne),
+        (K, ne, ne))) + (np.zeros((K, ne)), np.full((K, 3), np.nan),
+                         np.full((K, 3, 3), np.nan), np.zeros(K, dtype=bool))
+    stop_k = run_kernel(t, gyro, accel, node_epoch, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
+                        x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma, extra_noise,
+                        reset_after, gnss_error, *records)
+    return records + (stop_k,)
+
+
 @kernel(signatures=(
-    "f8:1, f8:2, f8:2, i8:1, i8, b1:1, f8:1, f8:1, f8:1, f8:2, f8:1, f8:1, f8:2, f8:1, f8:1,"
-    " f8, f8, f8:1, f8:2, f8, f8:1"
-    " -> (f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:3, f8:3, f8:2, f8:2, f8:3, b1:1, i8)",))
-def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
+    "f8:1, f8:2, f8:2, i8:1, b1:1, f8:1, f8:1, f8:1, f8:2, f8:1, f8:1, f8:2, f8:1, f8:1,"
+    " f8, f8, f8:1, f8:2, f8, f8:1,"
+    " f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:3, f8:3, f8:2, f8:2, f8:3, b1:1 -> i8",))
+def run_kernel(t, gyro, accel, node_epoch, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
                x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma, extra_noise,
-               reset_after, gnss_error):
-    """Run the filter over the timeline; returns the record arrays (see FilterRecords)
-    and ``stop_k``.
+               reset_after, gnss_error, x_prior, dx_prior, P_prior, x_post, dx_post, P_post,
+               Phi, Qd, correction, innovation, S_out, rejected):
+    """Run the filter over the timeline, writing the records (see FilterRecords and
+    :func:`run_records`, which allocates them) of every epoch it reaches; returns
+    ``stop_k``.
 
     noise = (arw, vrw, sigma_ba_gm, tau_ba, sigma_bg_gm, tau_bg) in SI;
     n = P0.shape[0] error states: the 15 navigation states, or 18 with the GNSS position
@@ -292,22 +321,7 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
     equals the interval-by-interval propagation in exact arithmetic and costs one
     congruence per record instead of one per interval.
     """
-    K = n_epochs
     ne = P0.shape[0]
-    nx = x0.size
-    x_prior = np.full((K, nx), np.nan)
-    dx_prior = np.full((K, ne), np.nan)
-    P_prior = np.full((K, ne, ne), np.nan)
-    x_post = np.full((K, nx), np.nan)
-    dx_post = np.full((K, ne), np.nan)
-    P_post = np.full((K, ne, ne), np.nan)
-    Phi = np.full((K, ne, ne), np.nan)
-    Qd = np.full((K, ne, ne), np.nan)
-    correction = np.zeros((K, ne))
-    innovation = np.full((K, 3), np.nan)
-    S_out = np.full((K, 3, 3), np.nan)
-    rejected = np.zeros(K, dtype=np.bool_)
-
     x = x0.copy()
     dx = dx0.copy()
     P = 0.5 * (P0 + P0.T)  # bit-identical for the symmetric P0 callers pass
@@ -443,5 +457,4 @@ def run_kernel(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, f
         x_post[k] = x
         dx_post[k] = dx
         P_post[k] = P
-    return (x_prior, dx_prior, P_prior, x_post, dx_post, P_post, Phi, Qd, correction,
-            innovation, S_out, rejected, stop_k)
+    return stop_k

@@ -30,7 +30,7 @@ from blends.navigation.alignment import (
     leave_time,
     rest_end,
 )
-from blends.navigation.engine import run_kernel
+from blends.navigation.engine import RECORD_FIELDS, run_records
 from blends.navigation.noise import (
     NoiseModelChoice,
     choose_noise_model,
@@ -236,18 +236,16 @@ def run_pass(imu: ImuData, fixes: PreparedFixes, epochs: np.ndarray, x0: np.ndar
         cols[name] = arr
     var = np.ones((k, 3))
     var[fix_idx[valid]] = fixes.var_ned[valid]
-    out = run_kernel(t, gyro, accel, node_epoch, k, fix_ok, cols["lat"], cols["lon"],
-                     cols["alt"], var, np.asarray(x0, dtype=float),
-                     np.zeros(n_error) if dx0 is None else np.asarray(dx0, dtype=float),
-                     np.asarray(P0, dtype=float), np.asarray(config.lever_arm_m, dtype=float),
-                     _noise_vector(config), config.gating_threshold if gate is None else gate,
-                     1.0 / config.covariance_rate_hz,
-                     feedback_sigmas(config, 1 if t_to > t_from else -1, n_error),
-                     bridge_noise(imu, t, config), float(reset_after_s),
-                     gnss_error.kernel_parameters(config))
-    names = ("x_prior", "dx_prior", "P_prior", "x_post", "dx_post", "P_post", "Phi", "Qd",
-             "correction", "innovation", "S", "rejected")
-    arrays = dict(zip(names, out[:-1], strict=True))
+    out = run_records(t, gyro, accel, node_epoch, k, fix_ok, cols["lat"], cols["lon"],
+                      cols["alt"], var, np.asarray(x0, dtype=float),
+                      np.zeros(n_error) if dx0 is None else np.asarray(dx0, dtype=float),
+                      np.asarray(P0, dtype=float), np.asarray(config.lever_arm_m, dtype=float),
+                      _noise_vector(config), config.gating_threshold if gate is None else gate,
+                      1.0 / config.covariance_rate_hz,
+                      feedback_sigmas(config, 1 if t_to > t_from else -1, n_error),
+                      bridge_noise(imu, t, config), float(reset_after_s),
+                      gnss_error.kernel_parameters(config))
+    arrays = dict(zip(RECORD_FIELDS, out[:-1], strict=True))
     return FilterRecords(t=epochs.copy(), has_fix=fix_ok, direction=1 if t_to > t_from else -1,
                          **arrays), int(out[-1])
 

@@ -181,22 +181,21 @@ def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_s
     return failed
 
 
-@kernel(signatures=("f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:1 -> (f8:2, f8:3, i8, i8)",))
-def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info):
+@kernel(signatures=("f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:1, f8:2, f8:3 -> (i8, i8)",))
+def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info, x_s, P_s):
     """Two-filter fusion per epoch, covariance-form backward records (see smoothers.tfs).
 
     dx_b = boxminus(x_b, x_ref) + dx_b_carried; I_f = inv(P_f), I_b = inv(P_b) by their
     Cholesky factors; P_s = inv(I_f + I_b - I_0); dx_s = P_s (I_f dx_f + I_b dx_b - I_0 m_0);
     x_s = boxplus(x_ref, dx_s). I_0 = diag(prior_info) is the information of the
     zero-mean prior on tail states that both filters carry (m_0 = -x_ref's tail: the prior
-    mean about x_ref); prior_info is zero on the navigation states. Returns (x_s, P_s,
-    status, epoch) with status 0 (ok) or 1/2/3 when P_f / P_b / the fused information is
+    mean about x_ref); prior_info is zero on the navigation states. Writes x_s and P_s
+    (allocated by the caller: see engine.run_records) up to the epoch that fails; returns
+    (status, epoch) with status 0 (ok) or 1/2/3 when P_f / P_b / the fused information is
     not positive definite at ``epoch``.
     """
     n_ep = x_ref.shape[0]
     n = P_f.shape[1]
-    x_s = np.empty((n_ep, x_ref.shape[1]))
-    P_s = np.empty((n_ep, n, n))
     chol = np.zeros((n, n))
     linv = np.zeros((n, n))
     info_f = np.zeros((n, n))
@@ -206,11 +205,11 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info):
     dx_s = np.empty(n)
     for k in range(n_ep):
         if not cholesky_lower(P_f[k], chol):
-            return x_s, P_s, 1, k
+            return 1, k
         _spd_inverse_from_chol(chol, linv, info_f)
         cho_solve_vec(chol, dx_f[k], vec)
         if not cholesky_lower(P_b[k], chol):
-            return x_s, P_s, 2, k
+            return 2, k
         _spd_inverse_from_chol(chol, linv, info_s)
         d_b = boxminus1(x_b[k], x_ref[k])
         for j in range(n):
@@ -225,30 +224,28 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info):
             info_s[j, j] -= prior_info[j]
             vec[j] += prior_info[j] * x_ref[k, j + 1]
         if not cholesky_lower(info_s, chol):
-            return x_s, P_s, 3, k
+            return 3, k
         _spd_inverse_from_chol(chol, linv, P_s[k])
         cho_solve_vec(chol, vec, dx_s)
         x_s[k] = boxplus1(x_ref[k], dx_s)
-    return x_s, P_s, 0, -1
+    return 0, -1
 
 
 @kernel(signatures=tuple(  # the 15 navigation states, and 18 with the GNSS error states
-    f"f8:2, f8:2, f8:2, f8:2, f8:3, f8:3, f8:3, i8*{n} -> (f8:2, f8:3, i8, i8)"
+    f"f8:2, f8:2, f8:2, f8:2, f8:3, f8:3, f8:3, i8*{n}, f8:2, f8:3 -> (i8, i8)"
     for n in (NE, NE_GNSS_ERROR)))
-def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size):
+def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size, x_s, P_s):
     """Closed-loop RTS recursion, k = K-2 .. 0 (see smoothers.rtss for the equations).
 
     G_k^T = inv(P-_{k+1}) Phi_{k+1} P+_k by the Cholesky factor of P-_{k+1};
     r = boxminus(x_s,{k+1}, x-_{k+1}) - dx-_{k+1}; x_s,k = boxplus(x+_k, dx+_k + G_k r);
-    P_s,k = sym(P+_k + G_k (P_s,{k+1} - P-_{k+1}) G_k^T). Returns (x_s, P_s, status,
-    epoch): status 1 when P-_{k+1} is not positive definite, epoch = k (index into
-    P_prior[1:], as the numpy path names it). ``size``: :func:`size_token` of the error
-    state dimension (P_post.shape[1]).
+    P_s,k = sym(P+_k + G_k (P_s,{k+1} - P-_{k+1}) G_k^T), written into x_s and P_s
+    (allocated by the caller). Returns (status, epoch): status 1 when P-_{k+1} is not
+    positive definite, epoch = k (index into P_prior[1:], as the numpy path names it).
+    ``size``: :func:`size_token` of the error state dimension (P_post.shape[1]).
     """
     n = len(size)
     n_ep = x_post.shape[0]
-    x_s = np.empty((n_ep, x_post.shape[1]))
-    P_s = np.empty((n_ep, n, n))
     x_s[n_ep - 1] = boxplus1(x_post[n_ep - 1], dx_post[n_ep - 1])
     P_s[n_ep - 1] = P_post[n_ep - 1]
     chol = np.zeros((n, n))
@@ -258,7 +255,7 @@ def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size):
     dx = np.empty(n)
     for k in range(n_ep - 2, -1, -1):
         if not cholesky_lower(P_prior[k + 1], chol):
-            return x_s, P_s, 1, k
+            return 1, k
         phi = Phi[k + 1]
         pp = P_post[k]
         for i in range(n):  # Phi_{k+1} P+_k, skipping Phi's structural zeros
@@ -300,4 +297,4 @@ def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size):
                 w = pp[j, i] + s
                 out[i, j] = 0.5 * (v + w)
                 out[j, i] = out[i, j]
-    return x_s, P_s, 0, -1
+    return 0, -1

@@ -324,10 +324,9 @@ def _tfs_compiled(forward, backward, x_ref, dx_f) -> Trajectory | None:
     copied = False
     floored: set[int] = set()
     while start < n_ep:
-        x_s, P_s, status, k = tfs_kernel(*(a[start:] for a in args), prior_info)
+        status, k = tfs_kernel(*(a[start:] for a in args), prior_info, x_out[start:],
+                               P_out[start:])
         end = n_ep if status == 0 else start + k
-        x_out[start:end] = x_s[:end - start]
-        P_out[start:end] = P_s[:end - start]
         if status == 0:
             break
         if status == 1:
@@ -432,9 +431,11 @@ def rtss(
     if _ins_pair(boxplus, boxminus) and _ins_shapes(np.asarray(forward.x_post), forward.P_post):
         # Compiled recursion with the INS boxplus/boxminus; the numpy loop below is its
         # reference and raises the usual error if a prior covariance is not PD.
-        x_s, P_s, status, _ = rtss_kernel(*(_f64(getattr(forward, name)) for name in (
+        n_ep, n = np.shape(forward.P_post)[:2]
+        x_s, P_s = np.empty((n_ep, np.shape(forward.x_post)[1])), np.empty((n_ep, n, n))
+        status, _ = rtss_kernel(*(_f64(getattr(forward, name)) for name in (
             "x_post", "dx_post", "x_prior", "dx_prior", "P_post", "P_prior", "Phi")),
-            size_token(np.shape(forward.P_post)[-1]))
+            size_token(n), x_s, P_s)
         if status == 0:
             return Trajectory("rtss", np.array(forward.t, dtype=float), x_s, P_s)
     return _rtss_numpy(forward, boxplus, boxminus)
