@@ -70,7 +70,7 @@ def test_members_average_and_spread_enter_p(trained, tmp_path):
     ens = res.ensemble
     # Saved although its criterion is NaN (no validation), and loads back the same.
     assert BlendsEnsemble.load(tmp_path).training["members"][0]["best_val_criterion"] is None
-    dx_m, P_m, _, _, _ = ens.member_outputs(va[0])
+    dx_m, P_mean, _, _, _ = ens.member_outputs(va[0])
     assert dx_m.shape[0] == 2 and not np.allclose(dx_m[0], dx_m[1])
     # Without shrinkage, BLENDS is the members' mean and P holds their spread.
     free = BlendsEnsemble(ens.members, ens.offset, {"feature_score_q": np.inf,
@@ -80,7 +80,7 @@ def test_members_average_and_spread_enter_p(trained, tmp_path):
     assert np.all(full)
     np.testing.assert_allclose(pred.blends[0][full], dx_m.mean(0)[full], atol=1e-9)
     spread = np.var(dx_m[:, full, 0], axis=0, ddof=1)
-    extra = pred.blends[1][full, 0, 0] - P_m.mean(0)[full, 0, 0]
+    extra = pred.blends[1][full, 0, 0] - P_mean[full, 0, 0]
     np.testing.assert_allclose(extra, spread, rtol=1e-6, atol=1e-12)
     assert len(res.members) == 2 and all("history" in m for m in res.members)
 

@@ -20,7 +20,7 @@ import torch
 from blends.config import BlendsConfig, Config, FilterConfig
 from blends.data.simulator import consistent_flight
 from blends.experiment import smooth_flight
-from blends.learning import fusion, fusion_torch
+from blends.learning import fusion, fusion_torch, inference
 from blends.learning.checkpoint import save_checkpoint
 from blends.learning.dataset import synthetic_sample
 from blends.learning.ensemble import BlendsEnsemble
@@ -54,8 +54,13 @@ def torch_model(sample, config, seed=0) -> BlendsModel:
     return model
 
 
+@pytest.mark.parametrize("row_maxima", [False, True], ids=["bounded", "row_maxima"])
 @pytest.mark.parametrize("config", [DEFAULT, OTHER], ids=["default", "other"])
-def test_numpy_forward_equals_torch_forward(config):
+def test_numpy_forward_equals_torch_forward(config, row_maxima, monkeypatch):
+    """Both softmax shifts of the attention: the Cauchy-Schwarz bound (the usual case) and
+    the row maxima, as torch (forced here)."""
+    if row_maxima:
+        monkeypatch.setattr(inference, "SHIFT_MAX_LOG2", 0.0)
     torch.manual_seed(1)
     n_features = 23
     net = BlendsNet(n_features, config).eval()
@@ -73,6 +78,26 @@ def test_numpy_forward_equals_torch_forward(config):
     assert got.dtype == np.float32 and got.shape == (b, t, 3 * NE)
     assert 0.5 < np.abs(want).max() < 20.0  # order 1, heads live
     assert np.abs(got - want).max() < 1e-5
+
+
+def test_sharp_attention_falls_back_to_row_maxima():
+    """Query and key projections x20: score bounds in the hundreds (log2 units), where the
+    bound as shift would underflow whole rows of weights to 0 (NaN outputs)."""
+    torch.manual_seed(1)
+    net = BlendsNet(23, DEFAULT).eval()
+    randomize_heads(net, 2)
+    with torch.no_grad():
+        for layer in net.encoder.layers:
+            layer.self_attn.in_proj_weight[:2 * DEFAULT.d_model] *= 20.0
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(1, 128, 23)).astype(np.float32)
+    t_rel = np.cumsum(rng.uniform(0.1, 0.3, size=(1, 128)), axis=1)
+    with torch.no_grad():
+        want = net(torch.as_tensor(u), torch.as_tensor(t_rel)).numpy()
+    got = NetForward({k: v.numpy() for k, v in net.state_dict().items()}, DEFAULT)(u, t_rel)
+    assert np.isfinite(got).all()
+    # Near one-hot weights pass float32 noise of the scores on at full gain: 1e-4, not 1e-5.
+    assert np.abs(got - want).max() < 1e-4
 
 
 @pytest.mark.parametrize("config", [DEFAULT, OTHER], ids=["default", "other"])

@@ -46,9 +46,9 @@ from blends.learning.checkpoint import (
 )
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import compute_features, window_mean
-from blends.learning.inference import InferenceModel, offset_terms
+from blends.learning.inference import InferenceModel, offset_terms, raw_outputs
 from blends.learning.offset import OffsetCorrector, flight_residuals, residual_quantity
-from blends.navigation.state import DP, NE_GNSS_ERROR
+from blends.navigation.state import DP, NE, NE_GNSS_ERROR
 
 FORMAT = "blends-ensemble"
 FORMAT_VERSION = 1
@@ -86,8 +86,12 @@ def _mixture(dx_a, P_a, dx_b, P_b, w):
     d = dx_a - dx_b
     wc = w[:, None]
     dx = dx_b + wc * d
-    P = (wc[..., None] * P_a + (1.0 - wc[..., None]) * P_b
-         + (w * (1.0 - w))[:, None, None] * d[:, :, None] * d[:, None, :])
+    # w P_a + (1 - w) P_b + w (1 - w) d d^T, in two (K, n, n) arrays, not five.
+    P = np.multiply(P_a, wc[..., None])
+    term = np.multiply(P_b, 1.0 - wc[..., None])
+    P += term
+    np.multiply((w * (1.0 - w))[:, None, None] * d[:, :, None], d[:, None, :], out=term)
+    P += term
     return dx, P
 
 
@@ -143,19 +147,27 @@ class BlendsEnsemble:
 
     def member_outputs(self, sample: BlendsSample
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple, tuple | None]:
-        """(dx (M, K, 15), P (M, K, 15, 15), normalized features (K, F), the TFS (dx, P),
-        tfs+offset (dx, P) or None) of every member; TFS and tfs+offset come from the same
-        information matrices."""
+        """(dx (M, K, 15) of every member, the members' mean P (K, 15, 15), normalized
+        features (K, F), the TFS (dx, P), tfs+offset (dx, P) or None); TFS and tfs+offset
+        come from the same information matrices. The members share the features and the
+        time encoding (:func:`blends.learning.inference.raw_outputs`)."""
         self.check_base(sample)
         feats = compute_features(sample, self.config)
         corr = self._correction(sample)
-        dxs, Ps = [], []
         model = self.members[0]
         prep = model.prepare(sample, feats, corr if self.config.offset_base else None)
-        for m in self.members:
-            dx, P = m.fuse([prep])
-            dxs.append(dx)
-            Ps.append(P)
+        raws = raw_outputs(self.members, [prep])
+        dxs = np.empty((len(self.members), len(sample), NE))
+        P_mean = None
+        for i, (m, raw) in enumerate(zip(self.members, raws, strict=True)):
+            dxs[i], P = m.fuse_raw([prep], raw)
+            if P_mean is None:  # the fusion's own output array: summed into in place
+                P_mean = np.ascontiguousarray(P)
+            else:
+                P_mean += P
+        P_mean /= len(self.members)
+        # The offset is the same for every member: added once, to the mean.
+        dxs, P_mean = model.add_offset([prep], dxs, P_mean)
         tfs = model.base([dataclasses.replace(prep, **offset_terms(sample, None))])
         with_offset = (None if corr is None else
                        [dataclasses.replace(prep, **offset_terms(sample, corr))])
@@ -165,16 +177,15 @@ class BlendsEnsemble:
             offset = model.base(with_offset)
         else:  # the TFS shifted: the same fusion, not a second inverse
             offset = model.add_offset(with_offset, *tfs)
-        return np.stack(dxs), np.stack(Ps), prep.u.astype(np.float64), tfs, offset
+        return dxs, P_mean, prep.u.astype(np.float64), tfs, offset
 
     def predict(self, sample: BlendsSample) -> EnsemblePrediction:
-        dx_m, P_m, u, (dx_t, P_t), offset = self.member_outputs(sample)
+        dx_m, P_e, u, (dx_t, P_t), offset = self.member_outputs(sample)
         dx_e = dx_m.mean(0)
         dev = dx_m - dx_e
         n = dx_m.shape[0]
-        P_e = P_m.mean(0)
         if n > 1:
-            P_e = P_e + np.einsum("mki,mkj->kij", dev, dev) / (n - 1)
+            P_e += np.einsum("mki,mkj->kij", dev, dev) / (n - 1)
         spread = np.sqrt(np.sum(np.var(dx_m[..., DP], axis=0, ddof=1 if n > 1 else 0), -1))
         score = feature_score(u)
         cal = self.calibration
@@ -193,7 +204,9 @@ class BlendsEnsemble:
         if not cal:  # a bare checkpoint: no calibration, the network as trained
             w = np.ones_like(w)
         dx, P = _mixture(dx_e, P_e, *base, w)
-        return EnsemblePrediction((dx, 0.5 * (P + np.swapaxes(P, 1, 2))), offset, w, w_off,
+        P_sym = P + np.swapaxes(P, 1, 2)
+        P_sym *= 0.5
+        return EnsemblePrediction((dx, P_sym), offset, w, w_off,
                                   spread, score)
 
     # ------------------------------------------------------------------ persistence

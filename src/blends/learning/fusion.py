@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from blends.navigation.smoother_kernels import fusion_stack, spd_inverse_stack
+from blends.navigation.smoother_kernels import fusion_stack, size_token, spd_inverse_stack
 from blends.navigation.state import boxplus
 
 EIG_FLOOR = 1e-12  # relative eigenvalue floor for the correlation matrix of a covariance
@@ -40,12 +40,13 @@ def _spd_inverse_and_pivots(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     :func:`~blends.navigation.smoother_kernels.spd_inverse_stack`) and the squared pivots
     (..., n) of the scaled matrices: all > 0 when A is positive definite, else 0 and the
     inverse meaningless. A compiled loop: numpy's operations vectorized over the stack
-    took 2.5-4x longer on 18000 matrices of 15 x 15 (0.59 s against 0.15-0.24 s)."""
+    took 2.5-4x longer on 18000 matrices of 15 x 15 (0.59 s against 0.15-0.24 s, before
+    the kernel's loops got a compile-time length)."""
     shape, n = a.shape, a.shape[-1]
     flat = np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(-1, n, n))
     inv = np.empty_like(flat)  # a failed matrix's is replaced or refused by the caller
     pivots = np.empty(flat.shape[:2])
-    spd_inverse_stack(flat, inv, pivots)
+    spd_inverse_stack(flat, inv, pivots, size_token(n))
     return inv.reshape(shape), pivots.reshape(shape[:-1])
 
 
@@ -118,7 +119,7 @@ def blends_fusion(dx_f, I_f, dx_b, I_b, s_f, s_b, c, info_add=None, vec_add=None
     P_s = np.empty(dx_s.shape + (n,))
     failed = fusion_stack(flat(dx_f, n), flat(I_f, n, n), flat(dx_b, n), flat(I_b, n, n),
                           flat(np.exp(-s_f), n), flat(np.exp(-s_b), n), flat(c, n),
-                          flat(info_add, n), flat(vec_add, n), dx_s, P_s)
+                          flat(info_add, n), flat(vec_add, n), dx_s, P_s, size_token(n))
     if failed:
         raise np.linalg.LinAlgError(f"fused information not positive definite at {failed} "
                                     "epochs")

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -39,6 +40,9 @@ from blends.navigation.state import NE, NE_GNSS_ERROR
 # per hour of flight and member, against 1.4 s with 16 windows at a time), and no padding.
 # Query rows per softmax block: its scores (heads x block x T) stay in the core's cache.
 QUERY_BLOCK = 64
+# Largest row shift (log2 units) of the bounded softmax (NetForward.attention): the row's
+# largest term 2^(z - c) >= 2^-2c stays a normal float32 (>= 2^-126) with room to spare.
+SHIFT_MAX_LOG2 = 60.0
 LAYER_NORM_EPS = 1e-5  # torch's default, in nn.TransformerEncoderLayer and nn.LayerNorm
 HEADS = ("head_sf", "head_sb", "head_c")
 
@@ -187,28 +191,51 @@ def _linear(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
     return y.reshape(x.shape[:-1] + (weight.shape[0],))
 
 
-def _layer_norm(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    xc = x - x.mean(axis=-1, keepdims=True)
-    var = np.mean(np.square(xc), axis=-1, keepdims=True)
-    xc /= np.sqrt(var + np.float32(LAYER_NORM_EPS))
-    xc *= weight
-    xc += bias
+def _standardize(x: np.ndarray) -> np.ndarray:
+    """Layer norm without its affine part (folded into the next linear, see NetForward):
+    (x - mean) / sqrt(var + eps) over the last axis, the means as products with a vector
+    of 1/d (one BLAS call each, not numpy's reductions)."""
+    mean_weights = np.full(x.shape[-1], 1.0 / x.shape[-1], dtype=np.float32)
+    xc = x - (x @ mean_weights)[..., None]
+    var = np.square(xc) @ mean_weights
+    var += np.float32(LAYER_NORM_EPS)
+    xc *= (1.0 / np.sqrt(var))[..., None]
     return xc
+
+
+def _fold_norm(norm_weight, norm_bias, weight, bias) -> tuple[np.ndarray, np.ndarray]:
+    """W (g * x + b_n) + b as W' x + b': W' = W diag(g), b' = W b_n + b (float64, then
+    float32 as the weights)."""
+    w = np.asarray(weight, dtype=np.float64)
+    return ((w * np.asarray(norm_weight, dtype=np.float64)).astype(np.float32),
+            (w @ np.asarray(norm_bias, dtype=np.float64) + bias).astype(np.float32))
 
 
 class NetForward:
     """``BlendsNet.forward`` in eval mode without padding, numpy: u (B, T, F) float32,
-    t_rel (B, T) [s] float64 -> (B, T, 45) float32."""
+    t_rel (B, T) [s] float64 -> (B, T, 45) float32.
+
+    Each layer norm's affine part is folded into the linear after it (the attention's input
+    projection, the first feed-forward layer, the heads): the same function, two passes
+    over the activations fewer."""
 
     def __init__(self, weights: dict[str, np.ndarray], config: BlendsConfig):
-        self.w = weights
+        self.w = dict(weights)
         self.num_layers = config.num_layers
         self.num_heads = config.num_heads
         self.omega = time_frequencies(config.d_model, config.pe_min_period_s,
                                       config.pe_max_period_s)
+        for i in range(self.num_layers):
+            p = f"encoder.layers.{i}."
+            for norm, linear in (("norm1", "self_attn.in_proj_"), ("norm2", "linear1.")):
+                self.w[p + linear + "weight"], self.w[p + linear + "bias"] = _fold_norm(
+                    weights[p + norm + ".weight"], weights[p + norm + ".bias"],
+                    weights[p + linear + "weight"], weights[p + linear + "bias"])
         # The three heads as one product: each output is the same dot product.
-        self.head_weight = np.concatenate([weights[f"{h}.weight"] for h in HEADS])
-        self.head_bias = np.concatenate([weights[f"{h}.bias"] for h in HEADS])
+        self.head_weight, self.head_bias = _fold_norm(
+            weights["encoder.norm.weight"], weights["encoder.norm.bias"],
+            np.concatenate([weights[f"{h}.weight"] for h in HEADS]),
+            np.concatenate([weights[f"{h}.bias"] for h in HEADS]))
 
     def time_encoding(self, t_rel: np.ndarray) -> np.ndarray:
         # float64: t * omega reaches 1e4 rad on long flights.
@@ -223,36 +250,78 @@ class NetForward:
         qkv = _linear(x, w[prefix + "in_proj_weight"], w[prefix + "in_proj_bias"])
         qkv = qkv.reshape(b, t, 3, heads, hd).transpose(2, 0, 3, 1, 4)  # (3, B, H, T, hd)
         # softmax(z) with exp(z) = 2^(z log2 e): numpy's exp2 is twice as fast as its exp,
-        # and log2 e goes into the scale of q.
-        q = qkv[0] * np.float32(math.log2(math.e) / math.sqrt(hd))
-        k_t = np.ascontiguousarray(np.swapaxes(qkv[1], -1, -2))  # (B, H, hd, T)
+        # and log2 e goes into the scale of q. Any shift c_i of row i gives the same
+        # weights; c_i = |q_i| max_j |k_j| bounds the row's scores (Cauchy-Schwarz), so
+        # 2^(z - c) never overflows, and as q's last column against a row of ones in k it
+        # costs no pass over the scores (the row maxima torch subtracts cost two). A bound
+        # above SHIFT_MAX_LOG2 could underflow a whole row: then the maxima as torch.
+        q = np.empty((b, heads, t, hd + 1), dtype=np.float32)
+        np.multiply(qkv[0], np.float32(math.log2(math.e) / math.sqrt(hd)), out=q[..., :hd])
+        k_t = np.ones((b, heads, hd + 1, t), dtype=np.float32)  # (B, H, hd + 1, T)
+        k_t[:, :, :hd] = np.swapaxes(qkv[1], -1, -2)
+        k_norm_max = np.sqrt(np.max(np.einsum("bhdt,bhdt->bht", k_t[:, :, :hd], k_t[:, :, :hd]),
+                                    axis=-1))
+        shift = np.sqrt(np.einsum("bhtd,bhtd->bht", q[..., :hd], q[..., :hd]))
+        shift *= k_norm_max[..., None]
+        bounded = bool(shift.max() <= SHIFT_MAX_LOG2)
+        q[..., hd] = -shift if bounded else 0.0
         # v with a column of ones: the product with the weights also gives their row sums.
         v1 = np.ones((b, heads, t, hd + 1), dtype=np.float32)
         v1[..., :hd] = qkv[2]
         out = np.empty((b, heads, t, hd), dtype=np.float32)
         for i in range(0, t, QUERY_BLOCK):
             scores = q[:, :, i:i + QUERY_BLOCK] @ k_t  # (B, H, block, T), in cache
-            np.subtract(scores, scores.max(axis=-1, keepdims=True), out=scores)
+            if not bounded:
+                np.subtract(scores, scores.max(axis=-1, keepdims=True), out=scores)
             np.exp2(scores, out=scores)
             weighted = scores @ v1
-            out[:, :, i:i + QUERY_BLOCK] = weighted[..., :hd] / weighted[..., hd:]
+            np.divide(weighted[..., :hd], weighted[..., hd:], out=out[:, :, i:i + QUERY_BLOCK])
         out = out.transpose(0, 2, 1, 3).reshape(b, t, d)
         return _linear(out, w[prefix + "out_proj.weight"], w[prefix + "out_proj.bias"])
 
     def __call__(self, u: np.ndarray, t_rel: np.ndarray) -> np.ndarray:
+        return self.forward(u, self.time_encoding(t_rel))
+
+    def forward(self, u: np.ndarray, time_code: np.ndarray) -> np.ndarray:
+        """The network on u (B, T, F) with the time encoding ``time_code`` (B, T, d_model)
+        float32 (:meth:`time_encoding`), which members of an ensemble share."""
         w = self.w
         h = _linear(np.asarray(u, dtype=np.float32), w["embed.weight"], w["embed.bias"])
-        h += self.time_encoding(t_rel)
+        h += time_code
         for i in range(self.num_layers):
             p = f"encoder.layers.{i}."
-            x = _layer_norm(h, w[p + "norm1.weight"], w[p + "norm1.bias"])
-            h += self.attention(x, p + "self_attn.")
-            x = _layer_norm(h, w[p + "norm2.weight"], w[p + "norm2.bias"])
-            x = _linear(x, w[p + "linear1.weight"], w[p + "linear1.bias"])
+            h += self.attention(_standardize(h), p + "self_attn.")
+            x = _linear(_standardize(h), w[p + "linear1.weight"], w[p + "linear1.bias"])
             np.maximum(x, 0.0, out=x)  # ReLU, nn.TransformerEncoderLayer's activation
             h += _linear(x, w[p + "linear2.weight"], w[p + "linear2.bias"])
-        h = _layer_norm(h, w["encoder.norm.weight"], w["encoder.norm.bias"])
-        return _linear(h, self.head_weight, self.head_bias)
+        return _linear(_standardize(h), self.head_weight, self.head_bias)
+
+
+def raw_outputs(models: Sequence[InferenceModel], batch: list[Prepared]) -> list[np.ndarray]:
+    """Every model's blended raw head outputs (sum K, 45) float64 for samples concatenated
+    in order (see :meth:`InferenceModel.raw_outputs`); models of the same time encoding
+    (an ensemble's members) share its sines, computed once per window."""
+    offsets = np.cumsum([0] + [p.k for p in batch])
+    acc = [np.zeros((int(offsets[-1]), 3 * NE)) for _ in models]
+    wsum = np.zeros(int(offsets[-1]))
+    # BLAS threads as torch's (blends.num_threads): two threads on a busy 2-core
+    # machine made the attention products several times slower.
+    threads = max(1, min(2, max(m.config.num_threads for m in models)))
+    with threadpool_limits(threads, user_api="blas"):
+        for p, off in zip(batch, offsets[:-1], strict=True):
+            for (s, e), w in zip(p.windows, p.weights, strict=True):
+                t_rel = (p.t[s:e] - p.t[s])[None]
+                codes = {}
+                for m, a in zip(models, acc, strict=True):
+                    key = m.net.omega.tobytes()
+                    if key not in codes:
+                        codes[key] = m.net.time_encoding(t_rel)
+                    out = m.net.forward(p.u[None, s:e], codes[key])[0]
+                    a[off + s:off + e] += out * w[:, None]
+                wsum[off + s:off + e] += w
+    for a in acc:
+        a /= wsum[:, None]
+    return acc
 
 
 def _cat(arrays: list[np.ndarray]) -> np.ndarray:
@@ -292,18 +361,7 @@ class InferenceModel:
 
     def raw_outputs(self, batch: list[Prepared]) -> np.ndarray:
         """Blended raw head outputs (sum K, 45) float64 for samples concatenated in order."""
-        offsets = np.cumsum([0] + [p.k for p in batch])
-        acc = np.zeros((int(offsets[-1]), 3 * NE))
-        wsum = np.zeros(int(offsets[-1]))
-        # BLAS threads as torch's (blends.num_threads): two threads on a busy 2-core
-        # machine made the attention products several times slower.
-        with threadpool_limits(max(1, min(2, self.config.num_threads)), user_api="blas"):
-            for p, off in zip(batch, offsets[:-1], strict=True):
-                for (s, e), w in zip(p.windows, p.weights, strict=True):
-                    out = self.net(p.u[None, s:e], (p.t[s:e] - p.t[s])[None])[0]
-                    acc[off + s:off + e] += out.astype(np.float64) * w[:, None]
-                    wsum[off + s:off + e] += w
-        return acc / wsum[:, None]
+        return raw_outputs([self], batch)[0]
 
     def heads(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s_f, s_b, c) in float64 from the raw outputs (..., 45)."""
@@ -321,8 +379,11 @@ class InferenceModel:
         (the network then learns the residual of ``tfs+offset``, and starts equal to it);
         with the GNSS error states the offset is inside the fusion (:func:`offset_terms`).
         """
-        dx_s, P_s = self._fuse(batch, *self.heads(self.raw_outputs(batch)))
-        return self.add_offset(batch, dx_s, P_s)
+        return self.add_offset(batch, *self.fuse_raw(batch, self.raw_outputs(batch)))
+
+    def fuse_raw(self, batch: list[Prepared], raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`fuse` of given raw outputs (:func:`raw_outputs`), without the offset."""
+        return self._fuse(batch, *self.heads(raw))
 
     def base(self, batch: list[Prepared]) -> tuple[np.ndarray, np.ndarray]:
         """The base the network starts from (TFS or tfs+offset, as prepared): :meth:`fuse`

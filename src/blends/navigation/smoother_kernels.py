@@ -97,66 +97,97 @@ def _spd_inverse_from_chol(chol, linv, out):
 
 
 @kernel
-def _spd_inverse_scaled(a, out, pivots, work, scale):
-    """inv(a) into ``out`` by the Cholesky factor of the Jacobi-scaled B = S a S
+def _spd_inverse_scaled(a, out, pivots, work, scale, size):
+    """inv(a) into ``out`` by the Cholesky factor of the Jacobi-scaled B = S sym(a) S
     (S = diag(a)^-1/2, so B has a unit diagonal and entries spanning 1e-10..1e12, metres
     beside rad/s or a diffuse P_b, stay accurate); ``pivots`` (n,): B's squared pivots,
     which bound its smallest eigenvalue from above. False, with pivots 0 and no inverse,
-    when a is not finite and positive definite. ``work``: (4, n, n) scratch."""
-    n = a.shape[0]
-    b, chol, linv, b_inv = work[0], work[1], work[2], work[3]
-    ok = True
+    when a is not finite and positive definite. ``work``: (3, n, n) scratch; ``size``:
+    :func:`size_token` of n. The arithmetic of ``cholesky_lower`` and
+    :func:`_spd_inverse_from_chol`, in loops of a compile-time length (runtime-sized
+    calls of those took twice as long on 18000 matrices of 15 x 15)."""
+    n = len(size)
+    b, chol, linv = work[0], work[1], work[2]
     for i in range(n):
         d = a[i, i]
         if not (d > 0.0 and np.isfinite(d)):
-            ok = False
-            break
-        scale[i] = 1.0 / np.sqrt(d)
-    if ok:
-        for i in range(n):
             for j in range(n):
-                b[i, j] = a[i, j] * (scale[i] * scale[j])
-        ok = cholesky_lower(b, chol)
+                pivots[j] = 0.0
+            return False
+        scale[i] = 1.0 / np.sqrt(d)
+    ok = True
+    for i in range(n):
+        for j in range(n):
+            b[i, j] = a[i, j] * (scale[i] * scale[j])
+            ok = ok and np.isfinite(b[i, j])
+    if ok:
+        for j in range(n):
+            s = b[j, j]
+            for m in range(j):
+                s -= chol[j, m] * chol[j, m]
+            if not s > 0.0:
+                ok = False
+                break
+            d = np.sqrt(s)
+            chol[j, j] = d
+            pivots[j] = d * d
+            for i in range(j + 1, n):
+                s = 0.5 * (b[i, j] + b[j, i])
+                for m in range(j):
+                    s -= chol[i, m] * chol[j, m]
+                chol[i, j] = s / d
     if not ok:
         for j in range(n):
             pivots[j] = 0.0
         return False
-    for j in range(n):
-        pivots[j] = chol[j, j] * chol[j, j]
-    _spd_inverse_from_chol(chol, linv, b_inv)
-    for i in range(n):
-        for j in range(n):
-            out[i, j] = b_inv[i, j] * (scale[i] * scale[j])
+    for j in range(n):  # L^-1, lower
+        linv[j, j] = 1.0 / chol[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for m in range(j, i):
+                s -= chol[i, m] * linv[m, j]
+            linv[i, j] = s / chol[i, i]
+    for i in range(n):  # S L^-T L^-1 S, exactly symmetric
+        for j in range(i, n):
+            s = 0.0
+            for m in range(j, n):
+                s += linv[m, i] * linv[m, j]
+            v = s * (scale[i] * scale[j])
+            out[i, j] = v
+            out[j, i] = v
     return True
 
 
 # Inputs read-only ("r"): the callers pass broadcast views, which numpy makes read-only.
-@kernel(signatures=("f8:3r, f8:3, f8:2 -> i8",))
-def spd_inverse_stack(a, out, pivots):
+# Signatures for the 15 navigation states and the 18 with the GNSS error states.
+@kernel(signatures=tuple(f"f8:3r, f8:3, f8:2, i8*{n} -> i8" for n in (NE, NE_GNSS_ERROR)))
+def spd_inverse_stack(a, out, pivots, size):
     """inv(A_k) of stacked (K, n, n) symmetric matrices into ``out`` and their scaled
     squared pivots (K, n) (:func:`_spd_inverse_scaled`); returns how many were not
-    positive definite (pivots 0, no inverse)."""
-    n = a.shape[1]
-    work = np.empty((4, n, n))
+    positive definite (pivots 0, no inverse). ``size``: :func:`size_token` of n."""
+    n = len(size)
+    work = np.empty((3, n, n))
     scale = np.empty(n)
     failed = 0
     for k in range(a.shape[0]):
-        if not _spd_inverse_scaled(a[k], out[k], pivots[k], work, scale):
+        if not _spd_inverse_scaled(a[k], out[k], pivots[k], work, scale, size):
             failed += 1
     return failed
 
 
-@kernel(signatures=(
-    "f8:2r, f8:3r, f8:2r, f8:3r, f8:2r, f8:2r, f8:2r, f8:2r, f8:2r, f8:2, f8:3 -> i8",))
-def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_s):
+@kernel(signatures=tuple(
+    f"f8:2r, f8:3r, f8:2r, f8:3r, f8:2r, f8:2r, f8:2r, f8:2r, f8:2r, f8:2, f8:3, i8*{n} -> i8"
+    for n in (NE, NE_GNSS_ERROR)))
+def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_s, size):
     """BLENDS's fusion per epoch k (see blends.learning.fusion.blends_fusion), with
     E = diag(e): I = E_f I_f E_f + E_b I_b E_b + diag(info_add), P_s = inv(I),
     dx_s = P_s (E_f I_f E_f dx_f + E_b I_b E_b dx_b + vec_add) + c. Returns how many
-    epochs' I was not positive definite (their P_s and dx_s are not written)."""
-    n = dx_f.shape[1]
+    epochs' I was not positive definite (their P_s and dx_s are not written). ``size``:
+    :func:`size_token` of n."""
+    n = len(size)
     info = np.empty((n, n))
     rhs = np.empty(n)
-    work = np.empty((4, n, n))
+    work = np.empty((3, n, n))
     scale = np.empty(n)
     pivots = np.empty(n)
     failed = 0
@@ -170,7 +201,7 @@ def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_s
                 r += a_f * dx_f[k, j] + a_b * dx_b[k, j]
             info[i, i] += info_add[k, i]
             rhs[i] = r
-        if not _spd_inverse_scaled(info, P_s[k], pivots, work, scale):
+        if not _spd_inverse_scaled(info, P_s[k], pivots, work, scale, size):
             failed += 1
             continue
         for i in range(n):
