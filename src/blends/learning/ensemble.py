@@ -48,7 +48,7 @@ from blends.learning.dataset import BlendsSample
 from blends.learning.features import compute_features, window_mean
 from blends.learning.inference import InferenceModel, offset_terms, raw_outputs
 from blends.learning.offset import OffsetCorrector, flight_residuals, residual_quantity
-from blends.navigation.state import DP, NE, NE_GNSS_ERROR
+from blends.navigation.state import DP, NE_GNSS_ERROR
 
 FORMAT = "blends-ensemble"
 FORMAT_VERSION = 1
@@ -78,7 +78,9 @@ def feature_score(u: np.ndarray) -> np.ndarray:
     """Mean squared z-score of normalized features per epoch, each capped at 4^2 so that a
     few features nearly constant in training cannot alone mark an epoch as unknown
     (about 1 in training; many features far out raise it)."""
-    return np.mean(np.minimum(np.square(u), SCORE_Z_CAP**2), axis=-1)
+    sq = np.square(u)
+    np.minimum(sq, SCORE_Z_CAP**2, out=sq)
+    return np.mean(sq, axis=-1)
 
 
 def _mixture(dx_a, P_a, dx_b, P_b, w):
@@ -156,16 +158,9 @@ class BlendsEnsemble:
         corr = self._correction(sample)
         model = self.members[0]
         prep = model.prepare(sample, feats, corr if self.config.offset_base else None)
-        raws = raw_outputs(self.members, [prep])
-        dxs = np.empty((len(self.members), len(sample), NE))
-        P_mean = None
-        for i, (m, raw) in enumerate(zip(self.members, raws, strict=True)):
-            dxs[i], P = m.fuse_raw([prep], raw)
-            if P_mean is None:  # the fusion's own output array: summed into in place
-                P_mean = np.ascontiguousarray(P)
-            else:
-                P_mean += P
-        P_mean /= len(self.members)
+        heads = [m.heads(raw) for m, raw in
+                 zip(self.members, raw_outputs(self.members, [prep]), strict=True)]
+        dxs, P_mean = model.fuse_members([prep], *(np.stack(h) for h in zip(*heads, strict=True)))
         # The offset is the same for every member: added once, to the mean.
         dxs, P_mean = model.add_offset([prep], dxs, P_mean)
         tfs = model.base([dataclasses.replace(prep, **offset_terms(sample, None))])

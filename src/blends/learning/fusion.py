@@ -102,28 +102,44 @@ def blends_fusion(dx_f, I_f, dx_b, I_b, s_f, s_b, c, info_add=None, vec_add=None
     (the GNSS error's shared prior, or the learned offset in its place, see
     :func:`blends.learning.offset.gnss_error_terms`).
     """
+    one = (np.asarray(a)[None] for a in (s_f, s_b, c))  # a single member
+    dx_s, P_s = ensemble_fusion(dx_f, I_f, dx_b, I_b, *one, info_add, vec_add)
+    return dx_s[0], P_s
+
+
+def ensemble_fusion(dx_f, I_f, dx_b, I_b, s_f, s_b, c, info_add=None, vec_add=None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`blends_fusion` of M members' network outputs on one base: s_f, s_b, c
+    (M, ..., m), the rest as there. Returns (dx_s (M, ..., n), the members' mean P~_s
+    (..., n, n)), in one pass over the information matrices."""
     dx_f, dx_b, I_f, I_b = (np.asarray(a, dtype=np.float64) for a in (dx_f, dx_b, I_f, I_b))
     n = dx_f.shape[-1]
     s_f, s_b, c = (pad_states(a, n) for a in (s_f, s_b, c))
+    members = max(a.shape[0] for a in (s_f, s_b, c))
     info_add = np.zeros(n) if info_add is None else np.asarray(info_add, dtype=np.float64)
     vec_add = np.zeros(n) if vec_add is None else np.asarray(vec_add, dtype=np.float64)
-    batch = np.broadcast_shapes(*(a.shape[:-1] for a in (dx_f, dx_b, s_f, s_b, c, info_add,
-                                                          vec_add)),
+    batch = np.broadcast_shapes(*(a.shape[:-1] for a in (dx_f, dx_b, info_add, vec_add)),
+                                *(a.shape[1:-1] for a in (s_f, s_b, c)),
                                 *(a.shape[:-2] for a in (I_f, I_b)))
     shape = batch + (n,)
 
     def flat(x, *tail):  # the stack as (K, *tail), contiguous, broadcast first
         return np.ascontiguousarray(np.broadcast_to(x, batch + tail).reshape((-1,) + tail))
 
-    dx_s = np.empty((int(np.prod(shape[:-1])), n))
-    P_s = np.empty(dx_s.shape + (n,))
+    def flat_members(x):  # (M, K, n)
+        return np.ascontiguousarray(np.broadcast_to(x, (members,) + shape).reshape(members, -1, n))
+
+    k = int(np.prod(batch))
+    dx_s = np.empty((members, k, n))
+    P_s = np.empty((k, n, n))
     failed = fusion_stack(flat(dx_f, n), flat(I_f, n, n), flat(dx_b, n), flat(I_b, n, n),
-                          flat(np.exp(-s_f), n), flat(np.exp(-s_b), n), flat(c, n),
-                          flat(info_add, n), flat(vec_add, n), dx_s, P_s, size_token(n))
+                          flat_members(np.exp(-s_f)), flat_members(np.exp(-s_b)),
+                          flat_members(c), flat(info_add, n), flat(vec_add, n), dx_s, P_s,
+                          size_token(n))
     if failed:
         raise np.linalg.LinAlgError(f"fused information not positive definite at {failed} "
                                     "epochs")
-    return dx_s.reshape(shape), P_s.reshape(shape + (n,))
+    return dx_s.reshape((members,) + shape), P_s.reshape(shape + (n,))
 
 
 def to_state(x_ref: np.ndarray, dx_s: np.ndarray) -> np.ndarray:

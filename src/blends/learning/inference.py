@@ -32,7 +32,7 @@ from threadpoolctl import threadpool_limits
 from blends.config import BlendsConfig
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import FeatureNormalizer, compute_features
-from blends.learning.fusion import blends_fusion, information_from_covariance
+from blends.learning.fusion import ensemble_fusion, information_from_covariance
 from blends.learning.offset import gnss_error_terms
 from blends.navigation.state import NE, NE_GNSS_ERROR
 
@@ -379,11 +379,7 @@ class InferenceModel:
         (the network then learns the residual of ``tfs+offset``, and starts equal to it);
         with the GNSS error states the offset is inside the fusion (:func:`offset_terms`).
         """
-        return self.add_offset(batch, *self.fuse_raw(batch, self.raw_outputs(batch)))
-
-    def fuse_raw(self, batch: list[Prepared], raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`fuse` of given raw outputs (:func:`raw_outputs`), without the offset."""
-        return self._fuse(batch, *self.heads(raw))
+        return self.add_offset(batch, *self._fuse(batch, *self.heads(self.raw_outputs(batch))))
 
     def base(self, batch: list[Prepared]) -> tuple[np.ndarray, np.ndarray]:
         """The base the network starts from (TFS or tfs+offset, as prepared): :meth:`fuse`
@@ -410,6 +406,14 @@ class InferenceModel:
 
     @staticmethod
     def _fuse(batch: list[Prepared], s_f, s_b, c) -> tuple[np.ndarray, np.ndarray]:
+        dx_s, P_s = InferenceModel.fuse_members(batch, s_f[None], s_b[None], c[None])
+        return dx_s[0], P_s
+
+    @staticmethod
+    def fuse_members(batch: list[Prepared], s_f, s_b, c) -> tuple[np.ndarray, np.ndarray]:
+        """The fusion of M members' heads s_f, s_b, c (M, sum K, 15) on the batch's base,
+        without the 15-state offset (:meth:`add_offset`): (dx_s (M, sum K, 15), the
+        members' mean P~_s (sum K, 15, 15))."""
         sizes = {p.dx_f.shape[-1] for p in batch}
         if len(sizes) != 1:
             raise ValueError("a batch mixes samples with and without the GNSS error states")
@@ -418,7 +422,7 @@ class InferenceModel:
             extra = dict(info_add=_cat([np.broadcast_to(p.base_info, (p.k, NE_GNSS_ERROR))
                                         for p in batch]),
                          vec_add=_cat([p.base_vec for p in batch]))
-        dx_s, P_s = blends_fusion(
+        dx_s, P_s = ensemble_fusion(
             _cat([p.dx_f for p in batch]), _cat([p.I_f for p in batch]),
             _cat([p.dx_b for p in batch]), _cat([p.I_b for p in batch]),
             s_f, s_b, c, **extra)

@@ -176,39 +176,55 @@ def spd_inverse_stack(a, out, pivots, size):
 
 
 @kernel(signatures=tuple(
-    f"f8:2r, f8:3r, f8:2r, f8:3r, f8:2r, f8:2r, f8:2r, f8:2r, f8:2r, f8:2, f8:3, i8*{n} -> i8"
+    f"f8:2r, f8:3r, f8:2r, f8:3r, f8:3r, f8:3r, f8:3r, f8:2r, f8:2r, f8:3, f8:3, i8*{n} -> i8"
     for n in (NE, NE_GNSS_ERROR)))
-def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_s, size):
-    """BLENDS's fusion per epoch k (see blends.learning.fusion.blends_fusion), with
-    E = diag(e): I = E_f I_f E_f + E_b I_b E_b + diag(info_add), P_s = inv(I),
-    dx_s = P_s (E_f I_f E_f dx_f + E_b I_b E_b dx_b + vec_add) + c. Returns how many
-    epochs' I was not positive definite (their P_s and dx_s are not written). ``size``:
+def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_mean, size):
+    """BLENDS's fusion per epoch k and member m (see blends.learning.fusion.ensemble_fusion),
+    with E = diag(e[m, k]): I = E_f I_f E_f + E_b I_b E_b + diag(info_add), P_s = inv(I),
+    dx_s[m, k] = P_s (E_f I_f E_f dx_f + E_b I_b E_b dx_b + vec_add) + c[m, k]; P_mean[k]
+    is the members' mean P_s (with one member, P_s). The members share each epoch's
+    reading of I_f, I_b, and only the mean P is stored. Returns how many epochs' I was not
+    positive definite for some member (their outputs are not meaningful). ``size``:
     :func:`size_token` of n."""
     n = len(size)
+    members = e_f.shape[0]
     info = np.empty((n, n))
     rhs = np.empty(n)
     work = np.empty((3, n, n))
     scale = np.empty(n)
     pivots = np.empty(n)
+    P_s = np.empty((n, n))
     failed = 0
     for k in range(dx_f.shape[0]):
-        for i in range(n):
-            r = vec_add[k, i]
-            for j in range(n):
-                a_f = I_f[k, i, j] * (e_f[k, i] * e_f[k, j])
-                a_b = I_b[k, i, j] * (e_b[k, i] * e_b[k, j])
-                info[i, j] = a_f + a_b
-                r += a_f * dx_f[k, j] + a_b * dx_b[k, j]
-            info[i, i] += info_add[k, i]
-            rhs[i] = r
-        if not _spd_inverse_scaled(info, P_s[k], pivots, work, scale, size):
+        acc = P_mean[k]
+        bad = False
+        for m in range(members):
+            for i in range(n):
+                r = vec_add[k, i]
+                for j in range(n):
+                    a_f = I_f[k, i, j] * (e_f[m, k, i] * e_f[m, k, j])
+                    a_b = I_b[k, i, j] * (e_b[m, k, i] * e_b[m, k, j])
+                    info[i, j] = a_f + a_b
+                    r += a_f * dx_f[k, j] + a_b * dx_b[k, j]
+                info[i, i] += info_add[k, i]
+                rhs[i] = r
+            if not _spd_inverse_scaled(info, P_s, pivots, work, scale, size):
+                bad = True
+                continue
+            for i in range(n):
+                v = c[m, k, i]
+                for j in range(n):
+                    v += P_s[i, j] * rhs[j]
+                dx_s[m, k, i] = v
+            for i in range(n):
+                for j in range(n):
+                    acc[i, j] = P_s[i, j] if m == 0 else acc[i, j] + P_s[i, j]
+        if bad:
             failed += 1
-            continue
-        for i in range(n):
-            v = c[k, i]
-            for j in range(n):
-                v += P_s[k, i, j] * rhs[j]
-            dx_s[k, i] = v
+        elif members > 1:
+            for i in range(n):
+                for j in range(n):
+                    acc[i, j] /= members
     return failed
 
 
