@@ -130,6 +130,33 @@ def test_literal_and_information_paths_agree():
         assert max(scaled_errors(np.asarray(dx_s), np.asarray(P_s), dx_ref, P_ref)) < 1e-9
 
 
+@pytest.mark.parametrize("n", [15, 18], ids=["nav", "gnss_error"])
+def test_ensemble_fusion_is_each_members_fusion_and_their_mean_p(n):
+    """One pass over the shared information matrices for M members (with the 18 states, s
+    and c on the first 15 and a diagonal information added) gives each member's own
+    fusion and the mean of their P; a member whose fused information is not positive
+    definite is refused."""
+    rng = np.random.default_rng(4)
+    k, members = 30, 3
+    dx_f, P_f, dx_b, P_b = _random_problem(rng, k, n)
+    I_f, I_b = information_from_covariance(P_f), information_from_covariance(P_b)
+    s_f, s_b, c = (rng.normal(scale=0.7, size=(members, k, 15)) for _ in range(3))
+    info_add, vec_add = rng.uniform(0.1, 2.0, size=n), rng.normal(size=(k, n))
+    dx_m, P_mean = np_fusion.ensemble_fusion(dx_f, I_f, dx_b, I_b, s_f, s_b, c, info_add,
+                                             vec_add)
+    assert dx_m.shape == (members, k, n) and P_mean.shape == (k, n, n)
+    alone = [np_fusion.blends_fusion(dx_f, I_f, dx_b, I_b, s_f[m], s_b[m], c[m], info_add,
+                                     vec_add) for m in range(members)]
+    for m, (dx, _) in enumerate(alone):
+        np.testing.assert_array_equal(dx_m[m], dx)
+    np.testing.assert_allclose(P_mean, np.mean([P for _, P in alone], axis=0), rtol=1e-14)
+    assert np.abs(dx_m[0] - dx_m[1]).max() > 0.1  # the members differ
+    bad = I_b.copy()
+    bad[7] = -1e6 * I_f[7]  # a negative diagonal at one epoch, for every member
+    with pytest.raises(np.linalg.LinAlgError, match="at 1 epochs"):
+        np_fusion.ensemble_fusion(dx_f, I_f, dx_b, bad, s_f, s_b, c)
+
+
 def test_scaling_semantics():
     """Inflating the backward covariance hands the estimate to the forward filter."""
     rng = np.random.default_rng(1)
