@@ -38,7 +38,7 @@ from blends.navigation.state import NE, NE_GNSS_ERROR
 
 # One window per forward: its attention scores (heads x T^2) stay in cache (measured 0.8 s
 # per hour of flight and member, against 1.4 s with 16 windows at a time), and no padding.
-# Query rows per softmax block: its scores (heads x block x T) stay in the core's cache.
+# Queries per softmax block: its scores (heads x T x block) stay in the core's cache.
 QUERY_BLOCK = 64
 # Largest row shift (log2 units) of the bounded softmax (NetForward.attention): the row's
 # largest term 2^(z - c) >= 2^-2c stays a normal float32 (>= 2^-126) with room to spare.
@@ -231,6 +231,17 @@ class NetForward:
                 self.w[p + linear + "weight"], self.w[p + linear + "bias"] = _fold_norm(
                     weights[p + norm + ".weight"], weights[p + norm + ".bias"],
                     weights[p + linear + "weight"], weights[p + linear + "bias"])
+        # q, k, v projections apart, q's scaled by log2 e / sqrt(head dim) (see attention).
+        q_scale = math.log2(math.e) / math.sqrt(config.d_model // config.num_heads)
+        self.attention_weights = {}
+        d = config.d_model
+        for i in range(self.num_layers):
+            p = f"encoder.layers.{i}.self_attn."
+            w, bias = self.w[p + "in_proj_weight"], self.w[p + "in_proj_bias"]
+            self.attention_weights[p] = (
+                w[:d] * np.float32(q_scale), bias[:d] * np.float32(q_scale),
+                np.ascontiguousarray(w[d:2 * d]), bias[d:2 * d],
+                np.ascontiguousarray(w[2 * d:]), bias[2 * d:])
         # The three heads as one product: each output is the same dot product.
         self.head_weight, self.head_bias = _fold_norm(
             weights["encoder.norm.weight"], weights["encoder.norm.bias"],
@@ -243,41 +254,46 @@ class NetForward:
         return np.concatenate([np.sin(ang), np.cos(ang)], axis=-1).astype(np.float32)
 
     def attention(self, x: np.ndarray, prefix: str) -> np.ndarray:
-        w = self.w
+        """Multi-head self-attention of x (B, T, d), keys along rows: the scores of a block
+        of queries are k (T, hd + 1) @ q^T (hd + 1, block), weighted as v^T @ scores. In
+        this layout q^T and v^T per head come straight out of their projections, and the
+        weighting has a wide output (a product of 17 columns took twice as long)."""
         b, t, d = x.shape
         heads = self.num_heads
         hd = d // heads
-        qkv = _linear(x, w[prefix + "in_proj_weight"], w[prefix + "in_proj_bias"])
-        qkv = qkv.reshape(b, t, 3, heads, hd).transpose(2, 0, 3, 1, 4)  # (3, B, H, T, hd)
+        wq, bq, wk, bk, wv, bv = self.attention_weights[prefix]
+        x_t = np.swapaxes(x, -1, -2)  # (B, d, T)
         # softmax(z) with exp(z) = 2^(z log2 e): numpy's exp2 is twice as fast as its exp,
-        # and log2 e goes into the scale of q. Any shift c_i of row i gives the same
-        # weights; c_i = |q_i| max_j |k_j| bounds the row's scores (Cauchy-Schwarz), so
-        # 2^(z - c) never overflows, and as q's last column against a row of ones in k it
-        # costs no pass over the scores (the row maxima torch subtracts cost two). A bound
-        # above SHIFT_MAX_LOG2 could underflow a whole row: then the maxima as torch.
-        q = np.empty((b, heads, t, hd + 1), dtype=np.float32)
-        np.multiply(qkv[0], np.float32(math.log2(math.e) / math.sqrt(hd)), out=q[..., :hd])
-        k_t = np.ones((b, heads, hd + 1, t), dtype=np.float32)  # (B, H, hd + 1, T)
-        k_t[:, :, :hd] = np.swapaxes(qkv[1], -1, -2)
-        k_norm_max = np.sqrt(np.max(np.einsum("bhdt,bhdt->bht", k_t[:, :, :hd], k_t[:, :, :hd]),
+        # and log2 e is in q's weights. Any shift c_i of query i gives the same weights;
+        # c_i = |q_i| max_j |k_j| bounds its scores (Cauchy-Schwarz), so 2^(z - c) never
+        # overflows, and as q's last row against a column of ones in k it costs no pass
+        # over the scores (the maxima torch subtracts cost two). A bound above
+        # SHIFT_MAX_LOG2 could underflow all of a query's weights: then the maxima, as torch.
+        q_t = np.empty((b, heads, hd + 1, t), dtype=np.float32)  # (B, H, hd + 1, T)
+        q_t[:, :, :hd] = (wq @ x_t + bq[:, None]).reshape(b, heads, hd, t)
+        k = np.ones((b, heads, t, hd + 1), dtype=np.float32)  # (B, H, T, hd + 1)
+        k[..., :hd] = (x @ wk.T + bk).reshape(b, t, heads, hd).transpose(0, 2, 1, 3)
+        k_norm_max = np.sqrt(np.max(np.einsum("bhtd,bhtd->bht", k[..., :hd], k[..., :hd]),
                                     axis=-1))
-        shift = np.sqrt(np.einsum("bhtd,bhtd->bht", q[..., :hd], q[..., :hd]))
+        shift = np.sqrt(np.einsum("bhdt,bhdt->bht", q_t[:, :, :hd], q_t[:, :, :hd]))
         shift *= k_norm_max[..., None]
         bounded = bool(shift.max() <= SHIFT_MAX_LOG2)
-        q[..., hd] = -shift if bounded else 0.0
-        # v with a column of ones: the product with the weights also gives their row sums.
-        v1 = np.ones((b, heads, t, hd + 1), dtype=np.float32)
-        v1[..., :hd] = qkv[2]
-        out = np.empty((b, heads, t, hd), dtype=np.float32)
+        q_t[:, :, hd] = -shift if bounded else 0.0
+        # v^T with a row of ones: the product with the weights also gives their sums.
+        v_t = np.ones((b, heads, hd + 1, t), dtype=np.float32)
+        v_t[:, :, :hd] = (wv @ x_t + bv[:, None]).reshape(b, heads, hd, t)
+        weighted = np.empty((b, heads, hd + 1, t), dtype=np.float32)
         for i in range(0, t, QUERY_BLOCK):
-            scores = q[:, :, i:i + QUERY_BLOCK] @ k_t  # (B, H, block, T), in cache
+            scores = k @ q_t[..., i:i + QUERY_BLOCK]  # (B, H, T, block), in cache
             if not bounded:
-                np.subtract(scores, scores.max(axis=-1, keepdims=True), out=scores)
+                np.subtract(scores, scores.max(axis=-2, keepdims=True), out=scores)
             np.exp2(scores, out=scores)
-            weighted = scores @ v1
-            np.divide(weighted[..., :hd], weighted[..., hd:], out=out[:, :, i:i + QUERY_BLOCK])
-        out = out.transpose(0, 2, 1, 3).reshape(b, t, d)
-        return _linear(out, w[prefix + "out_proj.weight"], w[prefix + "out_proj.bias"])
+            np.matmul(v_t, scores, out=weighted[..., i:i + QUERY_BLOCK])
+        out = weighted[:, :, :hd] / weighted[:, :, hd:]  # (B, H, hd, T)
+        out = np.swapaxes(out.reshape(b, d, t), -1, -2)  # (B, T, d), a view
+        y = out @ self.w[prefix + "out_proj.weight"].T
+        y += self.w[prefix + "out_proj.bias"]
+        return y
 
     def __call__(self, u: np.ndarray, t_rel: np.ndarray) -> np.ndarray:
         return self.forward(u, self.time_encoding(t_rel))
