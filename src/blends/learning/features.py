@@ -235,4 +235,6 @@ class FeatureNormalizer:
     def apply(self, features: np.ndarray) -> np.ndarray:
         if features.shape[-1] != self.size:
             raise ValueError(f"{features.shape[-1]} features, normalizer expects {self.size}")
-        return np.clip((features - self.mean) / self.std, -self.clip, self.clip)
+        out = features - self.mean
+        out /= self.std
+        return np.clip(out, -self.clip, self.clip, out=out)
