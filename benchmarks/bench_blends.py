@@ -31,13 +31,16 @@ from pathlib import Path
 import numpy as np
 
 
-def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
-    times = []
+def _median_time(fn, repeats: int) -> tuple[float, list[float], float]:
+    """(median wall s, every wall s, median CPU s of this process): on a shared machine the
+    CPU time is the steadier figure."""
+    times, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - start)
-    return float(np.median(times)), times
+        cpu.append(time.process_time() - start_cpu)
+    return float(np.median(times)), times, float(np.median(cpu))
 
 
 def main() -> None:
@@ -120,14 +123,15 @@ def main() -> None:
             model = BlendsEnsemble([BlendsModel(config.blends, names, norm)
                                     for _ in range(config.blends.ensemble_members)])
         model.predict(sample)  # first call: allocator warm
-        med, times = _median_time(lambda: model.predict(sample), args.repeats)
+        med, times, med_cpu = _median_time(lambda: model.predict(sample), args.repeats)
         k = len(sample)
         lines.append(f"inference flight: consistent_flight 'mixed' {duration:.0f} s "
                      f"({flight.imu.t.size} IMU samples, simulated in {sim_s:.1f} s), {k} "
                      f"record epochs; classical chain + sample {chain_s:.2f} s")
         lines.append(f"BLENDS inference ({len(model.members)} members: features, windowed "
                      f"transformers, fusion, TFS, shrinkage): "
-                     f"median {med:.2f} s [min {min(times):.2f}] of {args.repeats}, "
+                     f"median {med:.2f} s [min {min(times):.2f}] of {args.repeats} "
+                     f"(CPU median {med_cpu:.2f} s), "
                      f"{med / k * 1e6:.0f} us/epoch, {duration / med:.0f}x real time"
                      + ("" if args.model is None or args.model != "none"
                         else " (untrained model, same cost)"))
