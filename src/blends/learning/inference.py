@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -31,14 +32,17 @@ from threadpoolctl import threadpool_limits
 from blends.config import BlendsConfig
 from blends.learning.dataset import BlendsSample
 from blends.learning.features import FeatureNormalizer, compute_features
-from blends.learning.fusion import blends_fusion, information_from_covariance
+from blends.learning.fusion import ensemble_fusion, information_from_covariance
 from blends.learning.offset import gnss_error_terms
 from blends.navigation.state import NE, NE_GNSS_ERROR
 
 # One window per forward: its attention scores (heads x T^2) stay in cache (measured 0.8 s
 # per hour of flight and member, against 1.4 s with 16 windows at a time), and no padding.
-# Query rows per softmax block: its scores (heads x block x T) stay in the core's cache.
+# Queries per softmax block: its scores (heads x T x block) stay in the core's cache.
 QUERY_BLOCK = 64
+# Largest row shift (log2 units) of the bounded softmax (NetForward.attention): the row's
+# largest term 2^(z - c) >= 2^-2c stays a normal float32 (>= 2^-126) with room to spare.
+SHIFT_MAX_LOG2 = 60.0
 LAYER_NORM_EPS = 1e-5  # torch's default, in nn.TransformerEncoderLayer and nn.LayerNorm
 HEADS = ("head_sf", "head_sb", "head_c")
 
@@ -187,28 +191,62 @@ def _linear(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
     return y.reshape(x.shape[:-1] + (weight.shape[0],))
 
 
-def _layer_norm(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    xc = x - x.mean(axis=-1, keepdims=True)
-    var = np.mean(np.square(xc), axis=-1, keepdims=True)
-    xc /= np.sqrt(var + np.float32(LAYER_NORM_EPS))
-    xc *= weight
-    xc += bias
+def _standardize(x: np.ndarray) -> np.ndarray:
+    """Layer norm without its affine part (folded into the next linear, see NetForward):
+    (x - mean) / sqrt(var + eps) over the last axis, the means as products with a vector
+    of 1/d (one BLAS call each, not numpy's reductions)."""
+    mean_weights = np.full(x.shape[-1], 1.0 / x.shape[-1], dtype=np.float32)
+    xc = x - (x @ mean_weights)[..., None]
+    var = np.square(xc) @ mean_weights
+    var += np.float32(LAYER_NORM_EPS)
+    xc *= (1.0 / np.sqrt(var))[..., None]
     return xc
+
+
+def _fold_norm(norm_weight, norm_bias, weight, bias) -> tuple[np.ndarray, np.ndarray]:
+    """W (g * x + b_n) + b as W' x + b': W' = W diag(g), b' = W b_n + b (float64, then
+    float32 as the weights)."""
+    w = np.asarray(weight, dtype=np.float64)
+    return ((w * np.asarray(norm_weight, dtype=np.float64)).astype(np.float32),
+            (w @ np.asarray(norm_bias, dtype=np.float64) + bias).astype(np.float32))
 
 
 class NetForward:
     """``BlendsNet.forward`` in eval mode without padding, numpy: u (B, T, F) float32,
-    t_rel (B, T) [s] float64 -> (B, T, 45) float32."""
+    t_rel (B, T) [s] float64 -> (B, T, 45) float32.
+
+    Each layer norm's affine part is folded into the linear after it (the attention's input
+    projection, the first feed-forward layer, the heads): the same function, two passes
+    over the activations fewer."""
 
     def __init__(self, weights: dict[str, np.ndarray], config: BlendsConfig):
-        self.w = weights
+        self.w = dict(weights)
         self.num_layers = config.num_layers
         self.num_heads = config.num_heads
         self.omega = time_frequencies(config.d_model, config.pe_min_period_s,
                                       config.pe_max_period_s)
+        for i in range(self.num_layers):
+            p = f"encoder.layers.{i}."
+            for norm, linear in (("norm1", "self_attn.in_proj_"), ("norm2", "linear1.")):
+                self.w[p + linear + "weight"], self.w[p + linear + "bias"] = _fold_norm(
+                    weights[p + norm + ".weight"], weights[p + norm + ".bias"],
+                    weights[p + linear + "weight"], weights[p + linear + "bias"])
+        # q, k, v projections apart, q's scaled by log2 e / sqrt(head dim) (see attention).
+        q_scale = math.log2(math.e) / math.sqrt(config.d_model // config.num_heads)
+        self.attention_weights = {}
+        d = config.d_model
+        for i in range(self.num_layers):
+            p = f"encoder.layers.{i}.self_attn."
+            w, bias = self.w[p + "in_proj_weight"], self.w[p + "in_proj_bias"]
+            self.attention_weights[p] = (
+                w[:d] * np.float32(q_scale), bias[:d] * np.float32(q_scale),
+                np.ascontiguousarray(w[d:2 * d]), bias[d:2 * d],
+                np.ascontiguousarray(w[2 * d:]), bias[2 * d:])
         # The three heads as one product: each output is the same dot product.
-        self.head_weight = np.concatenate([weights[f"{h}.weight"] for h in HEADS])
-        self.head_bias = np.concatenate([weights[f"{h}.bias"] for h in HEADS])
+        self.head_weight, self.head_bias = _fold_norm(
+            weights["encoder.norm.weight"], weights["encoder.norm.bias"],
+            np.concatenate([weights[f"{h}.weight"] for h in HEADS]),
+            np.concatenate([weights[f"{h}.bias"] for h in HEADS]))
 
     def time_encoding(self, t_rel: np.ndarray) -> np.ndarray:
         # float64: t * omega reaches 1e4 rad on long flights.
@@ -216,43 +254,90 @@ class NetForward:
         return np.concatenate([np.sin(ang), np.cos(ang)], axis=-1).astype(np.float32)
 
     def attention(self, x: np.ndarray, prefix: str) -> np.ndarray:
-        w = self.w
+        """Multi-head self-attention of x (B, T, d), keys along rows: the scores of a block
+        of queries are k (T, hd + 1) @ q^T (hd + 1, block), weighted as v^T @ scores. In
+        this layout q^T and v^T per head come straight out of their projections, and the
+        weighting has a wide output (a product of 17 columns took twice as long)."""
         b, t, d = x.shape
         heads = self.num_heads
         hd = d // heads
-        qkv = _linear(x, w[prefix + "in_proj_weight"], w[prefix + "in_proj_bias"])
-        qkv = qkv.reshape(b, t, 3, heads, hd).transpose(2, 0, 3, 1, 4)  # (3, B, H, T, hd)
+        wq, bq, wk, bk, wv, bv = self.attention_weights[prefix]
+        x_t = np.swapaxes(x, -1, -2)  # (B, d, T)
         # softmax(z) with exp(z) = 2^(z log2 e): numpy's exp2 is twice as fast as its exp,
-        # and log2 e goes into the scale of q.
-        q = qkv[0] * np.float32(math.log2(math.e) / math.sqrt(hd))
-        k_t = np.ascontiguousarray(np.swapaxes(qkv[1], -1, -2))  # (B, H, hd, T)
-        # v with a column of ones: the product with the weights also gives their row sums.
-        v1 = np.ones((b, heads, t, hd + 1), dtype=np.float32)
-        v1[..., :hd] = qkv[2]
-        out = np.empty((b, heads, t, hd), dtype=np.float32)
+        # and log2 e is in q's weights. Any shift c_i of query i gives the same weights;
+        # c_i = |q_i| max_j |k_j| bounds its scores (Cauchy-Schwarz), so 2^(z - c) never
+        # overflows, and as q's last row against a column of ones in k it costs no pass
+        # over the scores (the maxima torch subtracts cost two). A bound above
+        # SHIFT_MAX_LOG2 could underflow all of a query's weights: then the maxima, as torch.
+        q_t = np.empty((b, heads, hd + 1, t), dtype=np.float32)  # (B, H, hd + 1, T)
+        q_t[:, :, :hd] = (wq @ x_t + bq[:, None]).reshape(b, heads, hd, t)
+        k = np.ones((b, heads, t, hd + 1), dtype=np.float32)  # (B, H, T, hd + 1)
+        k[..., :hd] = (x @ wk.T + bk).reshape(b, t, heads, hd).transpose(0, 2, 1, 3)
+        k_norm_max = np.sqrt(np.max(np.einsum("bhtd,bhtd->bht", k[..., :hd], k[..., :hd]),
+                                    axis=-1))
+        shift = np.sqrt(np.einsum("bhdt,bhdt->bht", q_t[:, :, :hd], q_t[:, :, :hd]))
+        shift *= k_norm_max[..., None]
+        bounded = bool(shift.max() <= SHIFT_MAX_LOG2)
+        q_t[:, :, hd] = -shift if bounded else 0.0
+        # v^T with a row of ones: the product with the weights also gives their sums.
+        v_t = np.ones((b, heads, hd + 1, t), dtype=np.float32)
+        v_t[:, :, :hd] = (wv @ x_t + bv[:, None]).reshape(b, heads, hd, t)
+        weighted = np.empty((b, heads, hd + 1, t), dtype=np.float32)
         for i in range(0, t, QUERY_BLOCK):
-            scores = q[:, :, i:i + QUERY_BLOCK] @ k_t  # (B, H, block, T), in cache
-            np.subtract(scores, scores.max(axis=-1, keepdims=True), out=scores)
+            scores = k @ q_t[..., i:i + QUERY_BLOCK]  # (B, H, T, block), in cache
+            if not bounded:
+                np.subtract(scores, scores.max(axis=-2, keepdims=True), out=scores)
             np.exp2(scores, out=scores)
-            weighted = scores @ v1
-            out[:, :, i:i + QUERY_BLOCK] = weighted[..., :hd] / weighted[..., hd:]
-        out = out.transpose(0, 2, 1, 3).reshape(b, t, d)
-        return _linear(out, w[prefix + "out_proj.weight"], w[prefix + "out_proj.bias"])
+            np.matmul(v_t, scores, out=weighted[..., i:i + QUERY_BLOCK])
+        out = weighted[:, :, :hd] / weighted[:, :, hd:]  # (B, H, hd, T)
+        out = np.swapaxes(out.reshape(b, d, t), -1, -2)  # (B, T, d), a view
+        y = out @ self.w[prefix + "out_proj.weight"].T
+        y += self.w[prefix + "out_proj.bias"]
+        return y
 
     def __call__(self, u: np.ndarray, t_rel: np.ndarray) -> np.ndarray:
+        return self.forward(u, self.time_encoding(t_rel))
+
+    def forward(self, u: np.ndarray, time_code: np.ndarray) -> np.ndarray:
+        """The network on u (B, T, F) with the time encoding ``time_code`` (B, T, d_model)
+        float32 (:meth:`time_encoding`), which members of an ensemble share."""
         w = self.w
         h = _linear(np.asarray(u, dtype=np.float32), w["embed.weight"], w["embed.bias"])
-        h += self.time_encoding(t_rel)
+        h += time_code
         for i in range(self.num_layers):
             p = f"encoder.layers.{i}."
-            x = _layer_norm(h, w[p + "norm1.weight"], w[p + "norm1.bias"])
-            h += self.attention(x, p + "self_attn.")
-            x = _layer_norm(h, w[p + "norm2.weight"], w[p + "norm2.bias"])
-            x = _linear(x, w[p + "linear1.weight"], w[p + "linear1.bias"])
+            h += self.attention(_standardize(h), p + "self_attn.")
+            x = _linear(_standardize(h), w[p + "linear1.weight"], w[p + "linear1.bias"])
             np.maximum(x, 0.0, out=x)  # ReLU, nn.TransformerEncoderLayer's activation
             h += _linear(x, w[p + "linear2.weight"], w[p + "linear2.bias"])
-        h = _layer_norm(h, w["encoder.norm.weight"], w["encoder.norm.bias"])
-        return _linear(h, self.head_weight, self.head_bias)
+        return _linear(_standardize(h), self.head_weight, self.head_bias)
+
+
+def raw_outputs(models: Sequence[InferenceModel], batch: list[Prepared]) -> list[np.ndarray]:
+    """Every model's blended raw head outputs (sum K, 45) float64 for samples concatenated
+    in order (see :meth:`InferenceModel.raw_outputs`); models of the same time encoding
+    (an ensemble's members) share its sines, computed once per window."""
+    offsets = np.cumsum([0] + [p.k for p in batch])
+    acc = [np.zeros((int(offsets[-1]), 3 * NE)) for _ in models]
+    wsum = np.zeros(int(offsets[-1]))
+    # BLAS threads as torch's (blends.num_threads): two threads on a busy 2-core
+    # machine made the attention products several times slower.
+    threads = max(1, min(2, max(m.config.num_threads for m in models)))
+    with threadpool_limits(threads, user_api="blas"):
+        for p, off in zip(batch, offsets[:-1], strict=True):
+            for (s, e), w in zip(p.windows, p.weights, strict=True):
+                t_rel = (p.t[s:e] - p.t[s])[None]
+                codes = {}
+                for m, a in zip(models, acc, strict=True):
+                    key = m.net.omega.tobytes()
+                    if key not in codes:
+                        codes[key] = m.net.time_encoding(t_rel)
+                    out = m.net.forward(p.u[None, s:e], codes[key])[0]
+                    a[off + s:off + e] += out * w[:, None]
+                wsum[off + s:off + e] += w
+    for a in acc:
+        a /= wsum[:, None]
+    return acc
 
 
 def _cat(arrays: list[np.ndarray]) -> np.ndarray:
@@ -292,18 +377,7 @@ class InferenceModel:
 
     def raw_outputs(self, batch: list[Prepared]) -> np.ndarray:
         """Blended raw head outputs (sum K, 45) float64 for samples concatenated in order."""
-        offsets = np.cumsum([0] + [p.k for p in batch])
-        acc = np.zeros((int(offsets[-1]), 3 * NE))
-        wsum = np.zeros(int(offsets[-1]))
-        # BLAS threads as torch's (blends.num_threads): two threads on a busy 2-core
-        # machine made the attention products several times slower.
-        with threadpool_limits(max(1, min(2, self.config.num_threads)), user_api="blas"):
-            for p, off in zip(batch, offsets[:-1], strict=True):
-                for (s, e), w in zip(p.windows, p.weights, strict=True):
-                    out = self.net(p.u[None, s:e], (p.t[s:e] - p.t[s])[None])[0]
-                    acc[off + s:off + e] += out.astype(np.float64) * w[:, None]
-                    wsum[off + s:off + e] += w
-        return acc / wsum[:, None]
+        return raw_outputs([self], batch)[0]
 
     def heads(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s_f, s_b, c) in float64 from the raw outputs (..., 45)."""
@@ -321,8 +395,7 @@ class InferenceModel:
         (the network then learns the residual of ``tfs+offset``, and starts equal to it);
         with the GNSS error states the offset is inside the fusion (:func:`offset_terms`).
         """
-        dx_s, P_s = self._fuse(batch, *self.heads(self.raw_outputs(batch)))
-        return self.add_offset(batch, dx_s, P_s)
+        return self.add_offset(batch, *self._fuse(batch, *self.heads(self.raw_outputs(batch))))
 
     def base(self, batch: list[Prepared]) -> tuple[np.ndarray, np.ndarray]:
         """The base the network starts from (TFS or tfs+offset, as prepared): :meth:`fuse`
@@ -349,6 +422,14 @@ class InferenceModel:
 
     @staticmethod
     def _fuse(batch: list[Prepared], s_f, s_b, c) -> tuple[np.ndarray, np.ndarray]:
+        dx_s, P_s = InferenceModel.fuse_members(batch, s_f[None], s_b[None], c[None])
+        return dx_s[0], P_s
+
+    @staticmethod
+    def fuse_members(batch: list[Prepared], s_f, s_b, c) -> tuple[np.ndarray, np.ndarray]:
+        """The fusion of M members' heads s_f, s_b, c (M, sum K, 15) on the batch's base,
+        without the 15-state offset (:meth:`add_offset`): (dx_s (M, sum K, 15), the
+        members' mean P~_s (sum K, 15, 15))."""
         sizes = {p.dx_f.shape[-1] for p in batch}
         if len(sizes) != 1:
             raise ValueError("a batch mixes samples with and without the GNSS error states")
@@ -357,7 +438,7 @@ class InferenceModel:
             extra = dict(info_add=_cat([np.broadcast_to(p.base_info, (p.k, NE_GNSS_ERROR))
                                         for p in batch]),
                          vec_add=_cat([p.base_vec for p in batch]))
-        dx_s, P_s = blends_fusion(
+        dx_s, P_s = ensemble_fusion(
             _cat([p.dx_f for p in batch]), _cat([p.I_f for p in batch]),
             _cat([p.dx_b for p in batch]), _cat([p.I_b for p in batch]),
             s_f, s_b, c, **extra)
