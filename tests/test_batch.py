@@ -75,6 +75,33 @@ def test_batch_equals_each_flight_alone_and_a_failure_does_not_stop_the_others(
     assert len(json.loads((out / "batch.json").read_text())["flights"]) == 4
 
 
+def test_a_worker_warms_its_model_once_and_not_for_every_flight(campaign, tmp_path,
+                                                               monkeypatch):
+    from blends import experiment
+
+    calls = []
+    monkeypatch.setattr(experiment, "load_model", lambda d: f"model of {d}")
+    monkeypatch.setattr(experiment, "warm_up", lambda model, config: calls.append(model))
+    monkeypatch.setattr(batch, "_MODELS", {})
+    for _ in range(3):
+        assert batch._model("m1", Config()) == "model of m1"
+    batch._model("m2", Config())
+    assert calls == ["model of m1", "model of m2"]
+
+    class Smoothed(Exception):
+        pass
+
+    def smooth_flight(*args, **kwargs):
+        raise Smoothed
+
+    monkeypatch.setattr(experiment, "smooth_flight", smooth_flight)
+    calls.clear()
+    with pytest.raises(Smoothed):  # straight to the smoothing, no warm-up on the way
+        process_flight(load_insane(campaign[0] / GOOD[0]), Config(), tmp_path / "out",
+                       model="model of m1", warm_up=False)
+    assert calls == []
+
+
 def test_resume_skips_unchanged_flights_and_redoes_a_changed_one(campaign, tmp_path):
     root, out, _ = campaign
     shutil.rmtree(root / "bad")  # the failed flight would be retried on every resume

@@ -203,13 +203,15 @@ def _local_worker_init(parent: int) -> None:
     warm_worker()
 
 
-def _model(model_dir: str | None):
+def _model(model_dir: str | None, config: Config):
+    """The worker's copy of a model, loaded and warmed up (its first call) once."""
     if model_dir is None:
         return None
     if model_dir not in _MODELS:
-        from blends.experiment import load_model
+        from blends.experiment import load_model, warm_up
 
         _MODELS[model_dir] = load_model(model_dir)
+        warm_up(_MODELS[model_dir], config)
     return _MODELS[model_dir]
 
 
@@ -226,9 +228,10 @@ def run_task(task: BatchTask) -> dict:
         load_start = time.perf_counter()
         flight = load_run(task.run_dir)
         read_s = time.perf_counter() - load_start
-        # The worker's kernels were loaded once when it started (warm_worker).
+        # The worker's kernels were loaded once when it started (warm_worker), its
+        # model's first call when it loaded the model.
         job = process_flight(flight, task.config, task.out_dir, (), task.methods,
-                             model=_model(task.model_dir), warm_up=False)
+                             model=_model(task.model_dir, task.config), warm_up=False)
         summary = dict(job.summary)
         summary["batch"] = {"key": task.key, "read_s": read_s,
                             "duration_s": flight.duration_s}

@@ -68,23 +68,22 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
 
     Raises PlausibilityError for input that cannot be navigated; the verdict of a result
     that was computed is ``summary["quality"]["verdict"]``. ``warm_up=False`` skips the
-    kernel warm-up of a classical run, for a process that has loaded them already (a
-    batch worker, warmed once); the summary then has no ``warm_up_s``.
+    warm-up (the kernels, and the model's first call), for a process that has done it
+    already (a batch worker, warmed once); the summary then has no ``warm_up_s``.
     """
     from blends.evaluation.metrics import evaluate_methods
 
     findings = require_plausible(flight)
     report = progress or (lambda _msg: None)
     warm_up_s = None
-    if model is None:
-        if warm_up:
-            report("warming up (compiled kernels)")
-            warm_up_s = warm_up_kernels(config.filter)
-    else:
+    if warm_up:
         report("warming up (compiled kernels)")
-        from blends.experiment import warm_up as warm_up_blends
+        if model is None:
+            warm_up_s = warm_up_kernels(config.filter)
+        else:
+            from blends.experiment import warm_up as warm_up_blends
 
-        warm_up_s = warm_up_blends(model, config)
+            warm_up_s = warm_up_blends(model, config)
     out = Path(out_dir)
     # The set is staged from the start, so an interruption at any point leaves the
     # previous set as it was and nothing else behind.

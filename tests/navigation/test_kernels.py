@@ -169,7 +169,8 @@ def _record_arrays(fwd, bwd):
 def _run_kernels(arrays):
     x_t, P_t = (np.empty_like(arrays[k]) for k in ("f_x_post", "f_P_post"))
     x_r, P_r = (np.empty_like(arrays[k]) for k in ("f_x_post", "f_P_post"))
-    status_t, _ = tfs_kernel(*(arrays[k] for k in TFS_ARGS), x_t, P_t)
+    status_t, _ = tfs_kernel(*(arrays[k] for k in TFS_ARGS), x_t, P_t,
+                             size_token(arrays["f_P_post"].shape[-1]))
     status_r, _ = rtss_kernel(*(arrays[k] for k in RTSS_ARGS),
                               size_token(arrays["f_P_post"].shape[-1]), x_r, P_r)
     assert status_t == 0 and status_r == 0

@@ -75,9 +75,10 @@ def boxminus1(x1, x2):
 
 
 @kernel
-def _spd_inverse_from_chol(chol, linv, out):
-    """inv(L L^T) = L^-T L^-1 into ``out`` (exactly symmetric); ``linv`` is scratch."""
-    n = chol.shape[0]
+def _spd_inverse_from_chol(chol, linv, out, size):
+    """inv(L L^T) = L^-T L^-1 into ``out`` (exactly symmetric); ``linv`` is scratch;
+    ``size``: :func:`size_token` of n (loops of a compile-time length)."""
+    n = len(size)
     for j in range(n):
         for i in range(n):
             linv[i, j] = 0.0
@@ -102,12 +103,12 @@ def _spd_inverse_scaled(a, out, pivots, work, scale, size):
     (S = diag(a)^-1/2, so B has a unit diagonal and entries spanning 1e-10..1e12, metres
     beside rad/s or a diffuse P_b, stay accurate); ``pivots`` (n,): B's squared pivots,
     which bound its smallest eigenvalue from above. False, with pivots 0 and no inverse,
-    when a is not finite and positive definite. ``work``: (3, n, n) scratch; ``size``:
-    :func:`size_token` of n. The arithmetic of ``cholesky_lower`` and
-    :func:`_spd_inverse_from_chol`, in loops of a compile-time length (runtime-sized
-    calls of those took twice as long on 18000 matrices of 15 x 15)."""
+    when a is not finite and positive definite. ``work``: (4, n, n) scratch; ``size``:
+    :func:`size_token` of n. The Cholesky is ``cholesky_lower``'s arithmetic in loops of
+    a compile-time length (the runtime-sized call took twice as long on 18000 matrices
+    of 15 x 15)."""
     n = len(size)
-    b, chol, linv = work[0], work[1], work[2]
+    b, chol, linv, b_inv = work[0], work[1], work[2], work[3]
     for i in range(n):
         d = a[i, i]
         if not (d > 0.0 and np.isfinite(d)):
@@ -140,21 +141,10 @@ def _spd_inverse_scaled(a, out, pivots, work, scale, size):
         for j in range(n):
             pivots[j] = 0.0
         return False
-    for j in range(n):  # L^-1, lower
-        linv[j, j] = 1.0 / chol[j, j]
-        for i in range(j + 1, n):
-            s = 0.0
-            for m in range(j, i):
-                s -= chol[i, m] * linv[m, j]
-            linv[i, j] = s / chol[i, i]
+    _spd_inverse_from_chol(chol, linv, b_inv, size)
     for i in range(n):  # S L^-T L^-1 S, exactly symmetric
-        for j in range(i, n):
-            s = 0.0
-            for m in range(j, n):
-                s += linv[m, i] * linv[m, j]
-            v = s * (scale[i] * scale[j])
-            out[i, j] = v
-            out[j, i] = v
+        for j in range(n):
+            out[i, j] = b_inv[i, j] * (scale[i] * scale[j])
     return True
 
 
@@ -166,7 +156,7 @@ def spd_inverse_stack(a, out, pivots, size):
     squared pivots (K, n) (:func:`_spd_inverse_scaled`); returns how many were not
     positive definite (pivots 0, no inverse). ``size``: :func:`size_token` of n."""
     n = len(size)
-    work = np.empty((3, n, n))
+    work = np.empty((4, n, n))
     scale = np.empty(n)
     failed = 0
     for k in range(a.shape[0]):
@@ -190,7 +180,7 @@ def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_m
     members = e_f.shape[0]
     info = np.empty((n, n))
     rhs = np.empty(n)
-    work = np.empty((3, n, n))
+    work = np.empty((4, n, n))
     scale = np.empty(n)
     pivots = np.empty(n)
     P_s = np.empty((n, n))
@@ -228,8 +218,10 @@ def fusion_stack(dx_f, I_f, dx_b, I_b, e_f, e_b, c, info_add, vec_add, dx_s, P_m
     return failed
 
 
-@kernel(signatures=("f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:1, f8:2, f8:3 -> (i8, i8)",))
-def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info, x_s, P_s):
+@kernel(signatures=tuple(  # the 15 navigation states, and 18 with the GNSS error states
+    f"f8:2, f8:2, f8:3, f8:2, f8:2, f8:3, f8:1, f8:2, f8:3, i8*{n} -> (i8, i8)"
+    for n in (NE, NE_GNSS_ERROR)))
+def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info, x_s, P_s, size):
     """Two-filter fusion per epoch, covariance-form backward records (see smoothers.tfs).
 
     dx_b = boxminus(x_b, x_ref) + dx_b_carried; I_f = inv(P_f), I_b = inv(P_b) by their
@@ -239,10 +231,10 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info, x_s, P_s):
     mean about x_ref); prior_info is zero on the navigation states. Writes x_s and P_s
     (allocated by the caller: see engine.run_records) up to the epoch that fails; returns
     (status, epoch) with status 0 (ok) or 1/2/3 when P_f / P_b / the fused information is
-    not positive definite at ``epoch``.
+    not positive definite at ``epoch``. ``size``: :func:`size_token` of n.
     """
     n_ep = x_ref.shape[0]
-    n = P_f.shape[1]
+    n = len(size)
     chol = np.zeros((n, n))
     linv = np.zeros((n, n))
     info_f = np.zeros((n, n))
@@ -253,11 +245,11 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info, x_s, P_s):
     for k in range(n_ep):
         if not cholesky_lower(P_f[k], chol):
             return 1, k
-        _spd_inverse_from_chol(chol, linv, info_f)
+        _spd_inverse_from_chol(chol, linv, info_f, size)
         cho_solve_vec(chol, dx_f[k], vec)
         if not cholesky_lower(P_b[k], chol):
             return 2, k
-        _spd_inverse_from_chol(chol, linv, info_s)
+        _spd_inverse_from_chol(chol, linv, info_s, size)
         d_b = boxminus1(x_b[k], x_ref[k])
         for j in range(n):
             d_b[j] += dx_b_carried[k, j]
@@ -272,7 +264,7 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info, x_s, P_s):
             vec[j] += prior_info[j] * x_ref[k, j + 1]
         if not cholesky_lower(info_s, chol):
             return 3, k
-        _spd_inverse_from_chol(chol, linv, P_s[k])
+        _spd_inverse_from_chol(chol, linv, P_s[k], size)
         cho_solve_vec(chol, vec, dx_s)
         x_s[k] = boxplus1(x_ref[k], dx_s)
     return 0, -1

@@ -325,7 +325,7 @@ def _tfs_compiled(forward, backward, x_ref, dx_f) -> Trajectory | None:
     floored: set[int] = set()
     while start < n_ep:
         status, k = tfs_kernel(*(a[start:] for a in args), prior_info, x_out[start:],
-                               P_out[start:])
+                               P_out[start:], size_token(n))
         end = n_ep if status == 0 else start + k
         if status == 0:
             break
