@@ -178,10 +178,8 @@ def _table_bytes(path: Path, rel: str) -> bytes | mmap.mmap:
             mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
     except ValueError:  # an empty file cannot be mapped
         return b""
-    except FileNotFoundError:
-        return _read_bytes(path, rel)  # the missing file's message
-    except OSError:
-        return _read_bytes(path, rel)  # not mappable (a pipe, some file systems): read it
+    except OSError:  # missing (its message comes from there) or not mappable: read it
+        return _read_bytes(path, rel)
     if (mapped[:1].isspace() or mapped[:len(codecs.BOM_UTF8)] == codecs.BOM_UTF8
             or mapped[-1:] != b"\n" or mapped.find(b"\r") >= 0):
         return mapped[:]
