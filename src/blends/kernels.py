@@ -330,6 +330,12 @@ def aot_module():
     return module
 
 
+def aot_ready() -> bool:
+    """Whether the entry kernels are served by the AOT module (loaded, or built, here), so
+    that their first calls compile nothing."""
+    return not _jit_active and _mode() != "jit" and aot_module() is not None
+
+
 @contextlib.contextmanager
 def _locked(folder: Path):
     import fcntl

@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from blends import kernels
 from blends.config import FilterConfig
 from blends.data.flight import Flight
 from blends.data.runs import flight_filter_config
@@ -239,8 +240,11 @@ def warm_up_flight() -> Flight:
 
 
 def warm_up_kernels(config: FilterConfig) -> float:
-    """Run the classical chain once on :func:`warm_up_flight`; returns the seconds it took
-    (the kernels' compile or cache load, reported apart from every method's time)."""
+    """Load the ahead-of-time kernels or, when numba's JIT serves them, run the classical
+    chain once on :func:`warm_up_flight`; returns the seconds it took (the kernels'
+    compile or cache load, reported apart from every method's time). Loaded AOT kernels
+    have no first-call cost left to take out of the methods' times."""
     start = time.perf_counter()
-    run_classical(warm_up_flight(), config)
+    if not kernels.aot_ready():
+        run_classical(warm_up_flight(), config)
     return time.perf_counter() - start

@@ -94,3 +94,50 @@ def test_covariance_symmetric_positive_definite_after_an_hour_with_outage():
         np.testing.assert_array_equal(P, np.swapaxes(P, 1, 2))
         assert np.linalg.eigvalsh(P).min() > 0.0
     assert np.all(np.isfinite(res.records.x_post))
+
+
+def _timeline_oracle(imu, epochs, t_from, t_to):
+    """The timeline by numpy's set operations and np.interp (the vectorized form the
+    compiled merge replaced)."""
+    lo, hi = min(t_from, t_to), max(t_from, t_to)
+    base = np.r_[lo, imu.t[(imu.t > lo) & (imu.t < hi)], hi]
+    ep_idx = np.flatnonzero((epochs >= lo) & (epochs <= hi))
+    ep = epochs[ep_idx]
+    new = ~np.isin(ep, base)
+    t = np.sort(np.r_[base, ep[new]], kind="stable")
+    node_epoch = np.full(t.size, -1)
+    node_epoch[np.searchsorted(t, ep)] = ep_idx
+    is_sample = np.isin(t, imu.t) & (t > lo) & (t < hi)
+    gyro = np.column_stack([np.interp(t, imu.t, imu.gyro[:, j]) for j in range(3)])
+    accel = np.column_stack([np.interp(t, imu.t, imu.accel[:, j]) for j in range(3)])
+    at = np.searchsorted(imu.t, t[is_sample])
+    gyro[is_sample], accel[is_sample] = imu.gyro[at], imu.accel[at]
+    if t_to < t_from:
+        t, gyro, accel, node_epoch = (a[::-1] for a in (t, gyro, accel, node_epoch))
+    return t, gyro, accel, node_epoch
+
+
+@pytest.mark.parametrize("t_from, t_to", [
+    (0, 399),          # the whole log (ints: sample indices)
+    (0.3337, 1.5021),  # ends between samples, on epochs
+    (70, 300),         # ends on samples that are epochs
+    (1.5021, 0.3337),  # backward
+    (300, 70),
+    (0.7, 0.7),        # a single instant: two nodes
+])
+def test_the_compiled_timeline_equals_numpys_merge_bit_for_bit(t_from, t_to):
+    from blends.navigation.filters import build_timeline
+    rng = np.random.default_rng(3)
+    t = np.cumsum(np.r_[0.0, rng.uniform(0.004, 0.006, 399)])
+    t *= 2.0 / t[-1]
+    imu = ImuData(t, rng.normal(size=(t.size, 3)), rng.normal(size=(t.size, 3)) * 9.0)
+    # epochs at samples, between them, at the window's ends and outside it
+    epochs = np.unique(np.r_[t[::37], t[70], t[300], rng.uniform(0.0, 2.0, 40), 0.7, 0.3337,
+                             1.5021])
+    t_from, t_to = (t[v] if isinstance(v, int) else v for v in (t_from, t_to))
+    got = build_timeline(imu, epochs, t_from, t_to)
+    want = _timeline_oracle(imu, epochs, t_from, t_to)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+    assert got[0][0] == t_from and got[0][-1] == t_to
+    assert np.all(np.diff(got[0]) >= 0) if t_to >= t_from else np.all(np.diff(got[0]) <= 0)

@@ -112,7 +112,8 @@ def test_in_place_strapdown_step_equals_allocating_step(dt):
             np.array([0.1, 0.0, -9.7]), dt)
     y = strapdown_step(x, *args)
     x_in = x.copy()
-    strapdown_into(x_in, *args, x_in)  # aliased input and output
+    gyro, accel = np.stack(args[:2]), np.stack(args[2:4])
+    strapdown_into(x_in, gyro, accel, 1, dt, x_in)  # aliased input and output
     np.testing.assert_array_equal(x_in, y)
 
 

@@ -262,6 +262,85 @@ def _feedback(x, dx, P, feedback_sigma, x_out):
         dx[j] = dx[j] * (1.0 - fb[j])
 
 
+@kernel
+def _interp_row(t, values, lo, hi, x, out, row):
+    """np.interp of every column of ``values`` at ``x`` over the samples [lo, hi) of
+    ``t``, into ``out[row]``: the same arithmetic as numpy's, so the same bits."""
+    if x <= t[lo]:
+        j = lo
+    elif x >= t[hi - 1]:
+        j = hi - 1
+    else:
+        a, b = lo, hi - 1  # t[a] <= x < t[b]
+        while b - a > 1:
+            m = (a + b) // 2
+            if t[m] <= x:
+                a = m
+            else:
+                b = m
+        j = a
+    for c in range(values.shape[1]):
+        if x <= t[lo] or x >= t[hi - 1] or t[j] == x:
+            out[row, c] = values[j, c]
+            continue
+        slope = (values[j + 1, c] - values[j, c]) / (t[j + 1] - t[j])
+        v = slope * (x - t[j]) + values[j, c]
+        if np.isnan(v):
+            v = slope * (x - t[j + 1]) + values[j + 1, c]
+            if np.isnan(v) and values[j, c] == values[j + 1, c]:
+                v = values[j, c]
+        out[row, c] = v
+
+
+@kernel(signatures=(
+    "f8:1, f8:2, f8:2, f8:1, f8, f8, i8, i8, i8, i8, b1, f8:1, f8:2, f8:2, i8:1 -> i8",))
+def timeline_into(imu_t, gyro, accel, epochs, lo, hi, s_lo, s_hi, e_lo, e_hi, reverse,
+                  t_out, gyro_out, accel_out, node_epoch):
+    """The timeline of :func:`blends.navigation.filters.build_timeline`: ``lo``, the IMU
+    samples [s_lo, s_hi) (strictly inside (lo, hi)) and the epochs [e_lo, e_hi) (inside
+    [lo, hi]) merged in time order, then ``hi``; an epoch at a node's time shares that
+    node (the first one). Written from the end when ``reverse``. Readings at nodes that
+    are not samples are interpolated linearly. Returns the number of nodes, which must be
+    the outputs' length (nothing is written past it).
+
+    One loop body for every node: a helper called per node would pass its arrays by
+    reference count, several times the cost of the node itself."""
+    n_out = t_out.size
+    near_lo, near_hi = max(s_lo - 1, 0), min(s_hi + 1, imu_t.size)
+    s, e, node = s_lo, e_lo, 0
+    while True:
+        last = False
+        if node == 0:
+            tn, sample = lo, -1
+        elif s < s_hi or (e < e_hi and epochs[e] < hi):
+            if s < s_hi and (e >= e_hi or epochs[e] >= hi or imu_t[s] <= epochs[e]):
+                tn, sample = imu_t[s], s
+                s += 1
+            else:
+                tn, sample = epochs[e], -1
+        else:
+            tn, sample, last = hi, -1, True
+        pos = n_out - 1 - node if reverse else node
+        if pos < 0 or pos >= n_out:
+            return node + 1
+        t_out[pos] = tn
+        if e < e_hi and epochs[e] == tn:
+            node_epoch[pos] = e
+            e += 1
+        else:
+            node_epoch[pos] = -1
+        if sample >= 0:
+            for c in range(3):
+                gyro_out[pos, c] = gyro[sample, c]
+                accel_out[pos, c] = accel[sample, c]
+        else:
+            _interp_row(imu_t, gyro, near_lo, near_hi, tn, gyro_out, pos)
+            _interp_row(imu_t, accel, near_lo, near_hi, tn, accel_out, pos)
+        node += 1
+        if last:
+            return node
+
+
 # The record fields, in the order run_kernel takes them (see FilterRecords).
 RECORD_FIELDS = ("x_prior", "dx_prior", "P_prior", "x_post", "dx_post", "P_post", "Phi", "Qd",
                  "correction", "innovation", "S", "rejected")
@@ -276,13 +355,14 @@ def run_records(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, 
 
     numpy allocates them, not the kernel: numpy maps large arrays on transparent huge
     pages, numba's allocator does not, and the page faults of a fresh 4 kB-paged record
-    set (70 MB for 30 minutes) cost a pass more than its stores.
+    set (70 MB for 30 minutes) cost a pass more than its stores. They are not filled
+    beforehand either: a fill is a second pass over that memory.
     """
     K, nx, ne = int(n_epochs), np.shape(x0)[0], np.shape(P0)[0]
-    records = tuple(np.full(shape, np.nan) for shape in (
+    # Uninitialised: the kernel writes every record once, the unreached ones included.
+    records = tuple(np.empty(shape) for shape in (
         (K, nx), (K, ne), (K, ne, ne), (K, nx), (K, ne), (K, ne, ne), (K, ne, ne),
-        (K, ne, ne))) + (np.zeros((K, ne)), np.full((K, 3), np.nan),
-                         np.full((K, 3, 3), np.nan), np.zeros(K, dtype=bool))
+        (K, ne, ne), (K, ne), (K, 3), (K, 3, 3))) + (np.empty(K, dtype=bool),)
     stop_k = run_kernel(t, gyro, accel, node_epoch, fix_ok, fix_lat, fix_lon, fix_h, fix_var,
                         x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma, extra_noise,
                         reset_after, gnss_error, *records)
@@ -299,7 +379,8 @@ def run_kernel(t, gyro, accel, node_epoch, fix_ok, fix_lat, fix_lon, fix_h, fix_
                Phi, Qd, correction, innovation, S_out, rejected):
     """Run the filter over the timeline, writing the records (see FilterRecords and
     :func:`run_records`, which allocates them) of every epoch it reaches; returns
-    ``stop_k``.
+    ``stop_k``. Every record is written, those of the epochs it does not reach NaN (no
+    correction, not rejected), so the record arrays may come uninitialised.
 
     noise = (arw, vrw, sigma_ba_gm, tau_ba, sigma_bg_gm, tau_bg) in SI;
     n = P0.shape[0] error states: the 15 navigation states, or 18 with the GNSS position
@@ -353,6 +434,8 @@ def run_kernel(t, gyro, accel, node_epoch, fix_ok, fix_lat, fix_lon, fix_h, fix_
     stop_k = -1
     x_start = x.copy()
     n = t.size
+    n_records = x_prior.shape[0]
+    reached = np.zeros(n_records, dtype=np.int8)  # 1: prior written, 2: posterior too
     for i in range(n):
         if i > 0:
             dt = t[i] - t[i - 1]
@@ -385,7 +468,7 @@ def run_kernel(t, gyro, accel, node_epoch, fix_ok, fix_lat, fix_lon, fix_h, fix_
             acc_tau += dt
             acc_qg += extra_noise[i, 0] * dt
             acc_qa += extra_noise[i, 1] * dt
-            strapdown_into(x, gyro[i - 1], gyro[i], accel[i - 1], accel[i], dt, x)
+            strapdown_into(x, gyro, accel, i, dt, x)
         k = node_epoch[i]
         if acc_tau != 0.0 and (abs(acc_tau) >= cov_dt or k >= 0):
             for a in range(3):
@@ -436,7 +519,13 @@ def run_kernel(t, gyro, accel, node_epoch, fix_ok, fix_lat, fix_lon, fix_h, fix_
             phi_rec[a, a] = 1.0
         q_rec[:] = 0.0
         n_steps = 0
-        if fix_ok[k]:
+        reached[k] = 1
+        if not fix_ok[k]:
+            innovation[k] = np.nan
+            S_out[k] = np.nan
+            rejected[k] = False
+            correction[k] = 0.0
+        else:
             z, H = gnss_position_residual(x, lever, fix_lat[k], fix_lon[k], fix_h[k], ne)
             accepted = joseph_update_into(dx, P, z, H, fix_var[k], gate, corr, nu, S, work2)
             innovation[k] = nu
@@ -457,4 +546,20 @@ def run_kernel(t, gyro, accel, node_epoch, fix_ok, fix_lat, fix_lon, fix_h, fix_
         x_post[k] = x
         dx_post[k] = dx
         P_post[k] = P
+        reached[k] = 2
+    for k in range(n_records):
+        if reached[k] < 2:
+            x_post[k] = np.nan
+            dx_post[k] = np.nan
+            P_post[k] = np.nan
+        if reached[k] == 0:
+            x_prior[k] = np.nan
+            dx_prior[k] = np.nan
+            P_prior[k] = np.nan
+            Phi[k] = np.nan
+            Qd[k] = np.nan
+            innovation[k] = np.nan
+            S_out[k] = np.nan
+            rejected[k] = False
+            correction[k] = 0.0
     return stop_k

@@ -30,7 +30,7 @@ from blends.navigation.alignment import (
     leave_time,
     rest_end,
 )
-from blends.navigation.engine import RECORD_FIELDS, run_records
+from blends.navigation.engine import RECORD_FIELDS, run_records, timeline_into
 from blends.navigation.noise import (
     NoiseModelChoice,
     choose_noise_model,
@@ -96,42 +96,30 @@ def build_timeline(imu: ImuData, epochs: np.ndarray, t_from: float, t_to: float)
     """IMU samples within [t_from, t_to] merged with the epochs (IMU linearly interpolated).
 
     Returns (t, gyro, accel, node_epoch) ordered from t_from to t_to (decreasing when
-    t_to < t_from), node_epoch[i] = epoch index or -1.
+    t_to < t_from), node_epoch[i] = epoch index or -1. The nodes are t_from, t_to, the
+    samples strictly between them and the epochs in [t_from, t_to] (one node per time).
     """
     lo, hi = min(t_from, t_to), max(t_from, t_to)
-    # Both inputs are sorted: slices and one merge instead of masks and a sort, since the
-    # heading bank builds many short timelines out of an hour's IMU arrays.
-    sel = slice(int(np.searchsorted(imu.t, lo, side="right")),
-                int(np.searchsorted(imu.t, hi, side="left")))
-    base = np.r_[lo, imu.t[sel], hi]
-    ep_lo, ep_hi = np.searchsorted(epochs, lo, side="left"), np.searchsorted(epochs, hi,
-                                                                             side="right")
-    ep = epochs[ep_lo:ep_hi]
-    at = np.searchsorted(base, ep)
-    new = (at >= base.size) | (base[np.minimum(at, base.size - 1)] != ep)
-    t_nodes = np.insert(base, at[new], ep[new])
-    node_epoch = np.full(t_nodes.size, -1, dtype=np.int64)
-    node_epoch[np.searchsorted(t_nodes, ep)] = np.arange(ep_lo, ep_hi)
-    # np.interp returns a sample itself at its own time, so only the nodes that are not
-    # IMU samples are interpolated (the same values, in a fraction of the time).
-    inner = np.arange(1, base.size - 1)
-    samples = inner + np.searchsorted(at[new], inner, side="right")  # node of each sample
-    other = np.ones(t_nodes.size, dtype=bool)
-    other[samples] = False
-    t_other = t_nodes[other]
-    gyro = np.empty((t_nodes.size, 3))
-    accel = np.empty((t_nodes.size, 3))
-    gyro[samples] = imu.gyro[sel]
-    accel[samples] = imu.accel[sel]
-    # The samples that bracket the window are all np.interp needs (it copies its inputs).
-    near = slice(max(sel.start - 1, 0), sel.stop + 1)
-    for j in range(3):
-        gyro[other, j] = np.interp(t_other, imu.t[near], imu.gyro[near, j])
-        accel[other, j] = np.interp(t_other, imu.t[near], imu.accel[near, j])
-    if t_to < t_from:
-        t_nodes, gyro, accel, node_epoch = (a[::-1].copy() for a in (t_nodes, gyro, accel,
-                                                                     node_epoch))
-    return t_nodes, gyro, accel, node_epoch
+    s_lo = int(np.searchsorted(imu.t, lo, side="right"))
+    s_hi = max(int(np.searchsorted(imu.t, hi, side="left")), s_lo)
+    e_lo = int(np.searchsorted(epochs, lo, side="left"))
+    e_hi = int(np.searchsorted(epochs, hi, side="right"))
+    inner = epochs[e_lo:e_hi]
+    inner = inner[(inner > lo) & (inner < hi)]
+    at = np.minimum(np.searchsorted(imu.t, inner), imu.t.size - 1)
+    n_nodes = 2 + (s_hi - s_lo) + int(np.count_nonzero(imu.t[at] != inner))
+    t = np.empty(n_nodes)
+    gyro = np.empty((n_nodes, 3))
+    accel = np.empty((n_nodes, 3))
+    node_epoch = np.empty(n_nodes, dtype=np.int64)
+    c = np.ascontiguousarray
+    written = timeline_into(c(imu.t, float), c(imu.gyro, float), c(imu.accel, float),
+                            c(epochs, float),
+                            float(lo), float(hi), s_lo, s_hi, e_lo, e_hi, bool(t_to < t_from),
+                            t, gyro, accel, node_epoch)
+    if written != n_nodes:
+        raise AssertionError(f"timeline of {written} nodes, {n_nodes} expected")
+    return t, gyro, accel, node_epoch
 
 
 # A Gauss-Markov process with this time constant is a random walk over any flight.

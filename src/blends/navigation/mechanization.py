@@ -132,22 +132,24 @@ def nav_rates(lat, h, v):
 # --- the strapdown step -------------------------------------------------------------------
 
 @kernel
-def strapdown_into(x, gyro_a, gyro_b, accel_a, accel_b, dt, out):
-    """Write into ``out`` the state after one step from ``x`` (see :func:`strapdown_step`).
+def strapdown_into(x, gyro, accel, i, dt, out):
+    """Write into ``out`` the state after the step from sample i - 1 of the (N, 3) readings
+    ``gyro`` and ``accel`` to sample i (see :func:`strapdown_step`).
 
-    Scalar arithmetic only: the per-sample hot path allocates nothing. ``out`` may be
-    ``x`` itself (everything is read before anything is written). Same formulas as the
-    vector form they replace, term by term.
+    Scalar arithmetic only: the per-sample hot path allocates nothing, not even a view of
+    a reading row (a view costs a reference count each way). ``out`` may be ``x`` itself
+    (everything is read before anything is written).
     """
     lat, lon, h = x[0], x[1], x[2]
     v0, v1, v2 = x[3], x[4], x[5]
     qw, qx, qy, qz = x[6], x[7], x[8], x[9]
     ba0, ba1, ba2 = x[10], x[11], x[12]
     bg0, bg1, bg2 = x[13], x[14], x[15]
-    w00, w01, w02 = gyro_a[0] - bg0, gyro_a[1] - bg1, gyro_a[2] - bg2
-    w10, w11, w12 = gyro_b[0] - bg0, gyro_b[1] - bg1, gyro_b[2] - bg2
-    f00, f01, f02 = accel_a[0] - ba0, accel_a[1] - ba1, accel_a[2] - ba2
-    f10, f11, f12 = accel_b[0] - ba0, accel_b[1] - ba1, accel_b[2] - ba2
+    j = i - 1
+    w00, w01, w02 = gyro[j, 0] - bg0, gyro[j, 1] - bg1, gyro[j, 2] - bg2
+    w10, w11, w12 = gyro[i, 0] - bg0, gyro[i, 1] - bg1, gyro[i, 2] - bg2
+    f00, f01, f02 = accel[j, 0] - ba0, accel[j, 1] - ba1, accel[j, 2] - ba2
+    f10, f11, f12 = accel[i, 0] - ba0, accel[i, 1] - ba1, accel[i, 2] - ba2
 
     # Body increments of the linear-in-time rate model, with coning and sculling.
     al0, al1, al2 = w10 - w00, w11 - w01, w12 - w02
@@ -261,7 +263,10 @@ def strapdown_step(x, gyro_a, gyro_b, accel_a, accel_b, dt):
     is t_b - t_a and may be negative (backward integration). Returns a new array.
     """
     out = np.empty(16)
-    strapdown_into(x, gyro_a, gyro_b, accel_a, accel_b, dt, out)
+    gyro = np.empty((2, 3))
+    accel = np.empty((2, 3))
+    gyro[0], gyro[1], accel[0], accel[1] = gyro_a, gyro_b, accel_a, accel_b
+    strapdown_into(x, gyro, accel, 1, dt, out)
     return out
 
 
@@ -275,8 +280,7 @@ def integrate(x0, t, gyro, accel):
     out = np.empty((n, x0.size))
     out[0] = x0
     for i in range(1, n):
-        strapdown_into(out[i - 1], gyro[i - 1], gyro[i], accel[i - 1], accel[i],
-                       t[i] - t[i - 1], out[i])
+        strapdown_into(out[i - 1], gyro, accel, i, t[i] - t[i - 1], out[i])
     return out
 
 
