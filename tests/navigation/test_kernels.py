@@ -19,7 +19,12 @@ from twin_scenario import noisy_chain
 
 from blends.config import FilterConfig
 from blends.navigation import rotation, smoothers
-from blends.navigation.engine import joseph_update, joseph_update_into, run_records
+from blends.navigation.engine import (
+    RECORD_FIELDS,
+    joseph_update,
+    joseph_update_into,
+    run_records,
+)
 from blends.navigation.error_model import (
     compose_into,
     congruence_into,
@@ -117,16 +122,40 @@ def test_in_place_strapdown_step_equals_allocating_step(dt):
     np.testing.assert_array_equal(x_in, y)
 
 
-def _kernel_priors(t, gyro, accel, x0, epochs, rate):
+def _kernel_priors(t, gyro, accel, x0, epochs, rate, unreached=0):
+    """Records at ``epochs`` (samples of t), plus ``unreached`` epochs past the timeline."""
     node_epoch = np.full(t.size, -1)
     node_epoch[np.searchsorted(t, epochs)] = np.arange(epochs.size)
-    k = epochs.size
+    k = epochs.size + unreached
     noise = np.array([2.4e-4, 3e-3, 2e-3, 300.0, 1e-4, 300.0])
     P0 = np.diag(np.r_[[1.0] * 3, [0.1] * 3, [1e-3] * 3, [1e-3] * 3, [1e-7] * 3])
     return run_records(t, gyro, accel, node_epoch, k, np.zeros(k, dtype=bool), np.zeros(k),
                        np.zeros(k), np.zeros(k), np.ones((k, 3)), x0, np.zeros(15), P0,
                        np.zeros(3), noise, 1e9, 1.0 / rate, np.full(15, np.inf),
                        np.zeros((t.size, 2)), np.inf, np.ones(4))
+
+
+def test_records_the_loop_does_not_reach_are_nan_and_the_others_complete():
+    """The record arrays come uninitialised: the kernel itself must write the epochs its
+    timeline does not reach (NaN, no correction, not rejected), and every field of the
+    ones it does, fixes or not."""
+    rng = np.random.default_rng(4)
+    t = np.cumsum(np.r_[0.0, 0.005 + rng.uniform(-3e-4, 3e-4, 10 * 200)])
+    x0, gyro, accel, _ = synthesize(t)
+    epochs = t[::40][1:]
+    for _ in range(2):  # the second run gets memory the first one dirtied
+        rec = _kernel_priors(t, gyro, accel, x0, epochs, 10.0, unreached=5)
+        fields = dict(zip(RECORD_FIELDS, rec[:-1], strict=True))
+        reached = np.arange(epochs.size + 5) < epochs.size
+        assert rec[-1] == -1
+        for name in ("x_prior", "dx_prior", "P_prior", "x_post", "dx_post", "P_post", "Phi",
+                     "Qd"):
+            arr = fields[name].reshape(reached.size, -1)
+            assert np.isfinite(arr[reached]).all(), name
+            assert np.isnan(arr[~reached]).all(), name
+        # no fixes at all: every epoch has NaN innovations, no correction, nothing rejected
+        assert np.isnan(fields["innovation"]).all() and np.isnan(fields["S"]).all()
+        assert not fields["correction"].any() and not fields["rejected"].any()
 
 
 def test_default_and_record_rate_covariance_agree_with_per_sample():
