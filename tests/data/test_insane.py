@@ -794,3 +794,23 @@ def test_five_minute_run_round_trips(tmp_path):
     loaded = load_insane(tmp_path / "long_run")
     assert len(loaded.imu) == 60000 and len(loaded.truth) == 24000
     np.testing.assert_array_equal(loaded.rtk.t, f.rtk.t)  # 82-day clock offset, still exact
+
+
+def test_the_multiplied_out_frame_change_is_the_quaternion_product_bit_for_bit():
+    """ENU/FLU truth quaternions to NED/FRD: the hand-expanded form against
+    quat_multiply of the two frame rotations, and against scipy's rotations."""
+    from scipy.spatial.transform import Rotation
+
+    from blends.navigation.rotation import quat_multiply
+
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(2000, 4))
+    q = np.asfortranarray(q / np.linalg.norm(q, axis=1)[:, None])
+    got = insane._enu_flu_to_ned_frd(q)
+    want = quat_multiply(quat_multiply(insane._Q_ENU2NED, q), insane._Q_FLU2FRD)
+    np.testing.assert_array_equal(got, want)
+    # R_ned_frd = R_ned_enu R_enu_flu R_flu_frd (scipy: scalar last)
+    ned_enu = Rotation.from_matrix([[0, 1, 0], [1, 0, 0], [0, 0, -1]])
+    flu_frd = Rotation.from_matrix(np.diag([1.0, -1.0, -1.0]))
+    r = ned_enu * Rotation.from_quat(q[:, [1, 2, 3, 0]]) * flu_frd
+    np.testing.assert_allclose(quat_to_dcm(got), r.as_matrix(), atol=1e-12)

@@ -67,7 +67,6 @@ from blends.data.validation import (
     show,
 )
 from blends.navigation import earth
-from blends.navigation.rotation import quat_multiply
 from blends.navigation.sensors import ImuData, PositionFixes
 
 __all__ = [
@@ -675,6 +674,20 @@ def _quat_norm(table: _Table) -> np.ndarray:
     return np.sqrt(((w * w + x * x) + y * y) + z * z)
 
 
+def _enu_flu_to_ned_frd(q: np.ndarray) -> np.ndarray:
+    """_Q_ENU2NED * q * _Q_FLU2FRD for (N, 4) column-major q, multiplied out: the two
+    frame rotations have two non-zero components between them, so each output component
+    is two products of s = sqrt(1/2), the same as quat_multiply's (its other terms are
+    exact zeros), at a fraction of the memory traffic."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty_like(q)
+    out[:, 0] = -(_S * w + _S * z)
+    out[:, 1] = -(_S * x + _S * y)
+    out[:, 2] = -(_S * x) + _S * y
+    out[:, 3] = -(_S * w) + _S * z
+    return out
+
+
 def _load_truth(root: Path, policy: str, max_fix_gap_s: float, report: dict):
     for spec in (GT80_SPEC, GT8_SPEC):
         if (root / spec.rel).exists():
@@ -699,7 +712,7 @@ def _load_truth(root: Path, policy: str, max_fix_gap_s: float, report: dict):
     for k, a in enumerate("wxyz"):
         q[:, k] = table.col(f"q_{a}")
     q /= _quat_norm(table)[:, None]
-    q_nb = quat_multiply(np.asfortranarray(quat_multiply(_Q_ENU2NED, q)), _Q_FLU2FRD)
+    q_nb = _enu_flu_to_ned_frd(q)
     # rotm2quat may flip the sign between rows; keep q continuous (same rotation),
     # starting in the q_w >= 0 hemisphere.
     if q_nb[0, 0] < 0.0:
