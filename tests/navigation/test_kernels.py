@@ -24,6 +24,7 @@ from blends.navigation.engine import (
     joseph_update,
     joseph_update_into,
     run_records,
+    size_token,
 )
 from blends.navigation.error_model import (
     compose_into,
@@ -34,7 +35,7 @@ from blends.navigation.error_model import (
 )
 from blends.navigation.measurements import gnss_position_residual
 from blends.navigation.mechanization import strapdown_into, strapdown_step
-from blends.navigation.smoother_kernels import boxminus1, rtss_kernel, size_token, tfs_kernel
+from blends.navigation.smoother_kernels import boxminus1, rtss_kernel, tfs_kernel
 from blends.navigation.state import boxminus, boxplus, make_state
 
 

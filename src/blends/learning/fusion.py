@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from blends.navigation.smoother_kernels import fusion_stack, size_token, spd_inverse_stack
+from blends.navigation.engine import size_token
+from blends.navigation.smoother_kernels import fusion_stack, spd_inverse_stack
 from blends.navigation.state import boxplus
 
 EIG_FLOOR = 1e-12  # relative eigenvalue floor for the correlation matrix of a covariance

@@ -79,10 +79,21 @@ def joseph_update(dx, P, z, H, var, gate):
     return dx + corr, 0.5 * (P_new + P_new.T), corr, nu, S, True
 
 
+def size_token(n: int) -> tuple:
+    """A tuple of length n: numba compiles its length as a constant, so a kernel taking it
+    gets machine code per state size with fixed-size loops (runtime-sized loops over the
+    15 states ran at half the speed)."""
+    return (0,) * n
+
+
+_FIX_SIZE = (0, 0, 0)  # size token of a position fix's three components
+
+
 @kernel
-def cholesky_lower(a, out):
-    """Lower factor of sym(a) into ``out``; False if a is not finite and positive definite."""
-    n = a.shape[0]
+def cholesky_lower(a, out, size):
+    """Lower factor of sym(a) into ``out``; False if a is not finite and positive definite.
+    ``size``: :func:`size_token` of a's order."""
+    n = len(size)
     for i in range(n):
         for j in range(n):
             if not np.isfinite(a[i, j]):
@@ -158,6 +169,8 @@ def joseph_update_into(dx, P, z, H, var, gate, corr, nu, S, work):
     """
     n = dx.size
     m_dim = z.size
+    if m_dim != len(_FIX_SIZE):
+        raise ValueError("joseph_update_into: expected a fix of three components")
     cols = np.empty(n, dtype=np.int64)
     nc = 0
     for j in range(n):
@@ -192,7 +205,7 @@ def joseph_update_into(dx, P, z, H, var, gate, corr, nu, S, work):
     # scipy that numba reaches it through) out of the compiled filter.
     chol = np.empty((m_dim, m_dim))
     s_nu = np.empty(m_dim)
-    accepted = cholesky_lower(S, chol)
+    accepted = cholesky_lower(S, chol, _FIX_SIZE)
     if accepted:
         cho_solve_vec(chol, nu, s_nu)
         maha = 0.0

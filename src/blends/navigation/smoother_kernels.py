@@ -20,18 +20,16 @@ from __future__ import annotations
 import numpy as np
 
 from blends.kernels import kernel
-from blends.navigation.engine import boxplus1, cho_solve_mat, cho_solve_vec, cholesky_lower
+from blends.navigation.engine import (
+    boxplus1,
+    cho_solve_mat,
+    cho_solve_vec,
+    cholesky_lower,
+)
 from blends.navigation.mechanization import radii1
 from blends.navigation.state import NE, NE_GNSS_ERROR
 
 _SMALL_ANGLE = 1e-8
-
-
-def size_token(n: int) -> tuple:
-    """A tuple of length n: numba compiles its length as a constant, so a kernel taking it
-    gets machine code per state size with fixed-size loops (runtime-sized loops over the
-    15 states ran at half the speed)."""
-    return (0,) * n
 
 
 @kernel
@@ -104,9 +102,7 @@ def _spd_inverse_scaled(a, out, pivots, work, scale, size):
     beside rad/s or a diffuse P_b, stay accurate); ``pivots`` (n,): B's squared pivots,
     which bound its smallest eigenvalue from above. False, with pivots 0 and no inverse,
     when a is not finite and positive definite. ``work``: (4, n, n) scratch; ``size``:
-    :func:`size_token` of n. The Cholesky is ``cholesky_lower``'s arithmetic in loops of
-    a compile-time length (the runtime-sized call took twice as long on 18000 matrices
-    of 15 x 15)."""
+    :func:`size_token` of n."""
     n = len(size)
     b, chol, linv, b_inv = work[0], work[1], work[2], work[3]
     for i in range(n):
@@ -116,31 +112,15 @@ def _spd_inverse_scaled(a, out, pivots, work, scale, size):
                 pivots[j] = 0.0
             return False
         scale[i] = 1.0 / np.sqrt(d)
-    ok = True
     for i in range(n):
         for j in range(n):
             b[i, j] = a[i, j] * (scale[i] * scale[j])
-            ok = ok and np.isfinite(b[i, j])
-    if ok:
-        for j in range(n):
-            s = b[j, j]
-            for m in range(j):
-                s -= chol[j, m] * chol[j, m]
-            if not s > 0.0:
-                ok = False
-                break
-            d = np.sqrt(s)
-            chol[j, j] = d
-            pivots[j] = d * d
-            for i in range(j + 1, n):
-                s = 0.5 * (b[i, j] + b[j, i])
-                for m in range(j):
-                    s -= chol[i, m] * chol[j, m]
-                chol[i, j] = s / d
-    if not ok:
+    if not cholesky_lower(b, chol, size):
         for j in range(n):
             pivots[j] = 0.0
         return False
+    for j in range(n):
+        pivots[j] = chol[j, j] * chol[j, j]
     _spd_inverse_from_chol(chol, linv, b_inv, size)
     for i in range(n):  # S L^-T L^-1 S, exactly symmetric
         for j in range(n):
@@ -243,11 +223,11 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info, x_s, P_s, s
     y = np.empty(n)
     dx_s = np.empty(n)
     for k in range(n_ep):
-        if not cholesky_lower(P_f[k], chol):
+        if not cholesky_lower(P_f[k], chol, size):
             return 1, k
         _spd_inverse_from_chol(chol, linv, info_f, size)
         cho_solve_vec(chol, dx_f[k], vec)
-        if not cholesky_lower(P_b[k], chol):
+        if not cholesky_lower(P_b[k], chol, size):
             return 2, k
         _spd_inverse_from_chol(chol, linv, info_s, size)
         d_b = boxminus1(x_b[k], x_ref[k])
@@ -262,7 +242,7 @@ def tfs_kernel(x_ref, dx_f, P_f, x_b, dx_b_carried, P_b, prior_info, x_s, P_s, s
         for j in range(15, n):  # the prior counted by both filters, removed once
             info_s[j, j] -= prior_info[j]
             vec[j] += prior_info[j] * x_ref[k, j + 1]
-        if not cholesky_lower(info_s, chol):
+        if not cholesky_lower(info_s, chol, size):
             return 3, k
         _spd_inverse_from_chol(chol, linv, P_s[k], size)
         cho_solve_vec(chol, vec, dx_s)
@@ -293,7 +273,7 @@ def rtss_kernel(x_post, dx_post, x_prior, dx_prior, P_post, P_prior, Phi, size, 
     gd = np.zeros((n, n))
     dx = np.empty(n)
     for k in range(n_ep - 2, -1, -1):
-        if not cholesky_lower(P_prior[k + 1], chol):
+        if not cholesky_lower(P_prior[k + 1], chol, size):
             return 1, k
         phi = Phi[k + 1]
         pp = P_post[k]

@@ -21,6 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from blends.navigation import state
+from blends.navigation.engine import size_token
 from blends.navigation.records import FilterRecords, Trajectory
 from blends.navigation.rotation import (
     quat_from_rotvec,
@@ -28,7 +29,7 @@ from blends.navigation.rotation import (
     quat_normalize,
     quat_to_rotvec,
 )
-from blends.navigation.smoother_kernels import rtss_kernel, size_token, tfs_kernel
+from blends.navigation.smoother_kernels import rtss_kernel, tfs_kernel
 from blends.navigation.state import boxplus as boxplus_ins
 
 Boxplus = Callable[[np.ndarray, np.ndarray], np.ndarray]
