@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from blends import kernels
 from blends.config import Config, FilterConfig, to_dict
 from blends.data.flight import Flight
 from blends.data.insane import find_runs, load_campaign
@@ -319,10 +320,11 @@ def paper_outage_rng(seed: int, flight: Flight) -> np.random.Generator:
 
 def warm_up(model: BlendsEnsemble | InferenceModel | None, config: Config) -> float:
     """One pass of the whole chain on a tiny flight, so the kernels' compile (or cache
-    load) and the network's first call are not charged to the first method timed; returns the
-    seconds it took."""
+    load) is not charged to the first method timed; returns the seconds it took. With the
+    ahead-of-time kernels loaded nothing is left to warm (the network runs in numpy)."""
     start = time.perf_counter()
-    smooth_flight(warm_up_flight(), model, config, ())
+    if not kernels.aot_ready():
+        smooth_flight(warm_up_flight(), model, config, ())
     return time.perf_counter() - start
 
 
