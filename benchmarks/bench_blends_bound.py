@@ -3,6 +3,7 @@
 
     python benchmarks/bench_blends_bound.py                      # built-in campaign
     python benchmarks/bench_blends_bound.py --revealing          # GNSS errors a flight reveals
+    python benchmarks/bench_blends_bound.py --revealing --satellites   # ... from satellite geometry
     python benchmarks/bench_blends_bound.py --campaign DIR       # a campaign on disk
 
 The training flights' classical chain is run on the training outages (as ``blends train``
@@ -15,6 +16,10 @@ Printed, as the 3D RMS over the test flights' epochs of the position residual
   ``flight`` feature set to the residual of tfs+offset, fitted on the training flights
   (leave-one-flight-out offsets, as BLENDS's labels), for several penalties. A learner of
   the per-epoch features that cannot beat this on held-out flights has little to find;
+* ``accuracy steps``: the TFS corrected by the GNSS error's steps at jumps of the reported
+  accuracy (:func:`blends.learning.features.accuracy_step_level`, observables only), as
+  they are (gain -1 on the residual) and with a per-axis gain fitted on the training
+  flights: how much of a test flight's error the changes of its satellite set reveal;
 * ``own mean``: the residual left after removing each test flight's own mean residual,
   an oracle (it uses the test labels): the part of the error that varies within a
   flight. The gap between tfs+offset and this is the per-flight constant that only
@@ -43,6 +48,9 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("runs/bench_bound"))
     p.add_argument("--seed", type=int, default=2021, help="campaign seed when simulating")
     p.add_argument("--revealing", action="store_true")
+    p.add_argument("--satellites", action="store_true",
+                   help="with --revealing: the satellite-geometry model "
+                   "(gnss.satellite_geometry)")
     p.add_argument("--gross-deg", type=float, default=5.0)
     args = p.parse_args()
 
@@ -56,18 +64,22 @@ def main() -> None:
         validation_outages,
     )
     from blends.learning.ensemble import fit_offset
-    from blends.learning.features import compute_features
+    from blends.learning.features import accuracy_step_level, compute_features
     from blends.learning.training import tfs_fusion
     from blends.navigation.state import DP, PSI
 
+    if args.satellites and not args.revealing:
+        p.error("--satellites is a sub-option of --revealing")
     config = Config()
     if args.revealing:
         sim = config.simulator
         config = dataclasses.replace(config, simulator=dataclasses.replace(
-            sim, gnss=dataclasses.replace(sim.gnss, revealing_errors=True)))
+            sim, gnss=dataclasses.replace(sim.gnss, revealing_errors=True,
+                                          satellite_geometry=args.satellites)))
     root = args.campaign
+    kind = "satellites" if args.satellites else "revealing" if args.revealing else "default"
     if root is None:
-        root = args.out / f"{'revealing' if args.revealing else 'default'}_campaign_{args.seed}"
+        root = args.out / f"{kind}_campaign_{args.seed}"
         if not (root / "campaign.json").exists():
             simulate_campaign(root, config, seed=args.seed, overwrite=True)
     runs = campaign_runs(root)
@@ -88,8 +100,10 @@ def main() -> None:
                 total += 1
                 bad = np.degrees(np.abs(s.d_label[:, PSI] - dx[:, PSI]).max()) > args.gross_deg
                 gross += int(bad)
+                used = np.all(np.isfinite(s.innovation), axis=1)
+                level = accuracy_step_level(s.t, s.innovation, used, s.gnss_sigma)
                 out.append((name, compute_features(s, blends), s.d_label[:, DP] - dx[:, DP],
-                            s.d_label[:, DP] - dx[:, DP] - c[DP]))
+                            s.d_label[:, DP] - dx[:, DP] - c[DP], level))
         return out, gross, total
 
     train, g_tr, n_tr = rows("train")
@@ -110,6 +124,20 @@ def main() -> None:
           f"{g_te} of {n_te} test realizations")
     print(f"test 3D RMS residual [m]: tfs {rms3(res_tfs):.3f}   tfs+offset {rms3(res_off):.3f}   "
           f"own-mean oracle {rms3(own):.3f}")
+    x_step = np.concatenate([r[4] for r in train])
+    gain = (x_step * y).sum(0) / np.maximum((x_step * x_step).sum(0), 1e-12)
+    step_raw = np.concatenate([r[3] + r[4] for r in test])
+    step_fit = np.concatenate([r[3] - gain * r[4] for r in test])
+    print(f"  accuracy steps: test tfs+offset {rms3(res_off):.3f} -> {rms3(step_raw):.3f} as "
+          f"measured, {rms3(step_fit):.3f} with the training flights' gain "
+          f"{np.array2string(gain, precision=2)} (N, E, D)")
+    # the flight's mean step level: how much of its constant the set changes tell
+    x_mean = np.concatenate([np.broadcast_to(r[4].mean(0), r[4].shape) for r in train])
+    gain_m = (x_mean * y).sum(0) / np.maximum((x_mean * x_mean).sum(0), 1e-12)
+    mean_fit = np.concatenate([r[3] - gain_m * r[4].mean(0) for r in test])
+    print(f"  flight-mean accuracy steps: test tfs+offset {rms3(res_off):.3f} -> "
+          f"{rms3(mean_fit):.3f} with the training flights' gain "
+          f"{np.array2string(gain_m, precision=2)} (N, E, D)")
     for lam in (1e1, 1e3, 1e5):
         w = np.linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ y)
         pred = np.concatenate([r[3] - z(r[1]) @ w for r in test])

@@ -600,6 +600,32 @@ class SimGnssConfig:
     multipath_push_m: float = 2.0  # horizontal push away from the site at the site
     multipath_sigma_m: tuple[float, float, float] = (1.0, 1.0, 1.5)  # burst process
     multipath_tau_s: float = 5.0
+    # Satellite geometry (a sub-option of revealing_errors, default off): the geometry
+    # part is the weighted least-squares fix of per-satellite range biases over the
+    # satellites tracked at the moment (blends.data.constellation) instead of the
+    # dilution model, and the reported accuracy is UERE x HDOP / VDOP of that set, the
+    # UERE drawn per flight in [reported_h_min_m, reported_h_max_m]. Satellites are lost
+    # below antenna_mask_deg above the tilted antenna's plane and behind the terrain
+    # features (the multipath sites: cylinders of the radius and height below), and
+    # re-enter the fix reacquire_s after they are visible again.
+    satellite_geometry: bool = False
+    satellites: int = 14  # above the elevation mask, fixed over a flight (GPS + GLONASS)
+    elevation_mask_deg: float = 10.0
+    antenna_mask_deg: float = 5.0
+    reacquire_s: float = 2.0
+    pdop_mask: float = 25.0  # no fix above this PDOP (u-blox's default navigation mask)
+    range_bias_sigma_m: float = 0.8  # per satellite and flight: ephemeris and clock
+    iono_vertical_sigma_m: float = 1.0  # per flight, mapped to the slant by obliquity
+    range_multipath_sigma_m: float = 0.3  # per satellite at the zenith, / sin(elevation)
+    range_multipath_tau_s: float = 20.0
+    # Non-line-of-sight reception: a satellite below nlos_elevation_deg is received by a
+    # reflection, with this probability per flight, its range longer by an exponential
+    # bias of mean nlos_bias_m (positive: the reflected path is longer).
+    nlos_probability: float = 0.3
+    nlos_elevation_deg: float = 30.0
+    nlos_bias_m: float = 3.0
+    terrain_feature_radius_m: float = 8.0
+    terrain_feature_height_m: float = 25.0  # above the ground
 
     def __post_init__(self):
         for name in ("lever_arm_m", "campaign_offset_sigma_m", "zone_offset_sigma_m",
@@ -619,6 +645,30 @@ class SimGnssConfig:
             raise ConfigError("simulator.gnss: rate_hz > 0, gm_tau_s > 0, latency_s >= 0")
         if not 0.0 < self.reported_h_min_m <= self.reported_h_max_m:
             raise ConfigError("simulator.gnss: need 0 < reported_h_min_m <= reported_h_max_m")
+        if self.satellite_geometry and not self.revealing_errors:
+            raise ConfigError("simulator.gnss.satellite_geometry: a sub-option of "
+                              "revealing_errors; set revealing_errors = true as well")
+        if self.satellites < 5:
+            raise ConfigError(f"simulator.gnss.satellites: expected at least 5 (a fix needs "
+                              f"4), got {self.satellites}")
+        if not 0.0 <= self.elevation_mask_deg < 90.0:
+            raise ConfigError("simulator.gnss.elevation_mask_deg: expected 0 <= mask < 90")
+        if not -90.0 < self.antenna_mask_deg < 90.0:
+            raise ConfigError("simulator.gnss.antenna_mask_deg: expected -90 < mask < 90")
+        if not 0.0 <= self.nlos_probability <= 1.0:
+            raise ConfigError(f"simulator.gnss.nlos_probability: expected 0..1, got "
+                              f"{self.nlos_probability}")
+        if self.nlos_bias_m < 0.0:
+            raise ConfigError("simulator.gnss.nlos_bias_m: expected >= 0")
+        if not self.pdop_mask >= 1.0:
+            raise ConfigError(f"simulator.gnss.pdop_mask: expected >= 1, got {self.pdop_mask}")
+        if min(self.reacquire_s, self.range_bias_sigma_m, self.iono_vertical_sigma_m,
+               self.range_multipath_sigma_m, self.terrain_feature_radius_m,
+               self.terrain_feature_height_m) < 0.0 or self.range_multipath_tau_s <= 0.0:
+            raise ConfigError("simulator.gnss: reacquire_s, range_bias_sigma_m, "
+                              "iono_vertical_sigma_m, range_multipath_sigma_m, "
+                              "terrain_feature_radius_m and terrain_feature_height_m must be "
+                              ">= 0 and range_multipath_tau_s > 0")
 
 
 @dataclasses.dataclass(frozen=True)

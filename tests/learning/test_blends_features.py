@@ -208,10 +208,34 @@ def test_flight_feature_set_groups_and_ablation():
     names = feature_names("flight", full.context_groups)
     f = compute_features(s, full)
     assert f.shape == (300, len(names)) and np.all(np.isfinite(f))
-    assert len(names) == len(feature_names("context")) + sum(map(len, CONTEXT_GROUPS.values()))
+    assert len(names) == len(feature_names("context")) + sum(
+        len(CONTEXT_GROUPS[g]) for g in full.context_groups)
     col = names.index("resid.flight.n")
     assert np.allclose(f[:, col], np.arcsinh(inno[s.gnss_available, 0].mean()))
-    for group in CONTEXT_GROUPS:  # each ablation drops exactly its columns
-        kept = tuple(g for g in CONTEXT_GROUPS if g != group)
+    for group in full.context_groups:  # each ablation drops exactly its columns
+        kept = tuple(g for g in full.context_groups if g != group)
         cfg = BlendsConfig(feature_set="flight", context_groups=kept)
         assert compute_features(s, cfg).shape[1] == len(names) - len(CONTEXT_GROUPS[group])
+
+
+def test_accuracy_step_level_reads_the_error_steps_at_accuracy_jumps():
+    from blends.learning.features import accuracy_step_level
+
+    t = np.arange(0.0, 40.0, 0.2)
+    sigma = np.ones((t.size, 3))
+    worse = (t >= 10.0) & (t < 20.0)  # a satellite lost: accuracy and error step together
+    sigma[worse] *= 1.3
+    inno = np.zeros((t.size, 3))
+    step = np.array([0.8, -0.5, 1.2])
+    k_on, k_off = np.flatnonzero(worse)[[0, -1]]
+    inno[k_on], inno[k_off + 1] = step, -step  # the inertial prediction cannot jump
+    used = np.ones(t.size, dtype=bool)
+    used[(t >= 30.0) & (t < 33.0)] = False  # an outage: no step is read across it
+    sigma[t >= 33.0] *= 1.5
+    inno[np.flatnonzero(t >= 33.0)[0]] = [9.0, 9.0, 9.0]  # its drift
+    level = accuracy_step_level(t, inno, used, sigma)
+    np.testing.assert_allclose(level[worse], np.broadcast_to(step, (worse.sum(), 3)))
+    np.testing.assert_allclose(level[~worse], 0.0, atol=1e-12)
+    # the slow wander of the accuracy alone reads as no step
+    wander = np.exp(0.005 * np.sin(t))[:, None] * np.ones((1, 3))
+    assert np.all(accuracy_step_level(t, np.ones((t.size, 3)), used, wander) == 0.0)

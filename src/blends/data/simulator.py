@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from blends.config import DEG, G0, FilterConfig, ImuErrorModel, SimulatorConfig
-from blends.data import sensors
+from blends.data import constellation, sensors
 from blends.data.flight import Flight, GroundTruth
 from blends.data.trajectories import PATTERNS, Trajectory, build_trajectory
 from blends.navigation import earth
@@ -113,15 +113,59 @@ def multipath_sites(config: SimulatorConfig, rng) -> np.ndarray:
     return centre + np.stack([r * np.cos(phi), r * np.sin(phi)], axis=-1)
 
 
+def satellite_errors(ned: np.ndarray, height_above_ground: np.ndarray, dcm_nb: np.ndarray,
+                     t: np.ndarray, sites: np.ndarray, config: SimulatorConfig,
+                     rng: np.random.Generator) -> dict:
+    """The least-squares fix error of a per-flight constellation's range biases at antenna
+    positions ``ned`` (N, 3) with attitudes ``dcm_nb`` (N, 3, 3), over the satellites
+    tracked at each epoch (``gnss.satellite_geometry``; :mod:`blends.data.constellation`).
+    Keys: "error_ned" (N, 3, NaN where fewer than four are tracked or the PDOP exceeds
+    ``gnss.pdop_mask``: no fix), "dop" (N, 3: N, E, D
+    weighted DOPs), "hdop", "vdop", "tracked" (N, K), "range_bias" (N, K) [m]."""
+    g = config.gnss
+    az, el = constellation.draw_constellation(g.satellites, g.elevation_mask_deg, rng)
+    los = constellation.line_of_sight(az, el)
+    iono = rng.normal(0.0, g.iono_vertical_sigma_m) * constellation.ionosphere_obliquity(el)
+    orbit_clock = rng.normal(0.0, g.range_bias_sigma_m, g.satellites)
+    multipath = sensors.gauss_markov(t, g.range_multipath_sigma_m / np.sin(el),
+                                     g.range_multipath_tau_s, rng, g.satellites)
+    beta = (orbit_clock + iono)[None, :] + multipath
+    nlos = np.zeros(g.satellites)
+    if g.nlos_probability > 0.0:  # drawn last: without NLOS the draws are as they were
+        reflected = ((el < np.radians(g.nlos_elevation_deg))
+                     & (rng.uniform(size=g.satellites) < g.nlos_probability))
+        nlos = np.where(reflected, rng.exponential(g.nlos_bias_m, g.satellites), 0.0)
+        beta = beta + nlos[None, :]
+    visible = ((constellation.antenna_elevation(los, dcm_nb) > np.radians(g.antenna_mask_deg))
+               & ~constellation.terrain_blocked(ned, height_above_ground, los, sites,
+                                                g.terrain_feature_radius_m,
+                                                g.terrain_feature_height_m))
+    used = constellation.tracked(t, visible, g.reacquire_s)
+    geometry, dop = constellation.fix_geometry(los, constellation.elevation_weights(el), used)
+    error = np.einsum("nik,nk->ni", geometry, beta)
+    error[~(np.linalg.norm(dop, axis=1) <= g.pdop_mask)] = np.nan  # the receiver's PDOP mask
+    return {"error_ned": error, "dop": dop,
+            "hdop": np.hypot(dop[:, 0], dop[:, 1]), "vdop": dop[:, 2], "tracked": used,
+            "range_bias": beta, "azimuth": az, "elevation": el, "nlos_bias": nlos}
+
+
 def revealed_errors(ne: np.ndarray, t: np.ndarray, sites: np.ndarray, config: SimulatorConfig,
-                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict]:
+                    rng: np.random.Generator, *, satellites: dict | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Errors a flight reveals at antenna positions ``ne`` (N, 2, north/east m about the
     reference): (error (N, 3) NED m, factor (N,) by which the reported accuracy rises,
-    parts). See :class:`~blends.config.SimGnssConfig`."""
+    parts). See :class:`~blends.config.SimGnssConfig`. ``satellites``: the output of
+    :func:`satellite_errors` (``gnss.satellite_geometry``), which then replaces the
+    dilution model; parts then hold "reported_v_factor", the vertical accuracy's factor."""
     g = config.gnss
-    dilution = np.exp(sensors.gauss_markov(t, g.geometry_log_sigma, g.geometry_tau_s, rng, 1))
-    bias = sensors.random_constant(g.geometry_bias_sigma_m, rng)
-    geometry = dilution * bias[None, :]
+    if satellites is None:
+        dilution = np.exp(sensors.gauss_markov(t, g.geometry_log_sigma, g.geometry_tau_s,
+                                               rng, 1))
+        bias = sensors.random_constant(g.geometry_bias_sigma_m, rng)
+        geometry = dilution * bias[None, :]
+    else:
+        dilution = satellites["hdop"][:, None]
+        geometry = satellites["error_ned"]
     mp = np.zeros((t.size, 3))
     fade = np.zeros(t.size)
     if sites.size:
@@ -136,10 +180,14 @@ def revealed_errors(ne: np.ndarray, t: np.ndarray, sites: np.ndarray, config: Si
         mp[:, :2] = fade[:, None] * g.multipath_push_m * away
         mp += fade[:, None] * burst
     h_level = max(float(np.hypot(*g.multipath_sigma_m[:2])), g.multipath_push_m)
-    factor = dilution[:, 0] * np.sqrt(1.0 + (fade * h_level / g.reported_h_min_m) ** 2)
-    return geometry + mp, factor, {"geometry_ned": geometry, "multipath_ned": mp,
-                                   "dilution": dilution[:, 0], "multipath_fade": fade,
-                                   "reported_factor": factor}
+    burst_factor = np.sqrt(1.0 + (fade * h_level / g.reported_h_min_m) ** 2)
+    factor = dilution[:, 0] * burst_factor
+    parts = {"geometry_ned": geometry, "multipath_ned": mp, "dilution": dilution[:, 0],
+             "multipath_fade": fade, "reported_factor": factor}
+    if satellites is not None:
+        parts.update(reported_v_factor=satellites["vdop"] * burst_factor,
+                     **{f"satellite_{k}": v for k, v in satellites.items() if k != "error_ned"})
+    return geometry + mp, factor, parts
 
 
 # ----------------------------------------------------------------------------- IMU
@@ -241,15 +289,32 @@ def _gnss(traj: Trajectory, t_start: float, shift: float, duration: float, offse
     if g.revealing_errors and not oracle:
         st = traj.evaluate(tau_m)
         ned = earth.geodetic_to_ned(*st.point(g.lever_arm_m), ref)
-        rev, factor, extra = revealed_errors(ned[:, :2], tau_m, np.zeros((0, 2)) if sites is None
-                                             else sites, config, rng)
+        sites = np.zeros((0, 2)) if sites is None else sites
+        sats = None
+        if g.satellite_geometry:
+            # the ground is where the antenna rests before take-off
+            ground_d = earth.geodetic_to_ned(*traj.evaluate(np.zeros(1)).point(g.lever_arm_m),
+                                             ref)[0, 2]
+            sats = satellite_errors(ned, ground_d - ned[:, 2], st.dcm_nb, tau_m, sites, config,
+                                    rng)
+        rev, factor, extra = revealed_errors(ned[:, :2], tau_m, sites, config, rng,
+                                             satellites=sats)
         err = err + rev
+        if sats is not None:  # too few satellites or too weak a geometry: no fix
+            fix = np.all(np.isfinite(err), axis=1)
+            tau_m, stamp, err, gm, wn = (a[fix] for a in (tau_m, stamp, err, gm, wn))
+            factor = factor[fix]
+            per_satellite = ("satellite_azimuth", "satellite_elevation", "satellite_nlos_bias")
+            extra = {k: v if k in per_satellite else v[fix] for k, v in extra.items()}
     lat, lon, h = _geodetic_with_error(traj, tau_m, g.lever_arm_m, err, ref)
     level = rng.uniform(g.reported_h_min_m, g.reported_h_max_m)
     wander = sensors.gauss_markov(stamp, g.reported_wander, g.reported_wander_tau_s, rng, 1)
     # MAVLink h_acc/v_acc are in mm
     h_acc = np.round(level * np.exp(wander[:, 0]) * factor, 3)
-    v_acc = np.round(h_acc * g.reported_v_ratio, 3)
+    if "reported_v_factor" in extra:  # UERE x VDOP
+        v_acc = np.round(level * np.exp(wander[:, 0]) * extra["reported_v_factor"], 3)
+    else:
+        v_acc = np.round(h_acc * g.reported_v_ratio, 3)
     var = np.column_stack([h_acc**2, h_acc**2, v_acc**2])
     return (PositionFixes(t_start + stamp, lat, lon, h, var),
             {"tau_measured": tau_m, "error_ned": err, "gm_ned": gm, "white_ned": wn, **extra})
@@ -614,5 +679,5 @@ def simulate_campaign(out_dir, config=None, seed: int | None = None, flights=Non
 
 __all__ = ["FlightPlan", "simulate_flight", "consistent_flight", "simulate_campaign",
            "campaign_plans", "draw_gnss_offsets", "imu_errors", "imu_times", "reference",
-           "multipath_sites", "revealed_errors",
+           "multipath_sites", "revealed_errors", "satellite_errors",
            "CAMPAIGN_FILE"]

@@ -24,8 +24,9 @@ flight's GNSS behaviour from the campaign's average (groups in :data:`CONTEXT_GR
 ``BlendsConfig.context_groups`` selects them for ablations): windowed statistics of the
 forward filter's whitened innovations, the GNSS-minus-inertial residual (the raw
 innovation, m) averaged over 10 s, 60 s and the whole flight, the reported accuracy
-against the flight's own median, and the forward/backward position disagreement in units
-of its sigma.
+against the flight's own median, the forward/backward position disagreement in units
+of its sigma, and (group "steps", not in the default groups) the GNSS error's steps at
+jumps of the reported accuracy, :func:`accuracy_step_level`.
 
 Normalization (per-feature mean and std) is fitted on training samples only and saved
 with the model; normalized features are clipped to +-``feature_clip`` so that a feature
@@ -55,8 +56,17 @@ CONTEXT_GROUPS = {
     "accuracy": ["acc.rel_h", "acc.rel_v", "acc.flight_h", "acc.flight_v"],
     # forward/backward position disagreement in units of its sigma, and its 30 s RMS
     "disagreement": [f"fb.{a}" for a in _AX] + ["fb.rms30"],
+    # the GNSS error's steps at jumps of the reported accuracy (satellite-set changes),
+    # relative to the best-geometry stretch, in metres: here and over the whole flight
+    "steps": [f"step.{a}" for a in _AX] + [f"step.flight.{a}" for a in _AX],
 }
 INNOVATION_WINDOW_S = 30.0
+# A change of the reported accuracy between consecutive fixes by more than this (in ln
+# sigma, horizontal or vertical) marks a change of the receiver's satellite set: its
+# slow wander moves ln sigma by less than 0.01 per fix at 5 Hz.
+ACCURACY_JUMP = 0.02
+STEP_BEFORE_S = 1.0  # the innovation's level before a jump: its mean over this long
+STEP_MAX_GAP_S = 1.0  # no step across a longer gap between fixes (an outage drifts)
 RESIDUAL_WINDOWS_S = (10.0, 60.0)
 WHITENED_CAP = 10.0  # |innovation / sigma| and |disagreement / sigma| capped here
 
@@ -107,6 +117,42 @@ def window_mean(t: np.ndarray, x: np.ndarray, valid: np.ndarray, half_width_s: f
     return np.where(n > 0, (cs[hi] - cs[lo]) / np.maximum(n, 1), 0.0)
 
 
+def accuracy_step_level(t: np.ndarray, innovation: np.ndarray, used: np.ndarray,
+                        sigma: np.ndarray) -> np.ndarray:
+    """(K, 3) NED [m]: how far the GNSS error has stepped since the flight's best-geometry
+    stretch, read from the fixes alone.
+
+    A receiver's error steps when its satellite set changes, and so does its reported
+    accuracy (UERE x DOP), while the inertial solution cannot jump. So at each jump of the
+    reported accuracy (:data:`ACCURACY_JUMP`) the forward innovation's jump (first fix
+    after minus the mean over :data:`STEP_BEFORE_S` before) measures the change of the
+    error. Their running sum is the error's level relative to the first fix; it is given
+    relative to its mean over the stretches of the flight's best (lowest) accuracy level,
+    the accuracy level being likewise the running sum of the accuracy's jumps (so the
+    accuracy's slow wander does not enter). Epochs without a fix hold the last value.
+    """
+    k = t.size
+    idx = np.flatnonzero(used & np.all(np.isfinite(sigma) & (sigma > 0), axis=1))
+    if idx.size < 2:
+        return np.zeros((k, 3))
+    log_acc = np.log(sigma[idx][:, [0, 2]])
+    jump = np.diff(log_acc, axis=0)
+    change = (np.abs(jump).max(axis=1) > ACCURACY_JUMP) & (np.diff(t[idx]) <= STEP_MAX_GAP_S)
+    step = np.zeros((idx.size, 3))
+    acc_step = np.zeros(idx.size)
+    t_fix = t[idx]
+    for j in np.flatnonzero(change):
+        lo = np.searchsorted(t_fix, t_fix[j] - STEP_BEFORE_S, side="left")
+        step[j + 1] = innovation[idx[j + 1]] - innovation[idx[lo:j + 1]].mean(axis=0)
+        acc_step[j + 1] = jump[j].sum()
+    level = np.cumsum(step, axis=0)
+    acc_level = np.cumsum(acc_step)
+    best = acc_level <= acc_level.min() + 0.5 * ACCURACY_JUMP
+    level -= level[best].mean(axis=0)
+    at = np.clip(np.searchsorted(t_fix, t, side="right") - 1, 0, idx.size - 1)
+    return level[at]
+
+
 def flight_context_features(sample: BlendsSample, config: BlendsConfig) -> np.ndarray:
     """(K, n) per-flight context of the "flight" feature set, groups as configured."""
     k = len(sample)
@@ -143,6 +189,10 @@ def flight_context_features(sample: BlendsSample, config: BlendsConfig) -> np.nd
         rms = np.sqrt(window_mean(t, (z * z).sum(1, keepdims=True) / 3.0, every,
                                   0.5 * INNOVATION_WINDOW_S))
         parts += [z, rms]
+    if "steps" in groups:
+        level = accuracy_step_level(t, inno, used, sample.gnss_sigma)
+        whole = level[used].mean(axis=0) if np.any(used) else np.zeros(3)
+        parts += [np.arcsinh(level), np.arcsinh(np.broadcast_to(whole, (k, 3)))]
     return np.concatenate(parts, axis=1) if parts else np.zeros((k, 0))
 
 
