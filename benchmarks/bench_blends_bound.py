@@ -52,6 +52,8 @@ def main() -> None:
                    help="with --revealing: the satellite-geometry model "
                    "(gnss.satellite_geometry)")
     p.add_argument("--gross-deg", type=float, default=5.0)
+    p.add_argument("--context-groups", default=None,
+                   help="comma-separated blends.context_groups of the ridge's 'flight' features")
     args = p.parse_args()
 
     from blends.config import Config
@@ -90,6 +92,9 @@ def main() -> None:
                       for f in load_flights(runs, runs.splits[split])}
     offset = fit_offset(per["train"])
     blends = dataclasses.replace(config.blends, feature_set="flight")
+    if args.context_groups is not None:
+        blends = dataclasses.replace(blends, context_groups=tuple(
+            g for g in args.context_groups.split(",") if g))
 
     def rows(split: str):
         out, gross, total = [], 0, 0

@@ -4,6 +4,7 @@
     python benchmarks/bench_blends_seeds.py                       # 3 campaigns x 3 trainings
     python benchmarks/bench_blends_seeds.py --small               # 2 x 2, fewer epochs
     python benchmarks/bench_blends_seeds.py --revealing           # GNSS errors a flight reveals
+    python benchmarks/bench_blends_seeds.py --revealing --satellites   # ... satellite geometry
     python benchmarks/bench_blends_seeds.py --campaign-seeds 2021 --train-seeds 0,10
     python benchmarks/bench_blends_seeds.py --gnss-error-state gauss_markov  # the GM base
     python benchmarks/bench_blends_seeds.py --revealing --feature-set flight \
@@ -99,6 +100,8 @@ def main() -> None:
     p.add_argument("--small", action="store_true", help="2 x 2 runs, 16 epochs, 2 members")
     p.add_argument("--revealing", action="store_true",
                    help="simulate GNSS errors that the flight reveals (gnss.revealing_errors)")
+    p.add_argument("--satellites", action="store_true",
+                   help="with --revealing: the satellite-geometry model (gnss.satellite_geometry)")
     p.add_argument("--feature-set", default=None, help="blends.feature_set to train")
     p.add_argument("--context-groups", default=None,
                    help="comma-separated blends.context_groups of the 'flight' feature set "
@@ -126,11 +129,14 @@ def main() -> None:
         blends = dataclasses.replace(blends, context_groups=tuple(
             g for g in args.context_groups.split(",") if g))
     sim = config.simulator
+    if args.satellites and not args.revealing:
+        p.error("--satellites is a sub-option of --revealing")
     if args.revealing:
-        sim = dataclasses.replace(sim, gnss=dataclasses.replace(sim.gnss, revealing_errors=True))
+        sim = dataclasses.replace(sim, gnss=dataclasses.replace(
+            sim.gnss, revealing_errors=True, satellite_geometry=args.satellites))
     filt = dataclasses.replace(config.filter, gnss_error_state=args.gnss_error_state)
     config = dataclasses.replace(config, blends=blends, simulator=sim, filter=filt)
-    sim_tag = "revealing" if args.revealing else "default"
+    sim_tag = "satellites" if args.satellites else "revealing" if args.revealing else "default"
     tag = f"{sim_tag}_{blends.feature_set}"
     if args.context_groups is not None:
         tag += "_" + "+".join(blends.context_groups)

@@ -388,7 +388,7 @@ class BlendsConfig:
             raise ConfigError(f"blends.feature_set: {self.feature_set!r}; expected 'paper', "
                               "'context' or 'flight'")
         object.__setattr__(self, "context_groups", tuple(str(g) for g in self.context_groups))
-        known = ("innovation", "residual", "accuracy", "disagreement")
+        known = ("innovation", "residual", "accuracy", "disagreement", "steps")
         bad = [g for g in self.context_groups if g not in known]
         if bad:
             raise ConfigError(f"blends.context_groups: {bad[0]!r}; expected among "

@@ -227,8 +227,7 @@ def test_accuracy_step_level_reads_the_error_steps_at_accuracy_jumps():
     sigma[worse] *= 1.3
     inno = np.zeros((t.size, 3))
     step = np.array([0.8, -0.5, 1.2])
-    k_on, k_off = np.flatnonzero(worse)[[0, -1]]
-    inno[k_on], inno[k_off + 1] = step, -step  # the inertial prediction cannot jump
+    inno[worse] = step  # a filter trusting its inertial solution: the innovation steps
     used = np.ones(t.size, dtype=bool)
     used[(t >= 30.0) & (t < 33.0)] = False  # an outage: no step is read across it
     sigma[t >= 33.0] *= 1.5

@@ -61,11 +61,13 @@ CONTEXT_GROUPS = {
     "steps": [f"step.{a}" for a in _AX] + [f"step.flight.{a}" for a in _AX],
 }
 INNOVATION_WINDOW_S = 30.0
-# A change of the reported accuracy between consecutive fixes by more than this (in ln
-# sigma, horizontal or vertical) marks a change of the receiver's satellite set: its
-# slow wander moves ln sigma by less than 0.01 per fix at 5 Hz.
-ACCURACY_JUMP = 0.02
-STEP_BEFORE_S = 1.0  # the innovation's level before a jump: its mean over this long
+# A change of the receiver's satellite set shows in its reported accuracy (UERE x DOP):
+# ln(epv / eph) (VDOP / HDOP, free of the UERE's slow wander) jumps by more than
+# RATIO_JUMP, or ln eph by more than ACCURACY_JUMP (the wander moves it by less than 0.01
+# per fix at 5 Hz).
+RATIO_JUMP = 0.005
+ACCURACY_JUMP = 0.04
+STEP_WINDOW_S = 1.0  # the innovation's level on either side of a jump: its mean this long
 STEP_MAX_GAP_S = 1.0  # no step across a longer gap between fixes (an outage drifts)
 RESIDUAL_WINDOWS_S = (10.0, 60.0)
 WHITENED_CAP = 10.0  # |innovation / sigma| and |disagreement / sigma| capped here
@@ -123,28 +125,35 @@ def accuracy_step_level(t: np.ndarray, innovation: np.ndarray, used: np.ndarray,
     stretch, read from the fixes alone.
 
     A receiver's error steps when its satellite set changes, and so does its reported
-    accuracy (UERE x DOP), while the inertial solution cannot jump. So at each jump of the
-    reported accuracy (:data:`ACCURACY_JUMP`) the forward innovation's jump (first fix
-    after minus the mean over :data:`STEP_BEFORE_S` before) measures the change of the
-    error. Their running sum is the error's level relative to the first fix; it is given
-    relative to its mean over the stretches of the flight's best (lowest) accuracy level,
-    the accuracy level being likewise the running sum of the accuracy's jumps (so the
-    accuracy's slow wander does not enter). Epochs without a fix hold the last value.
+    accuracy (:data:`RATIO_JUMP`, :data:`ACCURACY_JUMP`), while the inertial solution
+    cannot jump. So at each such jump the forward innovation's jump (its mean over
+    :data:`STEP_WINDOW_S` after minus before, within the stretches on either side)
+    measures the change of the error. Their running sum is the error's level relative to
+    the first stretch; it is given relative to its mean over the stretches of the flight's
+    best (lowest) eph, itself the running sum of eph's jumps (so that its slow wander does
+    not enter). No step is read across a gap in the fixes longer than the window (an
+    outage: the inertial solution drifts). Epochs without a fix hold the last value.
     """
     k = t.size
     idx = np.flatnonzero(used & np.all(np.isfinite(sigma) & (sigma > 0), axis=1))
     if idx.size < 2:
         return np.zeros((k, 3))
-    log_acc = np.log(sigma[idx][:, [0, 2]])
-    jump = np.diff(log_acc, axis=0)
-    change = (np.abs(jump).max(axis=1) > ACCURACY_JUMP) & (np.diff(t[idx]) <= STEP_MAX_GAP_S)
+    t_fix = t[idx]
+    log_h, log_v = np.log(sigma[idx, 0]), np.log(sigma[idx, 2])
+    jump_h = np.diff(log_h)
+    change = ((np.abs(np.diff(log_v - log_h)) > RATIO_JUMP) | (np.abs(jump_h) > ACCURACY_JUMP))
+    change &= np.diff(t_fix) <= STEP_WINDOW_S
+    bounds = np.concatenate([[0], np.flatnonzero(change) + 1, [idx.size]])
+    inno = innovation[idx]
     step = np.zeros((idx.size, 3))
     acc_step = np.zeros(idx.size)
-    t_fix = t[idx]
-    for j in np.flatnonzero(change):
-        lo = np.searchsorted(t_fix, t_fix[j] - STEP_BEFORE_S, side="left")
-        step[j + 1] = innovation[idx[j + 1]] - innovation[idx[lo:j + 1]].mean(axis=0)
-        acc_step[j + 1] = jump[j].sum()
+    for a, b, c in zip(bounds[:-2], bounds[1:-1], bounds[2:], strict=True):
+        before = slice(np.searchsorted(t_fix, t_fix[b - 1] - STEP_WINDOW_S, side="left"), b)
+        after = slice(b, np.searchsorted(t_fix, t_fix[b] + STEP_WINDOW_S, side="right"))
+        before = slice(max(before.start, a), b)
+        after = slice(b, min(after.stop, c))
+        step[b] = inno[after].mean(axis=0) - inno[before].mean(axis=0)
+        acc_step[b] = jump_h[b - 1]
     level = np.cumsum(step, axis=0)
     acc_level = np.cumsum(acc_step)
     best = acc_level <= acc_level.min() + 0.5 * ACCURACY_JUMP
