@@ -121,3 +121,23 @@ def test_config_validation():
         SimGnssConfig(range_multipath_tau_s=0.0)
     with pytest.raises(ConfigError, match="sub-option"):
         Config.from_dict({"simulator": {"gnss": {"satellite_geometry": True}}})
+
+
+def test_nlos_biases_are_positive_and_only_at_low_elevation():
+    from blends.data.simulator import satellite_errors
+
+    t = np.arange(0.0, 10.0, 0.2)
+    level = np.broadcast_to(np.eye(3), (t.size, 3, 3))
+    args = (np.zeros((t.size, 3)), np.full(t.size, 10.0), level, t, np.zeros((0, 2)))
+    g = dataclasses.replace(SATELLITES.gnss, nlos_probability=1.0, satellites=30)
+    out = satellite_errors(*args, dataclasses.replace(SATELLITES, gnss=g),
+                           np.random.default_rng(4))
+    low = out["elevation"] < np.radians(g.nlos_elevation_deg)
+    assert low.any() and (~low).any()
+    assert np.all(out["nlos_bias"][low] > 0.0) and np.all(out["nlos_bias"][~low] == 0.0)
+    assert out["tracked"].all()  # level antenna, no terrain: every satellite in the fix
+    off = satellite_errors(*args, dataclasses.replace(
+        SATELLITES, gnss=dataclasses.replace(g, nlos_probability=0.0)),
+        np.random.default_rng(4))
+    assert np.all(off["nlos_bias"] == 0.0)
+    np.testing.assert_allclose(out["elevation"], off["elevation"])  # drawn before NLOS

@@ -238,3 +238,25 @@ def test_accuracy_step_level_reads_the_error_steps_at_accuracy_jumps():
     # the slow wander of the accuracy alone reads as no step
     wander = np.exp(0.005 * np.sin(t))[:, None] * np.ones((1, 3))
     assert np.all(accuracy_step_level(t, np.ones((t.size, 3)), used, wander) == 0.0)
+
+
+def test_steps_group_adds_the_step_level_and_its_flight_mean(sample):
+    from blends.learning.features import CONTEXT_GROUPS, accuracy_step_level
+
+    k = len(sample)
+    sig = np.where(sample.gnss_available[:, None], 1.0, np.nan) * np.ones((k, 3))
+    sig[k * 3 // 4:] *= 1.2  # one satellite-set change, after the outage
+    inno = np.where(sample.gnss_available[:, None], 0.0, np.nan) * np.ones((k, 3))
+    inno[k * 3 // 4:] += [0.5, 0.0, -1.0]
+    s = dataclasses.replace(sample, innovation=inno, gnss_sigma=sig,
+                            innovation_sigma=np.where(np.isnan(inno), np.nan, 1.0))
+    groups = ("accuracy", "steps")
+    cfg = BlendsConfig(feature_set="flight", context_groups=groups)
+    names = feature_names("flight", groups)
+    f = compute_features(s, cfg)
+    assert f.shape[1] == len(feature_names("flight", ("accuracy",))) + len(CONTEXT_GROUPS["steps"])
+    level = accuracy_step_level(s.t, inno, s.gnss_available, sig)
+    assert np.abs(level).max() > 0.4  # the change is read
+    np.testing.assert_allclose(f[:, names.index("step.d")], np.arcsinh(level[:, 2]))
+    whole = level[s.gnss_available].mean(axis=0)
+    np.testing.assert_allclose(f[:, names.index("step.flight.n")], np.arcsinh(whole[0]))
