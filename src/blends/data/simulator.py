@@ -120,8 +120,9 @@ def satellite_errors(ned: np.ndarray, height_above_ground: np.ndarray, dcm_nb: n
     positions ``ned`` (N, 3) with attitudes ``dcm_nb`` (N, 3, 3), over the satellites
     tracked at each epoch (``gnss.satellite_geometry``; :mod:`blends.data.constellation`).
     Keys: "error_ned" (N, 3, NaN where fewer than four are tracked or the PDOP exceeds
-    ``gnss.pdop_mask``: no fix), "dop" (N, 3: N, E, D
-    weighted DOPs), "hdop", "vdop", "tracked" (N, K), "range_bias" (N, K) [m]."""
+    ``gnss.pdop_mask``: no fix), "dop" (N, 3: N, E, D weighted DOPs), "hdop", "vdop",
+    "tracked" (N, K), "range_bias" (N, K) [m], "azimuth", "elevation" (K,) [rad] and
+    "nlos_bias" (K,) [m]."""
     g = config.gnss
     az, el = constellation.draw_constellation(g.satellites, g.elevation_mask_deg, rng)
     los = constellation.line_of_sight(az, el)
