@@ -9,10 +9,10 @@
 One campaign (simulated, or reused from --out, as bench_blends_seeds.py does), its
 training samples built once, then for each variant the ensemble is trained with the same
 training seeds and evaluated on the campaign's test flights (the seed paper's 10 s outage
-plus ``--monte-carlo`` placements). Variants (``blends.context_groups``, the groups of
-:data:`blends.learning.features.CONTEXT_GROUPS`):
+plus ``--monte-carlo`` placements). Variants (``blends.context_groups``, among its default
+groups; the optional group "steps" is tried with bench_blends_seeds.py --context-groups):
 
-* ``all``: every group (innovation sequence and statistics, GNSS-minus-inertial
+* ``all``: every default group (innovation sequence and statistics, GNSS-minus-inertial
   residual histories, reported eph/epv, forward/backward disagreement);
 * ``-GROUP``: every group but that one;
 * ``none``: no group (the "context" features only).
@@ -48,9 +48,9 @@ def variant_groups(name: str, groups: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def main() -> None:
-    from blends.learning.features import CONTEXT_GROUPS
+    from blends.config import BlendsConfig
 
-    groups = tuple(CONTEXT_GROUPS)
+    groups = BlendsConfig().context_groups
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, default=Path("runs/bench_seeds"),
                    help="campaigns are reused from here (default: bench_blends_seeds.py's)")
