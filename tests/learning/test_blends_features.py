@@ -208,10 +208,55 @@ def test_flight_feature_set_groups_and_ablation():
     names = feature_names("flight", full.context_groups)
     f = compute_features(s, full)
     assert f.shape == (300, len(names)) and np.all(np.isfinite(f))
-    assert len(names) == len(feature_names("context")) + sum(map(len, CONTEXT_GROUPS.values()))
+    assert len(names) == len(feature_names("context")) + sum(
+        len(CONTEXT_GROUPS[g]) for g in full.context_groups)
     col = names.index("resid.flight.n")
     assert np.allclose(f[:, col], np.arcsinh(inno[s.gnss_available, 0].mean()))
-    for group in CONTEXT_GROUPS:  # each ablation drops exactly its columns
-        kept = tuple(g for g in CONTEXT_GROUPS if g != group)
+    for group in full.context_groups:  # each ablation drops exactly its columns
+        kept = tuple(g for g in full.context_groups if g != group)
         cfg = BlendsConfig(feature_set="flight", context_groups=kept)
         assert compute_features(s, cfg).shape[1] == len(names) - len(CONTEXT_GROUPS[group])
+
+
+def test_accuracy_step_level_reads_the_error_steps_at_accuracy_jumps():
+    from blends.learning.features import accuracy_step_level
+
+    t = np.arange(0.0, 40.0, 0.2)
+    sigma = np.ones((t.size, 3))
+    worse = (t >= 10.0) & (t < 20.0)  # a satellite lost: accuracy and error step together
+    sigma[worse] *= 1.3
+    inno = np.zeros((t.size, 3))
+    step = np.array([0.8, -0.5, 1.2])
+    inno[worse] = step  # a filter trusting its inertial solution: the innovation steps
+    used = np.ones(t.size, dtype=bool)
+    used[(t >= 30.0) & (t < 33.0)] = False  # an outage: no step is read across it
+    sigma[t >= 33.0] *= 1.5
+    inno[np.flatnonzero(t >= 33.0)[0]] = [9.0, 9.0, 9.0]  # its drift
+    level = accuracy_step_level(t, inno, used, sigma)
+    np.testing.assert_allclose(level[worse], np.broadcast_to(step, (worse.sum(), 3)))
+    np.testing.assert_allclose(level[~worse], 0.0, atol=1e-12)
+    # the slow wander of the accuracy alone reads as no step
+    wander = np.exp(0.005 * np.sin(t))[:, None] * np.ones((1, 3))
+    assert np.all(accuracy_step_level(t, np.ones((t.size, 3)), used, wander) == 0.0)
+
+
+def test_steps_group_adds_the_step_level_and_its_flight_mean(sample):
+    from blends.learning.features import CONTEXT_GROUPS, accuracy_step_level
+
+    k = len(sample)
+    sig = np.where(sample.gnss_available[:, None], 1.0, np.nan) * np.ones((k, 3))
+    sig[k * 3 // 4:] *= 1.2  # one satellite-set change, after the outage
+    inno = np.where(sample.gnss_available[:, None], 0.0, np.nan) * np.ones((k, 3))
+    inno[k * 3 // 4:] += [0.5, 0.0, -1.0]
+    s = dataclasses.replace(sample, innovation=inno, gnss_sigma=sig,
+                            innovation_sigma=np.where(np.isnan(inno), np.nan, 1.0))
+    groups = ("accuracy", "steps")
+    cfg = BlendsConfig(feature_set="flight", context_groups=groups)
+    names = feature_names("flight", groups)
+    f = compute_features(s, cfg)
+    assert f.shape[1] == len(feature_names("flight", ("accuracy",))) + len(CONTEXT_GROUPS["steps"])
+    level = accuracy_step_level(s.t, inno, s.gnss_available, sig)
+    assert np.abs(level).max() > 0.4  # the change is read
+    np.testing.assert_allclose(f[:, names.index("step.d")], np.arcsinh(level[:, 2]))
+    whole = level[s.gnss_available].mean(axis=0)
+    np.testing.assert_allclose(f[:, names.index("step.flight.n")], np.arcsinh(whole[0]))
