@@ -66,7 +66,10 @@ class _NoFigures:
 def test_the_evaluation_outage_does_not_depend_on_the_monte_carlo_count(tmp_path,
                                                                         monkeypatch):
     # evaluate_flights imports the report modules when it runs: patch them where they live.
+    # learning_report binds plots when it is imported: import it first, or it would keep
+    # the stand-in for every later test of the session.
     import blends.evaluation
+    import blends.evaluation.learning_report  # noqa: F401
     import blends.evaluation.map_page
 
     monkeypatch.setattr(blends.evaluation, "plots", _NoFigures())
