@@ -204,7 +204,8 @@ def _local_worker_init(parent: int) -> None:
 
 
 def _model(model_dir: str | None, config: Config):
-    """The worker's copy of a model, loaded and warmed up (its first call) once."""
+    """The worker's copy of a model, loaded and warmed up once (under numba's JIT, the
+    BLENDS kernels compiled)."""
     if model_dir is None:
         return None
     if model_dir not in _MODELS:
@@ -228,8 +229,8 @@ def run_task(task: BatchTask) -> dict:
         load_start = time.perf_counter()
         flight = load_run(task.run_dir)
         read_s = time.perf_counter() - load_start
-        # The worker's kernels were loaded once when it started (warm_worker), its
-        # model's first call when it loaded the model.
+        # The worker's kernels were loaded once when it started (warm_worker), and its
+        # model warmed up when it loaded the model.
         job = process_flight(flight, task.config, task.out_dir, (), task.methods,
                              model=_model(task.model_dir, task.config), warm_up=False)
         summary = dict(job.summary)

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from blends import kernels
 from blends.config import Config, FilterConfig, to_dict
 from blends.data.flight import Flight
 from blends.data.insane import find_runs, load_campaign
@@ -53,7 +52,7 @@ from blends.learning.samples import (
 )
 from blends.navigation.records import Trajectory
 from blends.outputs import output_set
-from blends.pipeline import ClassicalResult, run_classical, warm_up_flight
+from blends.pipeline import ClassicalResult, run_classical, warm_up_with
 from blends.quality import assemble_quality
 
 Progress = Callable[[str], None]
@@ -319,13 +318,9 @@ def paper_outage_rng(seed: int, flight: Flight) -> np.random.Generator:
 
 
 def warm_up(model: BlendsEnsemble | InferenceModel | None, config: Config) -> float:
-    """One pass of the whole chain on a tiny flight, so the kernels' compile (or cache
-    load) is not charged to the first method timed; returns the seconds it took. With the
-    ahead-of-time kernels loaded nothing is left to warm (the network runs in numpy)."""
-    start = time.perf_counter()
-    if not kernels.aot_ready():
-        smooth_flight(warm_up_flight(), model, config, ())
-    return time.perf_counter() - start
+    """:func:`blends.pipeline.warm_up_with` the whole chain, BLENDS included (its network
+    runs in numpy: only the kernels have a first-call cost)."""
+    return warm_up_with(lambda flight: smooth_flight(flight, model, config, ()))
 
 
 def evaluate_flights(flights: Sequence[Flight], model: BlendsEnsemble | InferenceModel | None,
@@ -365,7 +360,7 @@ def evaluate_flights(flights: Sequence[Flight], model: BlendsEnsemble | Inferenc
     runs_by_length: dict[float, list] = {float(L): [] for L in lengths}
     map_tracks = []
     if flights:
-        progress("warming up (compiled kernels, first BLENDS call)")
+        progress("warming up (compiled kernels)")
         timings["warm_up_s"] = warm_up(model, config)
     trained_zones = (model.offset.zones if isinstance(model, BlendsEnsemble)
                      and model.offset is not None else None)

@@ -68,7 +68,7 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
 
     Raises PlausibilityError for input that cannot be navigated; the verdict of a result
     that was computed is ``summary["quality"]["verdict"]``. ``warm_up=False`` skips the
-    warm-up (the kernels, and the model's first call), for a process that has done it
+    warm-up (the kernels, BLENDS's with a model), for a process that has done it
     already (a batch worker, warmed once); the summary then has no ``warm_up_s``.
     """
     from blends.evaluation.metrics import evaluate_methods

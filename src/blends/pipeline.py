@@ -239,12 +239,17 @@ def warm_up_flight() -> Flight:
     return Flight("warm-up", imu, fixes, ref)
 
 
-def warm_up_kernels(config: FilterConfig) -> float:
-    """Load the ahead-of-time kernels or, when numba's JIT serves them, run the classical
-    chain once on :func:`warm_up_flight`; returns the seconds it took (the kernels'
-    compile or cache load, reported apart from every method's time). Loaded AOT kernels
-    have no first-call cost left to take out of the methods' times."""
+def warm_up_with(run: Callable[[Flight], object]) -> float:
+    """Load the ahead-of-time kernels or, when numba's JIT serves them, ``run`` a chain on
+    :func:`warm_up_flight`; returns the seconds it took (the kernels' compile or cache
+    load, reported apart from every method's time). Loaded AOT kernels have no first-call
+    cost left to take out of the methods' times."""
     start = time.perf_counter()
     if not kernels.aot_ready():
-        run_classical(warm_up_flight(), config)
+        run(warm_up_flight())
     return time.perf_counter() - start
+
+
+def warm_up_kernels(config: FilterConfig) -> float:
+    """:func:`warm_up_with` the classical chain."""
+    return warm_up_with(lambda flight: run_classical(flight, config))

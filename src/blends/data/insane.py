@@ -707,7 +707,7 @@ def _load_truth(root: Path, policy: str, max_fix_gap_s: float, report: dict):
     table, t = check_times(table, table.col("t").copy(), policy, report)
     report["truth_source"] = spec.rel
     report["gaps"][spec.rel] = gaps(table, t, max_fix_gap_s)
-    # Column-major operands: quat_multiply reads them by component, twice as fast.
+    # Column-major: the frame change reads the components as columns.
     q = np.empty((len(table), 4), order="F")
     for k, a in enumerate("wxyz"):
         q[:, k] = table.col(f"q_{a}")

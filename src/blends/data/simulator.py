@@ -311,9 +311,10 @@ def _gnss(traj: Trajectory, t_start: float, shift: float, duration: float, offse
     level = rng.uniform(g.reported_h_min_m, g.reported_h_max_m)
     wander = sensors.gauss_markov(stamp, g.reported_wander, g.reported_wander_tau_s, rng, 1)
     # MAVLink h_acc/v_acc are in mm
-    h_acc = np.round(level * np.exp(wander[:, 0]) * factor, 3)
+    uere = level * np.exp(wander[:, 0])
+    h_acc = np.round(uere * factor, 3)
     if "reported_v_factor" in extra:  # UERE x VDOP
-        v_acc = np.round(level * np.exp(wander[:, 0]) * extra["reported_v_factor"], 3)
+        v_acc = np.round(uere * extra["reported_v_factor"], 3)
     else:
         v_acc = np.round(h_acc * g.reported_v_ratio, 3)
     var = np.column_stack([h_acc**2, h_acc**2, v_acc**2])

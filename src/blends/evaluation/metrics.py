@@ -369,17 +369,21 @@ def _validate(name: str, tr: Trajectory) -> None:
 
 def method_series(flight: Flight, trajectory: Trajectory, reference: Trajectory | None = None,
                   max_truth_gap_s: float = DEFAULT_MAX_TRUTH_GAP_S,
-                  truth: TruthAtEpochs | None = None) -> MethodSeries:
-    """All per-epoch figures of one trajectory against the flight's truth; ``truth`` is
-    that truth at the trajectory's epochs when the caller has it already."""
+                  truth_at: dict[bytes, TruthAtEpochs] | None = None) -> MethodSeries:
+    """All per-epoch figures of one trajectory against the flight's truth. ``truth_at``
+    holds the truth interpolated at epoch sets already seen (keyed by their bytes), so
+    that methods on the same epochs share one interpolation."""
     if flight.truth is None:
         raise ValueError(f"flight {flight.name!r} has no ground truth to evaluate against")
     _validate(trajectory.method, trajectory)
     t = np.asarray(trajectory.t, dtype=np.float64)
     x = np.asarray(trajectory.x, dtype=float)
     P = np.asarray(trajectory.P, dtype=float)
+    truth = None if truth_at is None else truth_at.get(t.tobytes())
     if truth is None:
         truth = interpolate_truth(flight.truth, t, max_truth_gap_s)
+        if truth_at is not None:
+            truth_at[t.tobytes()] = truth
     valid = truth.valid & np.all(np.isfinite(x), axis=1)
     p_ned = position_ned(x, flight.ref)
     e_ned = np.full((t.size, 3), np.nan)
@@ -419,19 +423,9 @@ def compute_series(flight: Flight, trajectories: Mapping[str, Trajectory],
     """:func:`method_series` for every method (keys as given), PCI against ``reference``."""
     ref_tr = trajectories.get(reference) if reference is not None else None
     # Methods on the same epochs (the EKF's and its smoothers') share one interpolation.
-    at_epochs: dict[bytes, TruthAtEpochs] = {}
-    out = {}
-    for name, tr in trajectories.items():
-        truth = None
-        if flight.truth is not None:
-            _validate(tr.method, tr)  # before the epochs are used
-            t = np.asarray(tr.t, dtype=np.float64)
-            truth = at_epochs.get(t.tobytes())
-            if truth is None:
-                truth = at_epochs[t.tobytes()] = interpolate_truth(flight.truth, t,
-                                                                   max_truth_gap_s)
-        out[name] = method_series(flight, tr, ref_tr, max_truth_gap_s, truth)
-    return out
+    truth_at: dict[bytes, TruthAtEpochs] = {}
+    return {name: method_series(flight, tr, ref_tr, max_truth_gap_s, truth_at)
+            for name, tr in trajectories.items()}
 
 
 def _summarize_method(s: MethodSeries, outages: Sequence[Interval]) -> dict:

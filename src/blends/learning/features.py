@@ -142,16 +142,15 @@ def accuracy_step_level(t: np.ndarray, innovation: np.ndarray, used: np.ndarray,
     log_h, log_v = np.log(sigma[idx, 0]), np.log(sigma[idx, 2])
     jump_h = np.diff(log_h)
     change = ((np.abs(np.diff(log_v - log_h)) > RATIO_JUMP) | (np.abs(jump_h) > ACCURACY_JUMP))
-    change &= np.diff(t_fix) <= STEP_WINDOW_S
+    change &= np.diff(t_fix) <= STEP_MAX_GAP_S
     bounds = np.concatenate([[0], np.flatnonzero(change) + 1, [idx.size]])
     inno = innovation[idx]
     step = np.zeros((idx.size, 3))
     acc_step = np.zeros(idx.size)
     for a, b, c in zip(bounds[:-2], bounds[1:-1], bounds[2:], strict=True):
-        before = slice(np.searchsorted(t_fix, t_fix[b - 1] - STEP_WINDOW_S, side="left"), b)
-        after = slice(b, np.searchsorted(t_fix, t_fix[b] + STEP_WINDOW_S, side="right"))
-        before = slice(max(before.start, a), b)
-        after = slice(b, min(after.stop, c))
+        # STEP_WINDOW_S either side of the jump, within the stretches it separates
+        before = slice(max(np.searchsorted(t_fix, t_fix[b - 1] - STEP_WINDOW_S), a), b)
+        after = slice(b, min(np.searchsorted(t_fix, t_fix[b] + STEP_WINDOW_S, side="right"), c))
         step[b] = inno[after].mean(axis=0) - inno[before].mean(axis=0)
         acc_step[b] = jump_h[b - 1]
     level = np.cumsum(step, axis=0)

@@ -292,8 +292,9 @@ def _interp_row(t, values, lo, hi, x, out, row):
             else:
                 b = m
         j = a
+    at_sample = x <= t[lo] or x >= t[hi - 1] or t[j] == x
     for c in range(values.shape[1]):
-        if x <= t[lo] or x >= t[hi - 1] or t[j] == x:
+        if at_sample:
             out[row, c] = values[j, c]
             continue
         slope = (values[j + 1, c] - values[j, c]) / (t[j + 1] - t[j])
@@ -363,7 +364,7 @@ def run_records(t, gyro, accel, node_epoch, n_epochs, fix_ok, fix_lat, fix_lon, 
                 fix_var, x0, dx0, P0, lever, noise, gate, cov_dt, feedback_sigma,
                 extra_noise, reset_after, gnss_error) -> tuple:
     """:func:`run_kernel` on record arrays allocated here: returns them in RECORD_FIELDS
-    order, then ``stop_k``. Records the loop does not reach stay NaN (zero corrections,
+    order, then ``stop_k``. Records the loop does not reach are NaN (zero corrections,
     not rejected).
 
     numpy allocates them, not the kernel: numpy maps large arrays on transparent huge

@@ -20,12 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from blends.kernels import kernel
-from blends.navigation.engine import (
-    boxplus1,
-    cho_solve_mat,
-    cho_solve_vec,
-    cholesky_lower,
-)
+from blends.navigation.engine import boxplus1, cho_solve_mat, cho_solve_vec, cholesky_lower
 from blends.navigation.mechanization import radii1
 from blends.navigation.state import NE, NE_GNSS_ERROR
 
