@@ -106,6 +106,11 @@ def main() -> None:
     p.add_argument("--context-groups", default=None,
                    help="comma-separated blends.context_groups of the 'flight' feature set "
                         "(an ablation leaves one out)")
+    p.add_argument("--reuse-models", action="store_true",
+                   help="evaluate the ensembles a previous run saved under --out instead of "
+                        "training them again (after a change of the evaluation or of "
+                        "tfs+offset's unseen-zone rule; training is seeded, so a run trains "
+                        "the same models)")
     p.add_argument("--gnss-error-state", default="off", choices=("off", "gauss_markov"),
                    help="filter.gnss_error_state of the classical base (BLENDS and "
                         "tfs+offset are trained and evaluated on it)")
@@ -113,7 +118,7 @@ def main() -> None:
 
     from blends.config import Config
     from blends.experiment import evaluate_flights
-    from blends.learning.ensemble import train_ensemble
+    from blends.learning.ensemble import BlendsEnsemble, train_ensemble
 
     config = Config()
     small = args.small
@@ -150,12 +155,17 @@ def main() -> None:
         for ts in train_seeds:
             cfg = dataclasses.replace(config, blends=dataclasses.replace(config.blends, seed=ts))
             start = time.perf_counter()
-            result = train_ensemble(train_samples, val_samples, cfg, offset,
-                                    out_dir=args.out / f"{tag}_model_{cs}_{ts}")
-            info = {"members": result.members}
+            model_dir = args.out / f"{tag}_model_{cs}_{ts}"
+            if args.reuse_models and (model_dir / "ensemble.json").exists():
+                ensemble = BlendsEnsemble.load(model_dir)
+                info = {"members": ensemble.training["members"]}
+            else:
+                result = train_ensemble(train_samples, val_samples, cfg, offset,
+                                        out_dir=model_dir)
+                ensemble, info = result.ensemble, {"members": result.members}
             train_s = time.perf_counter() - start
             start = time.perf_counter()
-            metrics = evaluate_flights(flights, result.ensemble, cfg,
+            metrics = evaluate_flights(flights, ensemble, cfg,
                                        args.out / f"{tag}_report_{cs}_{ts}", monte_carlo=n_mc,
                                        outage_lengths=(cfg.experiment.test_outage_s,))
             eval_s = time.perf_counter() - start

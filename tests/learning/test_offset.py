@@ -21,11 +21,17 @@ def test_zone_overall_and_leave_one_out():
     np.testing.assert_allclose(c, [2.0, 0.0, 2.0])
     # s^2 pooled over zones: ((2, 0, 0) + (0, 2, 0)) / 3 dof, times nu / (nu - 2) = 3
     np.testing.assert_allclose(var, np.array([2.0, 2.0, 0.0]) / 3 * 3 * 1.5)  # (1 + 1/n)
-    c, var, trained = oc.correction(3)  # unseen: all flights, between-zone spread included
+    c, var, trained = oc.correction(3)  # unseen: the mean of all flights, random effects
     assert not trained
     all_ = np.array([v for _, v in PER_FLIGHT.values()])
-    np.testing.assert_allclose(c, all_.mean(0))
-    np.testing.assert_allclose(var, all_.var(0, ddof=1) * 4 / 2 * 1.2)  # t: nu / (nu - 2)
+    np.testing.assert_allclose(c, all_.mean(0))  # (0.2, 1.2, 0.8)
+    # Zone means (2, 0, 2) and (-1, 2, 0) of 2 and 3 flights: MSB = sum n_z (m_z - mean)^2
+    # / (Z - 1) = (10.8, 4.8, 4.8), MSW = (2, 2, 0) / 3; n0 = (5 - 13/5) / 1 = 2.4, and the
+    # mean's share of tau^2 13/25: V = (1 + 0.52) / 2.4 MSB + (1.2 - 1.52 / 2.4) MSW.
+    w_b = 1.52 / 2.4
+    # Student factors: none for MSB's 1 dof, 3 / (3 - 2) for MSW's 3.
+    v = w_b * np.array([10.8, 4.8, 4.8]) + (1.2 - w_b) * np.array([2.0, 2.0, 0.0]) / 3 * 3
+    np.testing.assert_allclose(var, v)
     assert np.all(var >= oc.correction(2)[1])
     # Leaving a1 out: zone 1 has one flight left; the pooled spread is zone 2's alone, of
     # 2 dof, so no t factor exists and the prior is its floor.
@@ -80,20 +86,47 @@ def test_within_flight_variance_adds_to_the_spread():
 def test_predicted_offset_is_consistent_over_many_campaigns(zones, flights):
     """A new flight's offset deviation, divided by the predicted variance, has a mean NEES
     of 3 (3 axes) over many random campaigns of few flights: the sample spread of a few
-    flights must not make the correction over-confident on average (1 / s^2 is biased)."""
+    flights must not make the correction over-confident on average (1 / s^2 is biased).
+
+    In an unseen zone the zones' own spread counts too. Where zone means lie apart as far
+    as flights from them, taking the flights as exchangeable gave a mean NEES of 3.9-5.4;
+    the random-effects variance gives 3.4-4.6 (with two or three zones their spread rests
+    on one or two dof, for which no Student factor exists). Where zones are all alike it
+    may fall below 3: a few zones cannot rule out a spread of zones."""
     rng = np.random.default_rng(3)
     sigma = np.array([0.8, 0.5, 1.5])
-    trained, unseen = [], []
+    trained, unseen, alike = [], [], []
     for _ in range(1500):
-        zone_mean = rng.normal(0.0, 2.0, (zones, 3))
+        zone_mean = sigma * rng.standard_normal((zones + 1, 3))
         per = {f"z{z}f{i}": (z, zone_mean[z] + sigma * rng.standard_normal(3))
                for z in range(zones) for i in range(flights)}
         oc = OffsetCorrector.fit(per)
         c, var, _ = oc.correction(0)
         trained.append(np.sum((zone_mean[0] + sigma * rng.standard_normal(3) - c) ** 2 / var))
-        # Unseen zone in an exchangeable world (zone offsets all alike: the rule's model).
-        same = {k: (z, v - zone_mean[z]) for k, (z, v) in per.items()}
+        c, var, _ = oc.correction(zones)
+        unseen.append(np.sum((zone_mean[zones] + sigma * rng.standard_normal(3) - c) ** 2
+                             / var))
+        same = {k: (z, v - zone_mean[z]) for k, (z, v) in per.items()}  # zones all alike
         c, var, _ = OffsetCorrector.fit(same).correction(zones)
-        unseen.append(np.sum((sigma * rng.standard_normal(3) - c) ** 2 / var))
+        alike.append(np.sum((sigma * rng.standard_normal(3) - c) ** 2 / var))
     assert 2.7 < np.mean(trained) < 3.3
-    assert 2.7 < np.mean(unseen) < 3.3
+    assert 2.0 < np.mean(unseen) < 4.8
+    assert 1.8 < np.mean(alike) < 3.3
+
+
+def test_unseen_zone_without_separable_spreads_takes_flights_as_exchangeable():
+    """One zone, or zones of one flight each: nothing tells a zone's spread from a
+    flight's, and the unseen zone's variance is the flights' about their mean (t, 1 + 1/N)."""
+    flights = {"a": [0.0, 1.0, 2.0], "b": [2.0, 1.0, 0.0], "c": [1.0, 4.0, 1.0],
+               "d": [3.0, 2.0, 1.0]}
+    a = np.array(list(flights.values()))
+    expected = a.var(0, ddof=1) * 3 / 1 * 1.25
+    one_zone = OffsetCorrector.fit({k: (1, np.array(v)) for k, v in flights.items()})
+    singletons = OffsetCorrector.fit({k: (i, np.array(v))
+                                      for i, (k, v) in enumerate(flights.items())})
+    no_zone = OffsetCorrector.fit({k: (None, np.array(v)) for k, v in flights.items()})
+    for oc in (one_zone, singletons, no_zone):
+        c, var, trained = oc.correction(9)
+        assert not trained
+        np.testing.assert_allclose(c, a.mean(0))
+        np.testing.assert_allclose(var, expected)

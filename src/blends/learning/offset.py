@@ -11,12 +11,27 @@ the position covariance so that its NEES stays honest:
 * trained zone (n flights): the between-flight variance s^2 pooled over the trained
   zones (the zones' flights about their own zone mean, nu = N - Z degrees of freedom),
   times (1 + 1/n) (a new flight's deviation plus the zone mean's error);
-* unseen zone: the variance of all N flight offsets about their mean (between zones
-  included, nu = N - 1), times (1 + 1/N);
+* unseen zone: a new zone's mean lies about the campaign's with the between-zone
+  variance tau^2, and its flight about that with s^2 (one-way random effects). tau^2 is
+  estimated without bias from the zones' mean square (the zone means about the mean of
+  all N flights, Z - 1 degrees of freedom) less its share of s^2, and the predictive
+  variance of the new flight about that mean is tau^2 (1 + sum n_z^2 / N^2) +
+  s^2 (1 + 1/N), each of the two mean squares' terms times its own Student factor below
+  (nu = Z - 1 and N - Z). Treating the N flights as exchangeable instead (their variance
+  about their mean) sees only (Z - 1) / Z of tau^2 and credits it with N - 1 dof: with
+  two trained zones whose means lie apart as far as a flight from its zone's, the mean
+  NEES of an unseen zone was 4.9, and 9.6 at twice that
+  (``benchmarks/bench_nees_by_chance.py``). Flights without a zone count as zones of one
+  flight; with one zone only, or no zone of two flights, the flights are taken as
+  exchangeable (nothing tells zone from flight);
 * both times nu / (nu - 2), the variance of the Student-t predictive: s^2 from a few
   flights is as often too small as too large, and 1 / s^2 is then too large on average
-  (with nu = 3, three times on average), so the NEES is too high. With nu <= 2
-  no such factor exists and ``SINGLE_FLIGHT_SIGMA_M`` is the floor of the spread;
+  (with nu = 3, three times on average), so the NEES is too high. With nu <= 2 no such
+  factor exists: in a trained zone ``SINGLE_FLIGHT_SIGMA_M`` is then the floor of the
+  spread; the between-zone part of an unseen zone (two or three trained zones) is taken
+  as estimated. A spread of zones known from two or three is as uncertain as a variance
+  can be: no factor makes that NEES right on average, and a large one would make it
+  far too small on the campaigns whose unseen zone lies near the others;
 * plus, in both cases, the mean within-flight variance of the residual about its flight's
   mean (the slowly varying part of the GNSS error that no constant removes).
 
@@ -107,6 +122,12 @@ def gnss_error_terms(sample: BlendsSample, correction: tuple[np.ndarray, np.ndar
     return info, vec
 
 
+def _student_factor(dof: float) -> float:
+    """nu / (nu - 2): the mean of 1 / s^2 over sample variances of nu dof, times sigma^2;
+    1 where it does not exist (nu <= 2)."""
+    return dof / (dof - 2.0) if dof > 2 else 1.0
+
+
 @dataclasses.dataclass
 class OffsetCorrector:
     """Per-zone and overall mean offsets [m] (label minus TFS, NED) and their spreads."""
@@ -162,11 +183,37 @@ class OffsetCorrector:
                 dof += len(a) - 1
         return (np.sum(dev, axis=0) / dof if dof else np.zeros(3)), dof
 
+    def _unseen_zone_var(self, names) -> np.ndarray:
+        """Predictive variance (3,) of a flight of an unseen zone about the mean of the
+        ``names`` flights, before the within-flight part (module docstring)."""
+        groups: dict = {}
+        for n in names:
+            z = self.flight_zones[n]
+            groups.setdefault(n if z is None else z, []).append(n)
+        zones = [self._arr(g) for g in groups.values()]
+        sizes = np.array([len(g) for g in zones], dtype=float)
+        n_all, n_zones = sizes.sum(), len(zones)
+        within_dof = n_all - n_zones
+        a = np.concatenate(zones)
+        if n_zones < 2 or within_dof < 1:  # zone and flight spread not separable
+            var = a.var(0, ddof=1) if len(a) > 1 else np.zeros(3)
+            return self._predictive(var, len(a) - 1) * (1.0 + 1.0 / n_all)
+        mean = a.mean(0)
+        ms_within = sum(((g - g.mean(0)) ** 2).sum(0) for g in zones) / within_dof
+        ms_between = sum(len(g) * (g.mean(0) - mean) ** 2 for g in zones) / (n_zones - 1)
+        share = np.sum(sizes ** 2) / n_all ** 2  # the mean's variance, in units of tau^2
+        n0 = (n_all - np.sum(sizes ** 2) / n_all) / (n_zones - 1)  # E[MSB] = s^2 + n0 tau^2
+        # V = tau^2 (1 + share) + s^2 (1 + 1/N) with tau^2 = (MSB - MSW) / n0 when positive.
+        w_b = np.where(ms_between > ms_within, (1.0 + share) / n0, 0.0)
+        w_w = 1.0 + 1.0 / n_all - w_b
+        return (w_b * ms_between * _student_factor(n_zones - 1)
+                + w_w * ms_within * _student_factor(within_dof))
+
     @staticmethod
     def _predictive(var: np.ndarray, dof: int) -> np.ndarray:
         """Student-t predictive variance of a sample variance with ``dof``."""
         if dof > 2:
-            return var * dof / (dof - 2.0)
+            return var * _student_factor(dof)
         return np.maximum(var, np.square(SINGLE_FLIGHT_SIGMA_M))
 
     def correction(self, zone: int | None = None, exclude: str | None = None
@@ -182,10 +229,10 @@ class OffsetCorrector:
         within = np.mean([self.flight_within_var[n] for n in used], axis=0)
         a = self._arr(used)
         if in_zone:
-            var = self._predictive(*self._pooled_within_var(names))
+            var = self._predictive(*self._pooled_within_var(names)) * (1.0 + 1.0 / len(a))
         else:
-            var = self._predictive(a.var(0, ddof=1) if len(a) > 1 else np.zeros(3), len(a) - 1)
-        return a.mean(0), var * (1.0 + 1.0 / len(a)) + within, bool(in_zone)
+            var = self._unseen_zone_var(names)
+        return a.mean(0), var + within, bool(in_zone)
 
     def state_correction(self, zone: int | None = None, exclude: str | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
