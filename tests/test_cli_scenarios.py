@@ -69,6 +69,10 @@ SCENARIOS = {
     "GNSS clock +1000 s": (lambda f: faults.gnss_clock_offset(f, 1000.0), REFUSE,
                            ("px4_gps.csv", "no overlap")),
     "GNSS clock +3 s": (lambda f: faults.gnss_clock_offset(f, 3.0), EITHER, ()),
+    # Its spike fails the track check before navigation; the filter rejects the jump, and
+    # the check passes without its outliers.
+    "GNSS jump 50 m for 2 s": (lambda f: faults.gnss_jump(f, (0.0, 50.0, 0.0), 40.0, 2.0),
+                               NAVIGATE, ("rejected as outliers",)),
     "GNSS of another place": (None, REFUSE, ("px4_gps.csv", "km from the run's reference",
                                              "ENU columns disagree")),
 }

@@ -118,6 +118,22 @@ def _segment_biases(classical: ClassicalResult) -> list[tuple[float, float, np.n
     return out
 
 
+def _outlier_fixes(classical: ClassicalResult) -> np.ndarray:
+    """(len(flight.gnss),) the fixes a forward filter rejected while consistent (not in the
+    stretches before a reset, where the filter was the one off)."""
+    gnss = classical.flight.gnss
+    out = np.zeros(len(gnss), dtype=bool)
+    for segment in classical.segments:
+        fw = segment.forward
+        if fw is None or fw.config is None:  # no configuration: no latency to match by
+            continue
+        rec = fw.records
+        rejected = rec.rejected & ~fw.diverged if fw.diverged is not None else rec.rejected
+        # The records' times are the fixes' less the latency, by the same subtraction.
+        out |= np.isin(gnss.t - fw.config.gnss_latency_s, rec.t[rejected])
+    return out
+
+
 def _heading_matters_unresolved(q: dict) -> bool:
     sens = q["heading_sensitivity"]
     return (not q["alignment"]["heading_resolved"]
@@ -138,7 +154,8 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
                      gating_probability: float = 0.9999) -> dict:
     """The ``quality`` object of summary.json (see the module docstring)."""
     findings, bias_notes = recheck_track(list(findings), classical.flight,
-                                         _segment_biases(classical))
+                                         _segment_biases(classical),
+                                         _outlier_fixes(classical))
     segments, all_windows, reasons = [], [], [str(f) for f in findings]
     warnings = list(classical.warnings) + bias_notes  # the findings are reasons, listed once
     fixes = {"used": 0, "rejected": 0, "rejected_after_alignment": 0,

@@ -113,6 +113,13 @@ def test_receiver_faults_move_the_fixes_as_they_say(flight):
     assert np.allclose(f.gnss.alt[(t >= 10) & (t < 20)] - up[(t >= 10) & (t < 20)], 6.0,
                        atol=1e-6)
     assert np.allclose(f.gnss.alt[t >= 20] - up[t >= 20], -3.0, atol=1e-6)
+    f = faults.gnss_jump(flight, (3.0, -4.0, 0.0), 10.0, 5.0)
+    moved = ned(f) - ned(flight)
+    inside = (t >= 10.0) & (t < 15.0)
+    assert inside.any()
+    assert np.allclose(moved[inside], [3.0, -4.0, 0.0], atol=1e-6)
+    assert np.allclose(moved[~inside], 0.0, atol=1e-6)
+    assert np.array_equal(f.gnss.var_ned, flight.gnss.var_ned)
     f = faults.drop_fixes(flight, 0.4, np.random.default_rng(4))
     assert len(f.gnss) / len(flight.gnss) == pytest.approx(0.6, abs=0.08)
     with pytest.raises(ValueError, match="fraction"):

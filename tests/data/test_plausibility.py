@@ -109,6 +109,41 @@ def test_no_bias_explains_a_clock_offset(figure8):
     assert [f.check for f in kept] == ["gnss_track"] and notes == []
 
 
+def _jump_fixes(flight, start_s, length_s):
+    rel = flight.gnss.t - flight.t0
+    return (rel >= start_s) & (rel < start_s + length_s)
+
+
+def test_a_short_gnss_jump_the_filter_rejected_loses_the_track_finding(figure8):
+    jumped = faults.gnss_jump(figure8, (50.0, 0.0, 0.0), 30.0, 2.0)
+    findings = check_flight(jumped)
+    assert [f.check for f in findings] == ["gnss_track"]  # the jump's spike disagrees
+    no_bias = [(jumped.t0, jumped.imu.t[-1], np.zeros(6))]
+    outliers = _jump_fixes(jumped, 30.0, 2.0)
+    kept, notes = recheck_track(findings, jumped, no_bias, outliers)
+    assert kept == []
+    t_out = jumped.gnss.t[outliers] - jumped.t0
+    assert len(notes) == 1 and (f"the {np.count_nonzero(outliers)} fixes the filter rejected "
+                                f"as outliers (between {t_out[0]:.1f} s and {t_out[-1]:.1f} s)"
+                                in notes[0])
+    # Without the filter's outliers (or with none), the finding stays.
+    assert recheck_track(findings, jumped, no_bias)[0] == findings
+    assert recheck_track(findings, jumped, no_bias, np.zeros_like(outliers))[0] == findings
+
+
+def test_no_few_outliers_explain_a_clock_offset(figure8):
+    late = faults.gnss_clock_offset(figure8, 3.0)
+    findings = check_flight(late)
+    no_bias = [(late.t0, late.imu.t[-1], np.zeros(6))]
+    rng = np.random.default_rng(4)
+    few = rng.random(len(late.gnss)) < 0.04
+    assert recheck_track(findings, late, no_bias, few)[0] == findings
+    # Leaving out more than MAX_OUTLIER_FRACTION is not tried at all, even where it would
+    # cut the disagreeing part out.
+    many = _jump_fixes(late, 0.0, 40.0)
+    assert recheck_track(findings, late, no_bias, many)[0] == findings
+
+
 def test_a_clock_offset_on_a_gentle_flight_is_found_by_the_lag_that_fits_better():
     """On this figure-8 a 3 s GNSS clock offset passes the test at lag 0 (the turns are
     slow), but the fit at the offset is markedly better: a finding of its own."""

@@ -215,6 +215,17 @@ def gnss_altitude_steps(flight: Flight, steps: tuple[tuple[float, float], ...]) 
                         "gnss_altitude_steps " + ",".join(f"{t:g}:{dh:+g}" for t, dh in steps))
 
 
+def gnss_jump(flight: Flight, offset_ned_m, start_s: float, length_s: float) -> Flight:
+    """The fixes off by ``offset_ned_m`` (NED m) from ``start_s`` after the first sample
+    for ``length_s`` (a multipath or wrong-satellite jump), reported accuracy unchanged."""
+    g = flight.gnss
+    rel = g.t - flight.t0
+    offset = np.zeros((len(g), 3))
+    offset[(rel >= start_s) & (rel < start_s + length_s)] = np.asarray(offset_ned_m, float)
+    return _moved_fixes(flight, offset, g.var_ned,
+                        f"gnss_jump {np.linalg.norm(offset_ned_m):g}m:{start_s:g}s+{length_s:g}s")
+
+
 def drop_fixes(flight: Flight, fraction: float, rng: np.random.Generator) -> Flight:
     """A ``fraction`` of the fixes missing at random (a lossy telemetry or logging link)."""
     if not 0.0 <= fraction < 1.0:

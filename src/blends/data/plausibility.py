@@ -415,18 +415,27 @@ def _track_finding(flight: Flight) -> Finding | None:
         "wrong file, or a gyro scale error)", False, tc["chi2"])
 
 
+# The most fixes the re-check may leave out as the filter's outliers: a few short GNSS
+# jumps, not a track that disagrees throughout (a clock offset, another flight's file).
+MAX_OUTLIER_FRACTION = 0.05
+
+
 def recheck_track(findings: list[Finding], flight: Flight,
-                  segments: list[tuple[float, float, np.ndarray]]
-                  ) -> tuple[list[Finding], list[str]]:
+                  segments: list[tuple[float, float, np.ndarray]],
+                  outliers: np.ndarray | None = None) -> tuple[list[Finding], list[str]]:
     """The findings, with a failed track comparison tried again on the IMU corrected by the
-    navigation's own bias estimates; and the warnings that say so.
+    navigation's own bias estimates, then also without the fixes the filter rejected as
+    outliers; and the warnings that say so.
 
     The comparison integrates the raw gyro: a turn-on bias of a few thousand deg/h (common
     in MEMS gyros on vibrating airframes) or an accelerometer bias of tens of mg turns the
-    specific force by a degree or two over PAIR_S, which is the size of what it tests. No
-    constant bias explains a clock offset, another flight's file or a scale error, so a
-    track that still disagrees keeps its finding. ``segments``: (start, end, bias) with
-    bias the 6-vector [ba, bg] (SI, body) estimated over [start, end].
+    specific force by a degree or two over PAIR_S, which is the size of what it tests. A
+    GNSS jump of a few seconds (multipath) puts a spike into the GNSS acceleration of every
+    pair about it. No constant bias and no few fixes explain a clock offset, another
+    flight's file or a scale error, so a track that still disagrees keeps its finding.
+    ``segments``: (start, end, bias) with bias the 6-vector [ba, bg] (SI, body) estimated
+    over [start, end]; ``outliers``: (len(flight.gnss),) the fixes the filter rejected
+    while consistent, left out only while they are at most MAX_OUTLIER_FRACTION of them.
     """
     track = [f for f in findings if f.check == "gnss_track"]
     if not track or not segments:
@@ -438,15 +447,24 @@ def recheck_track(findings: list[Finding], flight: Flight,
         accel[sel] -= bias[:3]
         gyro[sel] -= bias[3:]
     corrected = dataclasses.replace(flight, imu=ImuData(imu.t, gyro, accel))
-    if _track_finding(corrected) is not None:
-        return findings, []
     biases = np.array([b for _, _, b in segments])
     gyro_deg_h = float(np.max(np.abs(biases[:, 3:]))) / math.radians(1.0) * 3600.0
     accel_mg = float(np.max(np.abs(biases[:, :3]))) / G0 * 1000.0
+    removed = (f"the estimated biases (gyro up to {gyro_deg_h:.0f} deg/h, accelerometer up "
+               f"to {accel_mg:.0f} mg) are removed")
+    if _track_finding(corrected) is not None:
+        n_out = 0 if outliers is None else int(np.count_nonzero(outliers))
+        if not 0 < n_out <= MAX_OUTLIER_FRACTION * len(flight.gnss):
+            return findings, []
+        kept = dataclasses.replace(corrected, gnss=flight.gnss.select(~outliers))
+        if _track_finding(kept) is not None:
+            return findings, []
+        t_out = flight.gnss.t[outliers] - flight.t0
+        removed += (f" and the {n_out} fixes the filter rejected as outliers (between "
+                    f"{t_out.min():.1f} s and {t_out.max():.1f} s) are left out")
     return [f for f in findings if f.check != "gnss_track"], [
-        f"{track[0].file}: the GNSS track agrees with the IMU once the estimated biases (gyro "
-        f"up to {gyro_deg_h:.0f} deg/h, accelerometer up to {accel_mg:.0f} mg) are removed; "
-        "the raw readings disagreed with it"]
+        f"{track[0].file}: the GNSS track agrees with the IMU once {removed}; the raw "
+        "readings disagreed with it"]
 
 
 def check_flight(flight: Flight) -> list[Finding]:
