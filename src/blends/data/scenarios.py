@@ -212,11 +212,8 @@ def gnss_jumps(seed, duration_s: float = 80.0, jump_m: float = 20.0,
     direction = rng.uniform(0.0, 2.0 * np.pi)
     offset = jump_m * np.array([np.cos(direction), np.sin(direction), 0.0])
     inside = (flight.gnss.t >= start) & (flight.gnss.t < start + jump_s)
-    ned = earth.geodetic_to_ned(flight.gnss.lat, flight.gnss.lon, flight.gnss.alt, flight.ref)
-    ned[inside] += offset
-    lat, lon, h = earth.ned_to_geodetic(ned, flight.ref)
-    gnss = PositionFixes(flight.gnss.t, lat, lon, h, flight.gnss.var_ned)
-    jumped = dataclasses.replace(flight, gnss=gnss, name="gnss_jumps")
+    jumped = dataclasses.replace(faults.gnss_jump(flight, offset, start - flight.t0, jump_s),
+                                 name="gnss_jumps")
     return Scenario("gnss_jumps", jumped, SCENARIO_CONFIG, _fix_rms(flight),
                     meta={"jump": (start, start + jump_s), "n_jumped": int(inside.sum())})
 
