@@ -412,7 +412,8 @@ def _track_finding(flight: Flight) -> Finding | None:
         f"{np.sqrt(np.mean(tc['residual_deg'] ** 2)):.1f} deg RMS where their noise gives "
         f"{np.sqrt(np.mean(tc['sigma_deg'] ** 2)):.1f} deg (mean normalized square "
         f"{tc['chi2']:.1f}, limit {limit:.2f}){hint}; expected the two to agree (wrong clock, "
-        "wrong file, or a gyro scale error)", False, tc["chi2"])
+        "wrong file, a gyro scale error, or fixes that jump for more than a few seconds)",
+        False, tc["chi2"])
 
 
 # The most fixes the re-check may leave out as the filter's outliers: a few short GNSS
