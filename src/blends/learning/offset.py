@@ -20,7 +20,7 @@ the position covariance so that its NEES stays honest:
   (nu = Z - 1 and N - Z). Treating the N flights as exchangeable instead (their variance
   about their mean) sees only (Z - 1) / Z of tau^2 and credits it with N - 1 dof: with
   two trained zones whose means lie apart as far as a flight from its zone's, the mean
-  NEES of an unseen zone was 4.9, and 9.6 at twice that
+  NEES of an unseen zone was 5.2, and 9.8 at twice that
   (``benchmarks/bench_nees_by_chance.py``). Flights without a zone count as zones of one
   flight; with one zone only, or no zone of two flights, the flights are taken as
   exchangeable (nothing tells zone from flight);
