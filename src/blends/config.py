@@ -310,6 +310,11 @@ def to_dict(obj) -> dict[str, Any]:
     return dataclasses.asdict(obj)
 
 
+# The per-flight context groups of the "flight" feature set, in feature order (their
+# columns: blends.learning.features.CONTEXT_GROUPS, which config cannot import).
+CONTEXT_GROUP_NAMES = ("innovation", "residual", "accuracy", "disagreement", "steps")
+
+
 @dataclasses.dataclass(frozen=True)
 class BlendsConfig:
     """BLENDS learning: features, network, fusion output scaling, loss and training.
@@ -388,11 +393,10 @@ class BlendsConfig:
             raise ConfigError(f"blends.feature_set: {self.feature_set!r}; expected 'paper', "
                               "'context' or 'flight'")
         object.__setattr__(self, "context_groups", tuple(str(g) for g in self.context_groups))
-        known = ("innovation", "residual", "accuracy", "disagreement", "steps")
-        bad = [g for g in self.context_groups if g not in known]
+        bad = [g for g in self.context_groups if g not in CONTEXT_GROUP_NAMES]
         if bad:
             raise ConfigError(f"blends.context_groups: {bad[0]!r}; expected among "
-                              f"{', '.join(known)}")
+                              f"{', '.join(CONTEXT_GROUP_NAMES)}")
         if self.d_model % self.num_heads or self.d_model % 2:
             raise ConfigError("blends.d_model must be even and divisible by num_heads")
         if not 0 <= self.window_overlap < self.window_len // 2 + 1:

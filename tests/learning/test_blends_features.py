@@ -216,6 +216,10 @@ def test_flight_feature_set_groups_and_ablation():
         kept = tuple(g for g in full.context_groups if g != group)
         cfg = BlendsConfig(feature_set="flight", context_groups=kept)
         assert compute_features(s, cfg).shape[1] == len(names) - len(CONTEXT_GROUPS[group])
+    # The configuration knows the groups the features have, in their order.
+    from blends.config import CONTEXT_GROUP_NAMES
+
+    assert tuple(CONTEXT_GROUPS) == CONTEXT_GROUP_NAMES
 
 
 def test_accuracy_step_level_reads_the_error_steps_at_accuracy_jumps():
