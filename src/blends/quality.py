@@ -119,18 +119,16 @@ def _segment_biases(classical: ClassicalResult) -> list[tuple[float, float, np.n
 
 
 def _outlier_fixes(classical: ClassicalResult) -> np.ndarray:
-    """(len(flight.gnss),) the fixes a forward filter rejected while consistent (not in the
-    stretches before a reset, where the filter was the one off)."""
+    """(len(flight.gnss),) the fixes the forward filters rejected as outliers
+    (:attr:`ForwardResult.outliers`)."""
     gnss = classical.flight.gnss
     out = np.zeros(len(gnss), dtype=bool)
     for segment in classical.segments:
         fw = segment.forward
         if fw is None or fw.config is None:  # no configuration: no latency to match by
             continue
-        rec = fw.records
-        rejected = rec.rejected & ~fw.diverged if fw.diverged is not None else rec.rejected
         # The records' times are the fixes' less the latency, by the same subtraction.
-        out |= np.isin(gnss.t - fw.config.gnss_latency_s, rec.t[rejected])
+        out |= np.isin(gnss.t - fw.config.gnss_latency_s, fw.records.t[fw.outliers])
     return out
 
 

@@ -393,6 +393,13 @@ class ForwardResult:
     # windows, fixes_raised, max_sigma_factor of the adaptive GNSS noise (None: off)
     gnss_noise_adapted: dict | None = None
 
+    @property
+    def outliers(self) -> np.ndarray:
+        """(K,) the epochs whose fix was rejected while the filter was consistent: outliers
+        of the fixes (in the stretches before a reset the filter was the one off)."""
+        rec = self.records
+        return rec.rejected & ~self.diverged if self.diverged is not None else rec.rejected
+
     def quality(self, t_ref: float | None = None) -> dict:
         """JSON-ready verdict material (the ``quality`` object of summary.json).
 
@@ -930,12 +937,10 @@ def backward_filter(imu: ImuData, forward: ForwardResult, config: FilterConfig,
     scale = config.backward_diffuse_scale if diffuse_scale is None else diffuse_scale
     x_end, P0 = gnss_error.backward_prior(boxplus(rec.x_post[-1], rec.dx_post[-1]),
                                           scale * np.diag(forward.alignment.sigma0**2), config)
-    # The fixes the forward filter rejected while consistent are outliers (a GNSS jump
-    # near the end would pass the gate of a backward filter that knows nothing yet); in
-    # the stretches before a reset the forward filter was the one off, not the fixes.
-    outliers = rec.rejected & ~forward.diverged if forward.diverged is not None else rec.rejected
+    # Withheld: a GNSS jump near the end would pass the gate of a backward filter that
+    # knows nothing yet.
     fx = forward.fixes
-    keep = ~np.isin(fx.t, rec.t[outliers])
+    keep = ~np.isin(fx.t, rec.t[forward.outliers])
     fixes = PreparedFixes(fx.t[keep], fx.lat[keep], fx.lon[keep], fx.alt[keep],
                           fx.var_ned[keep], fx.n_withheld)
     records = _backward_with_resets(imu, fixes, forward, x_end, P0, config)
