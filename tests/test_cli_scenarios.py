@@ -73,6 +73,11 @@ SCENARIOS = {
     # the check passes without its outliers.
     "GNSS jump 50 m for 2 s": (lambda f: faults.gnss_jump(f, (0.0, 50.0, 0.0), 40.0, 2.0),
                                NAVIGATE, ("rejected as outliers",)),
+    # Inside the window that aligns the heading (the vehicle leaves at 24 s): found in the
+    # fixes' own track and withheld, it cannot decide the heading.
+    "GNSS jump 20 m for 10 s at take-off": (
+        lambda f: faults.gnss_jump(f, (20.0, 0.0, 0.0), 30.0, 10.0), NAVIGATE,
+        ("GNSS jump", "off by 20", "withheld from the filters")),
     "GNSS of another place": (None, REFUSE, ("px4_gps.csv", "km from the run's reference",
                                              "ENU columns disagree")),
 }

@@ -38,6 +38,9 @@ out["integrate"] = integrate(x0, np.arange(50) * 0.005, rng.normal(0, 0.1, (50, 
 q = rng.normal(size=(20, 4))
 out["midpoints"] = chain_midpoints(q / np.linalg.norm(q, axis=1, keepdims=True))
 out["gm"] = gauss_markov(np.arange(100) * 0.1, 1.0, 5.0, np.random.default_rng(1))
+from blends.navigation.fix_jumps import fix_steps
+step, step_var, chi = fix_steps(np.arange(60) * 0.2, rng.normal(size=(60, 3)))
+out |= {"fix_step": step, "fix_step_var": step_var, "fix_chi": chi}
 out["csv"] = np.frombuffer(_format_rows(np.arange(5) * 0.1, rng.normal(size=(5, 15))), np.uint8)
 # the BLENDS fusion as training and inference call it: broadcast (read-only) inputs
 from blends.learning.fusion import blends_fusion, information_from_covariance

@@ -176,6 +176,11 @@ class FilterConfig:
     gnss_sigma_horizontal_m: Positive = 1.5
     gnss_sigma_vertical_m: Positive = 3.0
     gnss_sigma_floor_m: NonNegative = 0.3
+    # Fixes that step away from the track and back by one offset (a multipath or wrong-
+    # satellite jump, navigation/fix_jumps.py): "withhold" them from the filters (with a
+    # warning), or "keep" them for the gate alone. RTK labels keep theirs: a float episode
+    # is the receiver's own announced step.
+    gnss_jumps: Annotated[str, OneOf(("withhold", "keep"))] = "withhold"
     # The fix error's slowly varying part (atmosphere, orbits, geometry) as 3 more states,
     # first-order Gauss-Markov with these steady-state sigmas per axis and correlation time;
     # "off" (the seed paper's protocol) treats the fix error as white. Defaults: a standard

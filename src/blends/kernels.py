@@ -49,6 +49,7 @@ KERNEL_MODULES = (
     "blends.navigation.earth",
     "blends.navigation.mechanization",
     "blends.navigation.error_model",
+    "blends.navigation.fix_jumps",
     "blends.navigation.measurements",
     "blends.navigation.engine",
     "blends.navigation.smoother_kernels",

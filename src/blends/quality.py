@@ -118,18 +118,22 @@ def _segment_biases(classical: ClassicalResult) -> list[tuple[float, float, np.n
     return out
 
 
-def _outlier_fixes(classical: ClassicalResult) -> np.ndarray:
-    """(len(flight.gnss),) the fixes the forward filters rejected as outliers
-    (:attr:`ForwardResult.outliers`)."""
+def _left_out_fixes(classical: ClassicalResult) -> tuple[np.ndarray, np.ndarray]:
+    """(len(flight.gnss),) masks of the fixes the forward filters rejected as outliers
+    (:attr:`ForwardResult.outliers`) and of those they withheld as jumps."""
     gnss = classical.flight.gnss
-    out = np.zeros(len(gnss), dtype=bool)
+    outliers = np.zeros(len(gnss), dtype=bool)
+    jumped = np.zeros(len(gnss), dtype=bool)
     for segment in classical.segments:
         fw = segment.forward
         if fw is None or fw.config is None:  # no configuration: no latency to match by
             continue
         # The records' times are the fixes' less the latency, by the same subtraction.
-        out |= np.isin(gnss.t - fw.config.gnss_latency_s, fw.records.t[fw.outliers])
-    return out
+        t = gnss.t - fw.config.gnss_latency_s
+        outliers |= np.isin(t, fw.records.t[fw.outliers])
+        for j in fw.jumps:
+            jumped |= np.isin(t, j["fix_t"])
+    return outliers, jumped
 
 
 def _heading_matters_unresolved(q: dict) -> bool:
@@ -153,7 +157,7 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
     """The ``quality`` object of summary.json (see the module docstring)."""
     findings, bias_notes = recheck_track(list(findings), classical.flight,
                                          _segment_biases(classical),
-                                         _outlier_fixes(classical))
+                                         *_left_out_fixes(classical))
     segments, all_windows, reasons = [], [], [str(f) for f in findings]
     warnings = list(classical.warnings) + bias_notes  # the findings are reasons, listed once
     fixes = {"used": 0, "rejected": 0, "rejected_after_alignment": 0,

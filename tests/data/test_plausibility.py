@@ -8,6 +8,7 @@ import pytest
 
 from blends.data import faults
 from blends.data.plausibility import (
+    MAX_OUTLIER_FRACTION,
     PlausibilityError,
     check_flight,
     recheck_track,
@@ -129,6 +130,22 @@ def test_a_short_gnss_jump_the_filter_rejected_loses_the_track_finding(figure8):
     # Without the filter's outliers (or with none), the finding stays.
     assert recheck_track(findings, jumped, no_bias)[0] == findings
     assert recheck_track(findings, jumped, no_bias, np.zeros_like(outliers))[0] == findings
+
+
+def test_fixes_withheld_as_a_jump_are_left_out_however_many(figure8):
+    """A jump found in the fixes' own track (both of its steps) is left out of the track
+    comparison whatever its share of the fixes; so are outliers beside it, within their
+    limit."""
+    jumped = faults.gnss_jump(figure8, (20.0, 0.0, 0.0), 20.0, 15.0)
+    findings = check_flight(jumped)
+    assert [f.check for f in findings] == ["gnss_track"]
+    no_bias = [(jumped.t0, jumped.imu.t[-1], np.zeros(6))]
+    inside = _jump_fixes(jumped, 20.0, 15.0)
+    assert inside.mean() > MAX_OUTLIER_FRACTION
+    assert recheck_track(findings, jumped, no_bias, inside)[0] == findings  # as outliers: no
+    kept, notes = recheck_track(findings, jumped, no_bias, None, inside)
+    assert kept == [] and f"the {inside.sum()} fixes the filter withheld as GNSS jumps" in notes[0]
+    assert "outliers" not in notes[0]  # not needed: not named
 
 
 def test_no_few_outliers_explain_a_clock_offset(figure8):

@@ -12,6 +12,7 @@ from blends.learning.samples import (
     build_sample,
     label_states,
     random_outages,
+    rtk_label_config,
     rtk_label_trajectory,
 )
 from blends.learning.training import predict
@@ -66,6 +67,13 @@ def test_rtk_labels_are_centimetre_close_to_the_truth(flight_and_result):
     assert np.sqrt(np.mean(err[:, :3] ** 2)) < 0.05
     sample = build_sample(result, x_rtk, valid_rtk)
     assert sample.has_label and len(sample) == np.count_nonzero(valid_rtk)
+
+
+def test_rtk_labels_keep_every_fix_the_receiver_reports():
+    """Float episodes are centimetre steps the receiver announces with their own
+    variances, not jumps to withhold (they would be, against the fixed variances)."""
+    assert CONFIG.gnss_jumps == "withhold"
+    assert rtk_label_config(CONFIG).gnss_jumps == "keep"
 
 
 def test_random_outages_stay_inside_the_margins_and_do_not_overlap():

@@ -40,9 +40,10 @@ def _rms(e):
 
 @pytest.mark.parametrize("name, seed", [("carried_start", 3), ("inflight_start", 5),
                                         ("vibration", 7), ("gnss_jumps", 11),
-                                        ("early_outage", 13)])
+                                        ("takeoff_jump", 17), ("early_outage", 13)])
 def test_scenario_navigates_within_the_fixes_error(name, seed):
     scenario = scenarios.SCENARIOS[name](seed)
+    flight = scenario.flight
     fwd, ekf, smoothed = _run(scenario)
     aligned = fwd.records.t > fwd.alignment.t_aligned
     limit = TOLERANCE * scenario.fix_rms_m
@@ -61,6 +62,14 @@ def test_scenario_navigates_within_the_fixes_error(name, seed):
         assert np.isfinite(fwd.records.x_post[0]).all()
     if name == "inflight_start":
         assert q["alignment"]["method"] == "in_motion"
+    if name in ("gnss_jumps", "takeoff_jump"):
+        # Both of its steps show in the fixes' own track: withheld, not left to the gate.
+        (jump,) = q["gnss_jumps"]
+        start, end = (t - flight.t0 for t in scenario.meta["jump"])
+        assert start <= jump["t"] < start + 0.3 and end - 0.3 < jump["end"] < end
+        assert jump["fixes"] == scenario.meta["n_jumped"]
+    else:
+        assert q["gnss_jumps"] == []
     if name == "vibration":
         # The configured noise is the sensor's; the flight's own is used and called out.
         assert q["noise"]["used"] == "estimated" and q["noise"]["warnings"]

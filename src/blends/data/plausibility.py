@@ -423,7 +423,8 @@ MAX_OUTLIER_FRACTION = 0.05
 
 def recheck_track(findings: list[Finding], flight: Flight,
                   segments: list[tuple[float, float, np.ndarray]],
-                  outliers: np.ndarray | None = None) -> tuple[list[Finding], list[str]]:
+                  outliers: np.ndarray | None = None,
+                  jumped: np.ndarray | None = None) -> tuple[list[Finding], list[str]]:
     """The findings, with a failed track comparison tried again on the IMU corrected by the
     navigation's own bias estimates, then also without the fixes the filter rejected as
     outliers; and the warnings that say so.
@@ -436,7 +437,9 @@ def recheck_track(findings: list[Finding], flight: Flight,
     flight's file or a scale error, so a track that still disagrees keeps its finding.
     ``segments``: (start, end, bias) with bias the 6-vector [ba, bg] (SI, body) estimated
     over [start, end]; ``outliers``: (len(flight.gnss),) the fixes the filter rejected
-    while consistent, left out only while they are at most MAX_OUTLIER_FRACTION of them.
+    while consistent, left out only while they are at most MAX_OUTLIER_FRACTION of them;
+    ``jumped``: (len(flight.gnss),) the fixes the filters withheld as jumps (their own track
+    steps away and back, :mod:`blends.navigation.fix_jumps`), always left out.
     """
     track = [f for f in findings if f.check == "gnss_track"]
     if not track or not segments:
@@ -453,15 +456,22 @@ def recheck_track(findings: list[Finding], flight: Flight,
     accel_mg = float(np.max(np.abs(biases[:, :3]))) / G0 * 1000.0
     removed = (f"the estimated biases (gyro up to {gyro_deg_h:.0f} deg/h, accelerometer up "
                f"to {accel_mg:.0f} mg) are removed")
-    if _track_finding(corrected) is not None:
-        n_out = 0 if outliers is None else int(np.count_nonzero(outliers))
-        if not 0 < n_out <= MAX_OUTLIER_FRACTION * len(flight.gnss):
+    n = len(flight.gnss)
+    jumped = np.zeros(n, dtype=bool) if jumped is None else jumped
+    rest = np.zeros(n, dtype=bool) if outliers is None else outliers & ~jumped
+    tries = [(mask, what) for mask, what, limit in (
+        (jumped, "withheld as GNSS jumps", n), (rest, "rejected as outliers",
+                                                MAX_OUTLIER_FRACTION * n))
+        if 0 < np.count_nonzero(mask) <= limit]
+    left_out = np.zeros(n, dtype=bool)
+    while _track_finding(dataclasses.replace(corrected,
+                                             gnss=flight.gnss.select(~left_out))) is not None:
+        if not tries:
             return findings, []
-        kept = dataclasses.replace(corrected, gnss=flight.gnss.select(~outliers))
-        if _track_finding(kept) is not None:
-            return findings, []
-        t_out = flight.gnss.t[outliers] - flight.t0
-        removed += (f" and the {n_out} fixes the filter rejected as outliers (between "
+        mask, what = tries.pop(0)
+        t_out = flight.gnss.t[mask] - flight.t0
+        left_out |= mask
+        removed += (f" and the {np.count_nonzero(mask)} fixes the filter {what} (between "
                     f"{t_out.min():.1f} s and {t_out.max():.1f} s) are left out")
     return [f for f in findings if f.check != "gnss_track"], [
         f"{track[0].file}: the GNSS track agrees with the IMU once {removed}; the raw "

@@ -10,6 +10,7 @@ configuration that matches its sensors and the RMS error of its fixes against th
 - :func:`inflight_start`: the log starts in the air (a logger restarted in flight);
 - :func:`vibration`: airframe vibration several times the configured noise;
 - :func:`gnss_jumps`: the fixes jump 20 m for 5 s;
+- :func:`takeoff_jump`: the fixes jump 10-30 m for 5-15 s while the heading is aligned;
 - :func:`early_outage`: a 10 s outage right after alignment, the heading still loose;
 - :func:`hidden_manoeuvre`: an outage soon after take-off hides the only horizontal motion;
 - :func:`heading_glitch`: the gyro reports a 90 deg turn that never happened, mid-flight.
@@ -218,6 +219,26 @@ def gnss_jumps(seed, duration_s: float = 80.0, jump_m: float = 20.0,
                     meta={"jump": (start, start + jump_s), "n_jumped": int(inside.sum())})
 
 
+def takeoff_jump(seed, duration_s: float = 80.0) -> Scenario:
+    """The fixes jump 10-30 m horizontally (random direction) for 5-15 s, from 3-25 s after
+    take-off: inside the window that aligns the heading, where a jump decides the heading
+    if the fixes are taken as they come (multipath off the ground or a nearby building, a
+    receiver still settling)."""
+    flight, rng = _base(seed, duration_s)
+    start = flight.meta["events"]["liftoff"] + float(rng.uniform(3.0, 25.0))
+    length = float(rng.uniform(5.0, 15.0))
+    direction = rng.uniform(0.0, 2.0 * np.pi)
+    offset = float(rng.uniform(10.0, 30.0)) * np.array([np.cos(direction), np.sin(direction),
+                                                        0.0])
+    rel = flight.gnss.t - flight.t0
+    inside = (rel >= start) & (rel < start + length)
+    jumped = dataclasses.replace(faults.gnss_jump(flight, offset, start, length),
+                                 name="takeoff_jump")
+    return Scenario("takeoff_jump", jumped, SCENARIO_CONFIG, _fix_rms(flight),
+                    meta={"jump": (flight.t0 + start, flight.t0 + start + length),
+                          "n_jumped": int(inside.sum()), "offset_m": offset})
+
+
 def early_outage(seed, duration_s: float = 90.0, outage_s: float = 10.0) -> Scenario:
     """A ``outage_s`` outage 35-45 s after take-off: right after the heading was aligned
     from the first half minute of motion, while it is still loose."""
@@ -265,4 +286,5 @@ def heading_glitch(seed, duration_s: float = 170.0, angle_deg: float = 90.0,
 
 
 SCENARIOS = {f.__name__: f for f in (carried_start, inflight_start, vibration, gnss_jumps,
-                                     early_outage, hidden_manoeuvre, heading_glitch)}
+                                     takeoff_jump, early_outage, hidden_manoeuvre,
+                                     heading_glitch)}

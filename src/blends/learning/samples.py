@@ -51,10 +51,12 @@ def random_outages(flight: Flight, n: int, length_s: float, rng: np.random.Gener
 
 def rtk_label_config(config: FilterConfig, rtk_lever_arm_m=(0.0, 0.0, 0.0)) -> FilterConfig:
     """The filter configuration of the label run: RTK variances as reported, no latency,
-    and no GNSS error states (an RTK fix has no metre-level slowly varying error)."""
+    no GNSS error states (an RTK fix has no metre-level slowly varying error), and every
+    fix kept (its float episodes, centimetre steps the receiver reports, are no jumps)."""
     return dataclasses.replace(config, gnss_noise="reported", gnss_reported_scale=1.0,
                                gnss_sigma_floor_m=0.01, gnss_latency_s=0.0,
-                               lever_arm_m=tuple(rtk_lever_arm_m), gnss_error_state="off")
+                               lever_arm_m=tuple(rtk_lever_arm_m), gnss_error_state="off",
+                               gnss_jumps="keep")
 
 
 def rtk_label_trajectory(flight: Flight, config: FilterConfig,

@@ -31,6 +31,7 @@ from blends.navigation.alignment import (
     rest_end,
 )
 from blends.navigation.engine import RECORD_FIELDS, run_records, timeline_into
+from blends.navigation.fix_jumps import jumped_fixes
 from blends.navigation.noise import (
     NoiseModelChoice,
     choose_noise_model,
@@ -76,6 +77,21 @@ def prepare_fixes(fixes: PositionFixes, config: FilterConfig,
     var = fix_variances(fixes, config)
     return PreparedFixes(t[keep], fixes.lat[keep], fixes.lon[keep], fixes.alt[keep], var[keep],
                          int(np.count_nonzero(~keep)))
+
+
+def withhold_jumps(fixes: PreparedFixes) -> tuple[PreparedFixes, list[dict]]:
+    """The fixes without those inside jumps (:mod:`blends.navigation.fix_jumps`, against
+    the variances the filter uses), and the jumps: t and end (the first and last fix),
+    fixes, offset_ned_m, fix_t (the times withheld)."""
+    inside, found = jumped_fixes(fixes.t, fixes.lat, fixes.lon, fixes.alt, fixes.var_ned)
+    if not found:
+        return fixes, []
+    jumps = [{"t": float(fixes.t[j.first]), "end": float(fixes.t[j.stop - 1]),
+              "fixes": j.fixes, "offset_ned_m": [float(v) for v in j.offset_ned_m],
+              "fix_t": fixes.t[j.first:j.stop].copy()} for j in found]
+    keep = ~inside
+    return PreparedFixes(fixes.t[keep], fixes.lat[keep], fixes.lon[keep], fixes.alt[keep],
+                         fixes.var_ned[keep], fixes.n_withheld), jumps
 
 
 def record_epochs(fix_t: np.ndarray, t_start: float, t_end: float,
@@ -377,6 +393,7 @@ class ForwardResult:
     noise: NoiseModelChoice | None = None
     config: FilterConfig | None = None  # the configuration the pass ran with (noise used)
     resets: list[dict] = dataclasses.field(default_factory=list)  # t absolute, epoch, cause
+    jumps: list[dict] = dataclasses.field(default_factory=list)  # withheld (withhold_jumps)
     divergence_unresolved: bool = False
     alignment_check: dict = dataclasses.field(default_factory=dict)
     warnings: list[str] = dataclasses.field(default_factory=list)
@@ -437,6 +454,8 @@ class ForwardResult:
                       "rejected_after_alignment": int(np.count_nonzero(rec.rejected & after)),
                       "withheld_outages": int(self.fixes.n_withheld)},
             "resets": [{"t": float(r["t"] - t0), "cause": r["cause"]} for r in self.resets],
+            "gnss_jumps": [{"t": j["t"] - t0, "end": j["end"] - t0, "fixes": j["fixes"],
+                            "offset_ned_m": j["offset_ned_m"]} for j in self.jumps],
             "nis": nis,
             "imu_gaps_bridged": [{"t": float(t - t0), "length_s": float(d)}
                                  for t, d in self.imu_gaps],
@@ -839,6 +858,9 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
     """
     start = time.perf_counter()
     fixes = prepare_fixes(gnss, config, outages)
+    jumps: list[dict] = []
+    if config.gnss_jumps == "withhold":
+        fixes, jumps = withhold_jumps(fixes)
     if fixes.t.size == 0:
         raise AlignmentError("no GNSS fixes left to align with (outages cover them all?)")
     n_inside = int(np.count_nonzero((fixes.t >= imu.t[0]) & (fixes.t <= imu.t[-1])))
@@ -900,6 +922,11 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
         longest = max(g[1] for g in long_gaps)
         warnings.append(f"{len(long_gaps)} IMU gap(s) longer than filter.imu_bridge_max_s = "
                         f"{cfg.imu_bridge_max_s:g} s bridged (longest {longest:.1f} s)")
+    for j in jumps:
+        warnings.append(
+            f"GNSS jump: the {j['fixes']} fixes from t = {j['t'] - imu.t[0]:.1f} to "
+            f"{j['end'] - imu.t[0]:.1f} s were off by {np.linalg.norm(j['offset_ned_m']):.1f} m "
+            "(the track steps away and back); withheld from the filters")
     for r in resets:
         warnings.append(f"filter reset at t = {r['t'] - imu.t[0]:.1f} s: {r['cause']}")
     travel = (horizontal_travel(fix_view, alignment.pad)
@@ -917,7 +944,7 @@ def forward_filter(imu: ImuData, gnss: PositionFixes, config: FilterConfig,
                         f"{cfg.divergence_reset_after_s:g} s in a row after "
                         f"{len(resets)} reset(s): divergence not resolved")
     return ForwardResult(records, alignment, fixes, epochs, gaps, time.perf_counter() - start,
-                         noise=noise, config=cfg, resets=resets,
+                         noise=noise, config=cfg, resets=resets, jumps=jumps,
                          divergence_unresolved=unresolved, alignment_check=check,
                          warnings=warnings, diverged=diverged, t_first_imu=float(imu.t[0]),
                          heading_unknown_travel_m=travel,
