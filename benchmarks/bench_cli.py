@@ -24,6 +24,11 @@ process on one core (``taskset -c 0`` where available; BLAS, OpenMP and numba th
 
 Real time = flight duration / wall time of the process.
 
+It also times the reading floor of each flight: a process that starts Python, imports
+numpy and pyarrow and parses the CSV files the command reads with arrow's reader on one
+thread, and does nothing else. No implementation of a command that reads those files on
+one core is faster, so it says how much of each target is left for the rest.
+
 It also times the floor under every command: a process that imports the chain and loads
 each compiled kernel once (``blends.batch.warm_worker``: the chain on 12 s at rest), so
 what a flight's own reading, filtering and writing cost is the rest.
@@ -122,6 +127,47 @@ def profiled_split(args: list[str], cache_dir: Path | None) -> dict:
 
 FLOOR = "from blends.batch import warm_worker; warm_worker()"
 
+# What no implementation of a command can avoid: start Python, import numpy and the CSV
+# reader, and parse the CSV files the command reads (every one that load_insane reads, by
+# its report) with arrow's reader on one thread, nothing checked or kept. Polars' reader
+# took the same time on the IMU file here (0.34 s each, one thread).
+READING_FLOOR = r"""
+import json, sys
+import numpy
+import pyarrow as pa
+from pyarrow import csv as pacsv
+for path in json.loads(sys.argv[1]):
+    with open(path, "rb") as fh:
+        text = fh.read()
+    header = text[:1].isalpha()  # else a headerless file: its first line is data
+    options = pacsv.ReadOptions(use_threads=False, skip_rows=int(header),
+                                autogenerate_column_names=True)
+    pacsv.read_csv(pa.py_buffer(text), read_options=options)
+"""
+
+
+def files_read(run: Path) -> list[str]:
+    """The CSV files ``load_insane`` reads for ``run``, by its load report."""
+    from blends.data.insane import load_insane
+
+    report = load_insane(run).meta["load_report"]
+    return [str(Path(report["sensors_dir"]) / rel) for rel in report["files_read"]
+            if rel.endswith(".csv")]
+
+
+def reading_floor_seconds(run: Path, repeats: int) -> tuple[float, int]:
+    """Median wall time of the :data:`READING_FLOOR` process for ``run``, and the bytes
+    it parses."""
+    paths = files_read(run)
+    cmd = _one_core() + [sys.executable, "-c", READING_FLOOR, json.dumps(paths)]
+    subprocess.run(cmd, env=_env(None), check=True, capture_output=True)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        subprocess.run(cmd, env=_env(None), check=True, capture_output=True)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), sum(Path(p).stat().st_size for p in paths)
+
 
 def floor_seconds(repeats: int) -> float:
     """Median wall time of the floor process (package kernel cache, warm)."""
@@ -204,6 +250,17 @@ def main() -> None:
     floor = floor_seconds(args.repeats)
     print(f"floor (imports and loading every compiled kernel, no flight): {floor:.2f} s "
           "median", flush=True)
+    reading = {}
+    for duration in durations:
+        secs, size = reading_floor_seconds(runs[duration], args.repeats)
+        reading[duration] = secs
+        budget = {c: duration / TARGETS[(c, duration)] for c in commands
+                  if (c, duration) in TARGETS}
+        left = ", ".join(f"{c} target {b:.2f} s leaves {b - secs:.2f} s"
+                         for c, b in budget.items())
+        print(f"reading floor on {duration / 60:.0f} min (start Python, import numpy and "
+              f"pyarrow, parse {size / 1e6:.0f} MB of CSV on one thread): {secs:.2f} s "
+              f"median; {left} for everything else", flush=True)
     results = []
     for command in commands:
         for duration in durations:
@@ -232,7 +289,8 @@ def main() -> None:
                   f"{med:.2f} s [{min(warm):.2f}] = {duration / med:.0f}x real time;{verdict}")
             print("  split (profiled, s): " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()))
     print(f"load after: {os.getloadavg()[0]:.2f}")
-    print("JSON " + json.dumps({"floor_s": floor, "runs": results}))
+    print("JSON " + json.dumps({"floor_s": floor, "reading_floor_s": reading,
+                                "runs": results}))
 
 
 if __name__ == "__main__":
