@@ -100,9 +100,9 @@ def test_window_fits_equal_least_squares_and_their_plain_python_twin():
     y = rng.normal(size=(40, 3)) * 5.0 + 1000.0
     lo, hi = np.array([0, 5, 30, 12]), np.array([12, 20, 35, 40])
     t_mid = np.array([5.0, 3.0, 8.5, 9.9])
-    out = [np.empty((4, 3)), np.empty(4), np.empty((4, 3))]
+    out = [np.empty((4, 3, 3)), np.empty((4, 3)), np.empty((4, 3))]
     assert window_fits_into(t, y, lo, hi, t_mid, *out) == 3  # 5 fixes in the third: none
-    twin = [np.empty((4, 3)), np.empty(4), np.empty((4, 3))]
+    twin = [np.empty((4, 3, 3)), np.empty((4, 3)), np.empty((4, 3))]
     window_fits_into.py_func(t, y, lo, hi, t_mid, *twin)
     for a, b in zip(out, twin, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
@@ -110,10 +110,10 @@ def test_window_fits_equal_least_squares_and_their_plain_python_twin():
         tau = t[lo[w]:hi[w]] - t_mid[w]
         a = np.column_stack([np.ones_like(tau), tau, tau**2])
         coef, sse, *_ = np.linalg.lstsq(a, y[lo[w]:hi[w]], rcond=None)
-        np.testing.assert_allclose(out[0][w], coef[0], rtol=1e-10)
-        np.testing.assert_allclose(out[1][w], np.linalg.inv(a.T @ a)[0, 0], rtol=1e-9)
+        np.testing.assert_allclose(out[0][w], coef, rtol=1e-8, atol=1e-8)
+        np.testing.assert_allclose(out[1][w], np.diag(np.linalg.inv(a.T @ a)), rtol=1e-9)
         np.testing.assert_allclose(out[2][w], sse, rtol=1e-6, atol=1e-9)
-    assert np.isnan(out[1][2]) and np.isnan(out[0][2]).all()
+    assert np.isnan(out[1][2]).all() and np.isnan(out[0][2]).all()
 
 
 def test_jumped_fixes_work_on_geodetic_fixes_and_empty_ones():

@@ -41,6 +41,7 @@ import numpy as np
 from blends.config import G0
 from blends.data.flight import Flight
 from blends.navigation import earth
+from blends.navigation.fix_jumps import window_fits
 from blends.navigation.mechanization import chain_midpoints
 from blends.navigation.rotation import quat_from_rotvec, quat_to_dcm
 from blends.navigation.sensors import ImuData
@@ -245,48 +246,18 @@ def _imu_specific_force(flight: Flight, grid: np.ndarray):
 def _gnss_specific_force(flight: Flight, grid: np.ndarray):
     """NED acceleration minus gravity from a local quadratic fit of the fixes over SMOOTH_S
     about each grid time (NaN where fewer than 6 fixes fall in the window), and the fit's
-    acceleration sigma per axis from its residuals (NaN where the fit is rank-deficient)."""
+    acceleration sigma per axis from the residuals of its three axes."""
     g = flight.gnss
     ned = earth.geodetic_to_ned(g.lat, g.lon, g.alt, flight.ref)
-    f = np.full((grid.size, 3), np.nan)
-    sig = np.full(grid.size, np.nan)
     lo = np.searchsorted(g.t, grid - SMOOTH_S / 2)
     hi = np.searchsorted(g.t, grid + SMOOTH_S / 2)
-    grav = float(earth.normal_gravity(np.median(g.lat), np.median(g.alt)))
-    fitted = np.flatnonzero(hi - lo >= 6)
-    for chunk in np.array_split(fitted, max(1, -(-fitted.size // _FIT_CHUNK))):
-        if chunk.size:
-            f[chunk], sig[chunk] = _quadratic_fits(g.t, ned, lo[chunk], hi[chunk], grid[chunk])
-    f[:, 2] -= grav
-    return f, sig
-
-
-_FIT_CHUNK = 2048  # windows fitted at once (bounds the memory of the stacked fits)
-
-
-def _quadratic_fits(t, y, lo, hi, t_mid):
-    """Least-squares fits of y[lo:hi] by c0 + c1 tau + c2 tau^2 / 2 (tau = t - t_mid) for
-    every window at once: (c2 per axis, sigma of c2 from the residuals of the three axes).
-
-    The windows are padded to the longest with zero rows, which change no least-squares
-    solution, and solved through their SVD with lstsq's rank cut.
-    """
+    coef, gain, sse = window_fits(g.t, ned, lo, hi, grid)  # c0 + c1 tau + c2 tau^2
     m = hi - lo
-    rows = lo[:, None] + np.arange(int(m.max()))
-    real = rows < hi[:, None]
-    rows = np.minimum(rows, t.size - 1)
-    tau = np.where(real, t[rows] - t_mid[:, None], 0.0)
-    a = np.stack([real.astype(float), tau, 0.5 * tau**2], axis=-1)
-    b = np.where(real[..., None], y[rows], 0.0)
-    u, s, vt = np.linalg.svd(a, full_matrices=False)
-    full = s > np.finfo(float).eps * np.maximum(m, 3)[:, None] * s[:, :1]
-    inv_s = np.where(full, 1.0 / np.where(full, s, 1.0), 0.0)
-    coef = np.swapaxes(vt, 1, 2) @ (inv_s[..., None] * (np.swapaxes(u, 1, 2) @ b))
-    res = np.sum((b - a @ coef) ** 2, axis=(1, 2))
-    # (a^T a)^-1 [2, 2] from the SVD; a rank-deficient fit has no residual figure.
-    var_c2 = np.sum((vt[:, :, 2] * inv_s) ** 2, axis=1)
-    sig = np.where(full.all(axis=1), np.sqrt(res / (3 * (m - 3)) * var_c2), np.nan)
-    return coef[:, 2, :], sig
+    with np.errstate(invalid="ignore"):  # the windows without a fit stay NaN
+        sig = np.sqrt(np.sum(sse, axis=1) / (3 * (m - 3)) * 4.0 * gain[:, 2])
+    f = 2.0 * coef[:, 2, :]
+    f[:, 2] -= float(earth.normal_gravity(np.median(g.lat), np.median(g.alt)))
+    return f, sig
 
 
 def _angles(f: np.ndarray, lag: int) -> np.ndarray:

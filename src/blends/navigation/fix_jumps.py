@@ -54,25 +54,23 @@ class FixJump:
         return self.stop - self.first
 
 
-@kernel(signatures=("f8:1, f8:2, i8:1, i8:1, f8:1, f8:2, f8:1, f8:2 -> i8",))
-def window_fits_into(t, y, lo, hi, t_mid, value, gain, sse):
+@kernel(signatures=("f8:1, f8:2, i8:1, i8:1, f8:1, f8:3, f8:2, f8:2 -> i8",))
+def window_fits_into(t, y, lo, hi, t_mid, coef, gain, sse):
     """Per window w, the fixes [lo[w], hi[w]) of the (N, 3) track y: the least-squares
-    quadratic in tau = t - t_mid[w]. Writes its value at t_mid[w] into value[w], the
-    variance factor of that value ((A^T A)^-1 [0, 0]) into gain[w] and the residual sum of
-    squares per axis into sse[w]; NaN for a window of fewer than MIN_FIT_FIXES fixes.
-    Returns the number of windows fitted.
+    quadratic c0 + c1 tau + c2 tau^2 in tau = t - t_mid[w]. Writes coef[w, p] = c_p per
+    axis, the diagonal of (A^T A)^-1 (the variance factors of c0, c1, c2) into gain[w] and
+    the residual sum of squares per axis into sse[w]; NaN for a window of fewer than
+    MIN_FIT_FIXES fixes or a singular one. Returns the number of windows fitted.
 
-    The 3 x 3 normal equations are solved by their adjugate, on positions taken relative
-    to the window's first fix (metres, whatever the distance travelled)."""
-    b0 = np.empty(3)
-    b1 = np.empty(3)
-    b2 = np.empty(3)
+    The 3 x 3 normal equations are solved by their adjugate (numpy's stacked solve costs
+    microseconds per matrix), on positions taken relative to the window's first fix
+    (metres, whatever the distance travelled)."""
+    b = np.empty((3, 3))
     fitted = 0
     for w in range(lo.size):
         first, stop = lo[w], hi[w]
         s1 = s2 = s3 = s4 = 0.0
-        for j in range(3):
-            b0[j] = b1[j] = b2[j] = 0.0
+        b[:] = 0.0
         for i in range(first, stop):
             tau = t[i] - t_mid[w]
             tau2 = tau * tau
@@ -82,43 +80,46 @@ def window_fits_into(t, y, lo, hi, t_mid, value, gain, sse):
             s4 += tau2 * tau2
             for j in range(3):
                 d = y[i, j] - y[first, j]
-                b0[j] += d
-                b1[j] += tau * d
-                b2[j] += tau2 * d
+                b[0, j] += d
+                b[1, j] += tau * d
+                b[2, j] += tau2 * d
         s0 = float(stop - first)
         a00, a01, a02 = s2 * s4 - s3 * s3, s2 * s3 - s1 * s4, s1 * s3 - s2 * s2
         a11, a12, a22 = s0 * s4 - s2 * s2, s1 * s2 - s0 * s3, s0 * s2 - s1 * s1
         det = s0 * a00 + s1 * a01 + s2 * a02
         if stop - first < MIN_FIT_FIXES or not det > 0.0:
+            coef[w] = np.nan
             gain[w] = np.nan
-            for j in range(3):
-                value[w, j] = np.nan
-                sse[w, j] = np.nan
+            sse[w] = np.nan
             continue
         fitted += 1
-        gain[w] = a00 / det
+        gain[w, 0], gain[w, 1], gain[w, 2] = a00 / det, a11 / det, a22 / det
         for j in range(3):
-            c0 = (a00 * b0[j] + a01 * b1[j] + a02 * b2[j]) / det
-            c1 = (a01 * b0[j] + a11 * b1[j] + a12 * b2[j]) / det
-            c2 = (a02 * b0[j] + a12 * b1[j] + a22 * b2[j]) / det
+            c0 = (a00 * b[0, j] + a01 * b[1, j] + a02 * b[2, j]) / det
+            c1 = (a01 * b[0, j] + a11 * b[1, j] + a12 * b[2, j]) / det
+            c2 = (a02 * b[0, j] + a12 * b[1, j] + a22 * b[2, j]) / det
             r2 = 0.0
             for i in range(first, stop):
                 tau = t[i] - t_mid[w]
                 r = y[i, j] - y[first, j] - (c0 + tau * c1 + tau * tau * c2)
                 r2 += r * r
-            value[w, j] = c0 + y[first, j]
+            coef[w, 0, j] = c0 + y[first, j]
+            coef[w, 1, j] = c1
+            coef[w, 2, j] = c2
             sse[w, j] = r2
     return fitted
 
 
-def _window_fits(t, y, lo, hi, t_mid):
-    """(value, gain, sse, fixes, fitted) of :func:`window_fits_into` per window."""
-    value = np.empty((lo.size, 3))
-    gain = np.empty(lo.size)
-    sse = np.empty((lo.size, 3))
-    window_fits_into(t, np.ascontiguousarray(y, dtype=float), lo.astype(np.int64),
-                     hi.astype(np.int64), t_mid, value, gain, sse)
-    return value, gain, sse, hi - lo, np.isfinite(gain)
+def window_fits(t: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                t_mid: np.ndarray):
+    """(coef (K, 3, 3), gain (K, 3), sse (K, 3)) of :func:`window_fits_into` per window."""
+    k = np.size(lo)
+    coef, gain, sse = np.empty((k, 3, 3)), np.empty((k, 3)), np.empty((k, 3))
+    window_fits_into(np.ascontiguousarray(t, dtype=float),
+                     np.ascontiguousarray(y, dtype=float), np.asarray(lo, dtype=np.int64),
+                     np.asarray(hi, dtype=np.int64), np.ascontiguousarray(t_mid, dtype=float),
+                     coef, gain, sse)
+    return coef, gain, sse
 
 
 def fix_steps(t: np.ndarray, ned: np.ndarray, window_s: float = STEP_WINDOW_S):
@@ -133,16 +134,18 @@ def fix_steps(t: np.ndarray, ned: np.ndarray, window_s: float = STEP_WINDOW_S):
         return step, step_var, chi_fit
     k = np.arange(1, n)
     t_mid = 0.5 * (t[k - 1] + t[k])
-    left = _window_fits(t, ned, np.searchsorted(t, t_mid - window_s), k, t_mid)
-    right = _window_fits(t, ned, k, np.searchsorted(t, t_mid + window_s), t_mid)
-    ok = left[4] & right[4]
+    lo, hi = np.searchsorted(t, t_mid - window_s), np.searchsorted(t, t_mid + window_s)
+    (c_left, g_left, sse_left), (c_right, g_right, sse_right) = (
+        window_fits(t, ned, lo, k, t_mid), window_fits(t, ned, k, hi, t_mid))
+    ok = np.isfinite(g_left[:, 0]) & np.isfinite(g_right[:, 0])
     if not np.any(ok):
         return step, step_var, chi_fit
-    k = k[ok]
-    var = (left[2][ok] + right[2][ok]) / (left[3][ok] + right[3][ok] - 6)[:, None]
+    dof = (k - lo + hi - k - 6)[ok]
+    var = (sse_left[ok] + sse_right[ok]) / dof[:, None]
     var = np.maximum(var, np.maximum(np.median(var, axis=0), MIN_FIT_SIGMA_M**2))
-    step[k] = right[0][ok] - left[0][ok]
-    step_var[k] = var * (left[1][ok] + right[1][ok])[:, None]
+    k = k[ok]
+    step[k] = c_right[ok, 0] - c_left[ok, 0]
+    step_var[k] = var * (g_left[ok, 0] + g_right[ok, 0])[:, None]
     chi_fit[k] = np.sum(step[k] ** 2 / step_var[k], axis=1)
     return step, step_var, chi_fit
 
