@@ -49,10 +49,14 @@ def test_a_jump_is_found_at_its_own_fixes_with_its_offset(seed):
     assert np.all(np.abs(jump.offset_ned_m - offset) < 4.0 * sigma)
 
 
-def test_jumps_are_found_at_any_rate_and_apart():
-    t, ned, var = _track(5, rate_hz=10.0)
-    first, a = _jumped(t, ned, 20.0, 6.0, np.array([0.0, 15.0, 0.0]))
-    both, b = _jumped(t, first, 70.0, 30.0, np.array([-12.0, 0.0, 3.0]))
+@pytest.mark.parametrize("rate_hz", [1.0, 2.0, 10.0])
+def test_jumps_are_found_at_any_rate_and_apart(rate_hz):
+    """At 1 and 2 Hz the fits' window grows to hold MIN_FIT_FIXES + 1 fix intervals."""
+    t, ned, var = _track(5, rate_hz=rate_hz, duration_s=150.0)
+    assert fix_jumps.step_window(t) == max(2.0, 7.0 / rate_hz)
+    first, a = _jumped(t, ned, 20.0, 15.0, np.array([0.0, 15.0, 0.0]))
+    both, b = _jumped(t, first, 70.0, 30.0, np.array([-20.0, 0.0, 3.0]))
+    assert find_jumps(t, ned, var) == []
     found = find_jumps(t, both, var)
     assert [(j.first, j.stop) for j in found] == [
         (np.flatnonzero(m)[0], np.flatnonzero(m)[-1] + 1) for m in (a, b)]
@@ -61,11 +65,13 @@ def test_jumps_are_found_at_any_rate_and_apart():
 @pytest.mark.parametrize("tau_s", [0.0, 5.0, 60.0])
 def test_no_jump_is_found_on_clean_tracks(tau_s):
     """White or time-correlated noise, gentle or hard turns (6 m/s at 25 m: 1.4 m/s^2;
-    12 m/s at 8 m: 18 m/s^2), 20 flights of two minutes each."""
+    12 m/s at 8 m: 18 m/s^2), at 5 and 1 Hz: 40 flights of two minutes each."""
     for seed in range(10):
         for speed, radius in ((6.0, 25.0), (12.0, 8.0)):
-            t, ned, var = _track(100 + seed, speed=speed, radius=radius, tau_s=tau_s)
-            assert find_jumps(t, ned, var) == [], (seed, speed, tau_s)
+            for rate_hz in (5.0, 1.0):
+                t, ned, var = _track(100 + seed, speed=speed, radius=radius, tau_s=tau_s,
+                                     rate_hz=rate_hz)
+                assert find_jumps(t, ned, var) == [], (seed, speed, tau_s, rate_hz)
 
 
 def test_what_is_not_a_jump_of_the_fixes_is_left_to_the_filters():

@@ -6,7 +6,8 @@ of opposite offsets, with the track smooth on both sides of each.
 
 * **Steps.** At each fix, quadratic fits of the fixes in the STEP_WINDOW_S before it and
   in the STEP_WINDOW_S from it on are evaluated midway between it and the fix before. Their
-  difference is the step there; it counts when its chi-square against the fits' own noise
+  difference is the step there (the window is longer at fix rates below 3.5 Hz, to hold
+  MIN_FIT_FIXES + 1 intervals); it counts when its chi-square against the fits' own noise
   (3 dof) is above the STEP_PROBABILITY quantile, and only the largest within a window
   does. The fits' noise is each pair of windows' residual variance, floored by its median
   over the track, so a window that happens to fit closely proves nothing.
@@ -150,10 +151,17 @@ def fix_steps(t: np.ndarray, ned: np.ndarray, window_s: float = STEP_WINDOW_S):
     return step, step_var, chi_fit
 
 
+def step_window(t: np.ndarray) -> float:
+    """STEP_WINDOW_S, or as long as MIN_FIT_FIXES + 1 fix intervals at a low fix rate."""
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    return max(STEP_WINDOW_S, (MIN_FIT_FIXES + 1) * dt)
+
+
 def find_jumps(t: np.ndarray, ned: np.ndarray, var_ned: np.ndarray,
-               window_s: float = STEP_WINDOW_S) -> list[FixJump]:
+               window_s: float | None = None) -> list[FixJump]:
     """The jumps of a track of fixes (times t increasing, NED positions, reported NED
-    variances), in time order."""
+    variances), in time order; the fits' window is :func:`step_window` unless given."""
+    window_s = step_window(t) if window_s is None else window_s
     step, step_var, chi_fit = fix_steps(t, ned, window_s)
     counted = np.flatnonzero(chi_fit > chi2_ppf(STEP_PROBABILITY, 3))
     # The windows that straddle a step see part of it: the largest within a window counts.
