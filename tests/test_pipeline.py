@@ -100,7 +100,7 @@ def test_a_segment_starting_in_the_air_takes_its_heading_from_the_motion_before_
     result = run_classical(airborne_gap, FilterConfig(), methods=("ekf",))
     second = result.segments[1]
     assert second.forward.alignment.method == "in_motion"
-    assert any("aligned in motion from the start" in w
+    assert any("aligned in motion from 0.0 s instead" in w
                for w in second.forward.alignment.warnings)
     assert _heading_error_deg(airborne_gap, second) < 5.0
     assert assemble_quality(result)["verdict"] == "ok"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from motion import truth_states
 
-from blends.data import scenarios
+from blends.data import faults, scenarios
 from blends.navigation.alignment import AlignmentError
 from blends.navigation.filters import backward_filter, forward_filter
 from blends.navigation.sensors import ImuData, PositionFixes
@@ -76,6 +76,25 @@ def test_scenario_navigates_within_the_fixes_error(name, seed):
         assert (q["noise"]["estimated"]["accel_vrw_m_s_rt_h"]
                 > 3.0 * q["noise"]["configured"]["accel_vrw_m_s_rt_h"])
     assert q["resets"] == []
+
+
+def test_a_jump_in_the_motion_alignment_of_a_log_that_starts_in_the_air():
+    """The log starts in the air and its only rest is the landing, so the heading comes
+    from the in-motion fit at the start. A jump there is withheld, which leaves a gap in
+    the fit's window: the fit is tried again from the first fix after it."""
+    scenario = scenarios.inflight_start(102)
+    flight = faults.gnss_jump(scenario.flight, (16.0, 0.0, 0.0), 8.0, 5.0)
+    fwd = forward_filter(flight.imu, flight.gnss, scenario.config)
+    q = fwd.quality()
+    assert len(q["gnss_jumps"]) == 1
+    assert q["alignment"]["method"] == "in_motion" and q["alignment"]["heading_resolved"]
+    assert any("aligned in motion from 13." in w for w in q["alignment"]["warnings"])
+    rec = fwd.records
+    ekf = _errors(flight, rec.t, boxplus(rec.x_post, rec.dx_post))
+    aligned = rec.t > fwd.alignment.t_aligned
+    assert _rms(ekf[aligned]) < TOLERANCE * scenario.fix_rms_m
+    smoothed = tfs(rec, backward_filter(flight.imu, fwd, scenario.config))
+    assert _rms(_errors(flight, smoothed.t, smoothed.x)) < TOLERANCE * scenario.fix_rms_m
 
 
 def test_permanent_gnss_step_resets_the_filter_from_the_fixes():

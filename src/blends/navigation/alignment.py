@@ -279,15 +279,41 @@ def align(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
     if moving.sigma0[8] > FALLBACK_MAX_HEADING_SIGMA:
         return at_rest
     # A gap in the fixes inside the fit's window may hide the motion (a manoeuvre inside
-    # an outage): the fit then takes the heading from where the vehicle reappears, with a
-    # drift it does not model, and its sigma means nothing.
-    inside = fixes.t[(fixes.t >= moving.window[0]) & (fixes.t <= moving.window[1])]
-    if inside.size < 2 or np.max(np.diff(inside)) > FALLBACK_MAX_FIX_GAP_S:
+    # an outage, fixes withheld as a jump): the fit then takes the heading from where the
+    # vehicle reappears, with a drift it does not model, and its sigma means nothing. The
+    # motion after the gap may still show the heading: the fit is tried again from there.
+    moving = _after_fix_gaps(imu, fixes, config, moving, at_rest.t0)
+    if moving is None:
         return at_rest
     moving.warnings.append(
         f"no horizontal motion after the rest at {at_rest.t0 - imu.t[0]:.1f} s to find the "
-        "heading: aligned in motion from the start of the log instead")
+        f"heading: aligned in motion from {moving.t0 - imu.t[0]:.1f} s instead")
     return moving
+
+
+def _after_fix_gaps(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
+                    moving: Alignment, t_rest: float) -> Alignment | None:
+    """``moving`` when its window holds no gap of more than FALLBACK_MAX_FIX_GAP_S between
+    fixes; else the in-motion alignment from the first fix after the window's last such
+    gap, when it starts before the rest at ``t_rest``, has no such gap itself and resolves
+    the heading to FALLBACK_MAX_HEADING_SIGMA; else None."""
+    for _ in range(2):
+        inside = fixes.t[(fixes.t >= moving.window[0]) & (fixes.t <= moving.window[1])]
+        if inside.size < 2:
+            return None
+        gaps = np.flatnonzero(np.diff(inside) > FALLBACK_MAX_FIX_GAP_S)
+        if not gaps.size:
+            return moving
+        t_after = float(inside[gaps[-1] + 1])
+        if t_after >= t_rest or moving.t0 >= t_after:
+            return None
+        try:
+            moving = align_in_motion(imu, fixes, config, t_start=t_after)
+        except AlignmentError:
+            return None
+        if moving.sigma0[8] > FALLBACK_MAX_HEADING_SIGMA:
+            return None
+    return None
 
 
 def _align_at_rest(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
