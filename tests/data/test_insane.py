@@ -109,11 +109,13 @@ def test_fixture_is_what_the_script_generates(tmp_path):
     assert ours == committed
     for rel in ours:
         new, old = (tmp_path / rel).read_bytes(), (INSANE_FIXTURE / rel).read_bytes()
-        if rel.suffix == ".csv":  # numbers, tolerant of last-ulp libm differences
+        if rel.suffix == ".csv":
+            # Numbers, tolerant of the rounding of libm and BLAS, which differs by CPU:
+            # the receiver's errors differed by up to 6e-9 m and m/s on an AMD EPYC.
             n_new, d_new = read_csv(tmp_path / rel)
             n_old, d_old = read_csv(INSANE_FIXTURE / rel)
             assert n_new == n_old
-            np.testing.assert_allclose(d_new, d_old, rtol=1e-13, atol=1e-12, err_msg=str(rel))
+            np.testing.assert_allclose(d_new, d_old, rtol=1e-13, atol=1e-7, err_msg=str(rel))
         else:
             assert new == old, rel
     assert sum(p.stat().st_size for p in INSANE_FIXTURE.rglob("*") if p.is_file()) < 500_000

@@ -66,11 +66,16 @@ def test_compiled_kernel_equals_numpy_twin(tmp_path, gnss_error_state):
     subprocess.run([sys.executable, str(here / "twin_scenario.py"), str(out), gnss_error_state],
                    check=True, env=env, cwd=here, timeout=600)
     plain = np.load(out)
-    # Rounding differs (fused multiply-adds, summation order); the backward filter's
-    # diffuse start amplifies it to about 1e-8 in its early epochs.
+    # Rounding differs (fused multiply-adds, summation order, by CPU). The backward
+    # filter's diffuse start amplifies it where a state is unknown (a heading sigma of
+    # 70 rad; 3e-7 rad apart on one AMD EPYC): its error state and covariance are compared
+    # in units of their own sigma.
+    sigma = np.sqrt(np.einsum("nii->ni", plain["b_P_prior"]))
+    scaled = {"b_dx_prior": sigma, "b_P_prior": sigma[:, :, None] * sigma[:, None, :]}
     for key, value in compiled.items():
-        np.testing.assert_allclose(value, plain[key], rtol=1e-7, atol=1e-7, equal_nan=True,
-                                   err_msg=key)
+        scale = scaled.get(key, 1.0)
+        np.testing.assert_allclose(value / scale, plain[key] / scale, rtol=1e-7, atol=1e-7,
+                                   equal_nan=True, err_msg=key)
 
 
 @pytest.mark.slow
