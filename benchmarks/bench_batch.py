@@ -3,6 +3,7 @@
 
     python benchmarks/bench_batch.py                          # 20 flights of 120 s
     python benchmarks/bench_batch.py --flights 40 --duration 300 --data runs/bench_batch
+    python benchmarks/bench_batch.py --repeats 5
 
 The campaign is ``--flights`` simulator ``consistent_flight`` runs ("mixed" motion,
 200 Hz IMU, 5 Hz GNSS, truth) of ``--duration`` seconds each, written as INSANE folders
@@ -11,6 +12,10 @@ into a fresh output folder with :func:`blends.batch.run_batch` (EKF, TFS, RTSS, 
 CSVs; no resume hits) and is timed end to end, worker start-up and kernel warm-up
 included; the Dask cluster's own start-up is timed apart (a cluster is started once and
 serves many batches). Numba threads, BLAS and OpenMP are held to one thread per worker.
+Each configuration runs ``--repeats`` times, the pool's two alternated (a drift of the
+machine's speed then hits both alike); the figures are medians, with the fastest run in
+brackets: a batch of 20 short flights takes seconds, and single runs of it swung
+between 80 % and 97 % efficiency on one quiet machine.
 
 Figures: wall time, flights per hour per core, flight-hours processed per hour, and the
 parallel efficiency T(1 worker) / (2 x T(2 workers)). The machine's load average is
@@ -66,12 +71,17 @@ def timed_batch(data: Path, out: Path, **kwargs) -> tuple[float, list[dict]]:
     return wall, result.rows
 
 
+def _median(values: list[float]) -> float:
+    return sorted(values)[len(values) // 2]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--flights", type=int, default=20)
     p.add_argument("--duration", type=float, default=120.0, help="seconds per flight")
     p.add_argument("--data", type=Path, default=None, help="campaign folder (reused)")
     p.add_argument("--no-dask", action="store_true")
+    p.add_argument("--repeats", type=int, default=3, help="runs per configuration")
     args = p.parse_args()
     data = args.data or Path(tempfile.mkdtemp(prefix="bench_batch_"))
     campaign = data / "campaign"
@@ -81,17 +91,25 @@ def main() -> None:
           f"{os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} (1, 5 min)", flush=True)
     results = {}
 
-    def report(label: str, wall: float, workers: int, rows: list[dict]) -> None:
-        per_flight = sorted(r["wall_s"] for r in rows)
-        results[label] = {"wall_s": wall, "workers": workers,
-                          "median_flight_s": per_flight[len(per_flight) // 2]}
-        print(f"{label:>22}: {wall:7.1f} s  {args.flights / wall * 3600 / workers:7.0f} "
-              f"flights/h/core  {flight_s / wall:6.1f} flight-hours/h  (median flight "
-              f"{per_flight[len(per_flight) // 2]:.2f} s in its worker)", flush=True)
+    def report(label: str, walls: list[float], workers: int, rows: list[dict]) -> None:
+        wall = _median(walls)
+        flight = _median([r["wall_s"] for r in rows])
+        results[label] = {"wall_s": wall, "walls_s": walls, "workers": workers,
+                          "median_flight_s": flight}
+        print(f"{label:>22}: {wall:7.1f} s [{min(walls):.1f}]  "
+              f"{args.flights / wall * 3600 / workers:7.0f} flights/h/core  "
+              f"{flight_s / wall:6.1f} flight-hours/h  (median flight {flight:.2f} s in its "
+              "worker)", flush=True)
 
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    rows: dict[int, list[dict]] = {}
+    for _ in range(args.repeats):
+        for jobs in (1, 2):
+            wall, rows[jobs] = timed_batch(campaign, data / f"out_pool{jobs}", jobs=jobs)
+            walls[jobs].append(wall)
     for jobs in (1, 2):
-        wall, rows = timed_batch(campaign, data / f"out_pool{jobs}", jobs=jobs)
-        report(f"process pool, {jobs} worker{'s' if jobs > 1 else ''}", wall, jobs, rows)
+        report(f"process pool, {jobs} worker{'s' if jobs > 1 else ''}", walls[jobs], jobs,
+               rows[jobs])
     t1, t2 = results["process pool, 1 worker"]["wall_s"], results["process pool, 2 workers"][
         "wall_s"]
     efficiency = t1 / (2 * t2)
@@ -103,9 +121,12 @@ def main() -> None:
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                           dashboard_address=None) as cluster:
             print(f"Dask LocalCluster start-up: {time.perf_counter() - start:.1f} s")
-            wall, rows = timed_batch(campaign, data / "out_dask", scheduler=cluster)
-        report("Dask LocalCluster, 2", wall, 2, rows)
-        ratio = wall / t2
+            dask_walls = []
+            for _ in range(args.repeats):
+                wall, dask_rows = timed_batch(campaign, data / "out_dask", scheduler=cluster)
+                dask_walls.append(wall)
+        report("Dask LocalCluster, 2", dask_walls, 2, dask_rows)
+        ratio = _median(dask_walls) / t2
         print(f"Dask cluster / process pool (2 workers): {ratio:.2f} "
               f"({100 * (ratio - 1):+.0f} %, target within 15 %)")
         results["dask_over_pool"] = ratio
