@@ -1,16 +1,19 @@
 """Faults of real logs, and sensors unlike the simulator's, through ``blends filter``.
 
-    python benchmarks/fault_table.py [--seeds 3] [--faults "imu drop 5 s,..."]
+    python benchmarks/fault_table.py [--seeds 3] [--faults "imu drop 5 s,..."] [--duration 60]
 
 Per fault and seed: the exit code, the 3-D RMS error of the EKF and of the TFS over the
 whole trajectory written against the truth, as a ratio to the 3-D RMS error of the
 unfaulted fixes in the same span (pass: at most 1.25 with exit 0; a refusal is exit 2
 or 3), the same errors in metres once the unfaulted fixes' mean error over the span is
 taken off (a flight's fixes share a slowly varying offset that every method inherits
-and that dominates the ratios; what remains is the navigation's own error), the resets
-and the verdict's first reason. The flights are the simulator's 60 s
-figure-8 with its default sensors (the faults of tests/test_cli_scenarios.py and
-:mod:`blends.data.faults`), or, for the sensor kinds, with one simulator setting changed
+and that dominates the ratios; what remains is the navigation's own error), the resets,
+the forward/backward separation (the largest fraction of epochs, over the three axes,
+where the two filters' positions differ by more than 3 sigma; about 0.3 % for consistent
+filters) and the verdict's first reason. The flights are the simulator's figure-8 of
+``--duration`` seconds (default 60) with its default sensors (the faults of
+tests/test_cli_scenarios.py and :mod:`blends.data.faults`), or, for the sensor kinds, with
+one simulator setting changed
 (IMU and GNSS rates, IMU noise, turn-on biases, speed, latency, receiver noise).
 Prints a Markdown table.
 ``--adaptive-gnss-noise`` runs with ``filter.adaptive_gnss_noise`` on.
@@ -52,6 +55,11 @@ FAULTS = {
     "IMU time in us": lambda f: faults.imu_time_units(f, "us"),
     "GNSS clock +1000 s": lambda f: faults.gnss_clock_offset(f, 1000.0),
     "GNSS clock +3 s": lambda f: faults.gnss_clock_offset(f, 3.0),
+    "GNSS clock +1 s": lambda f: faults.gnss_clock_offset(f, 1.0),
+    "GNSS clock -1 s": lambda f: faults.gnss_clock_offset(f, -1.0),
+    # GPS time against UTC: the leap seconds since 1980.
+    "GNSS clock +18 s": lambda f: faults.gnss_clock_offset(f, 18.0),
+    "GNSS clock -18 s": lambda f: faults.gnss_clock_offset(f, -18.0),
     # The way real sensors and logs differ from the simulator's defaults.
     "starts in flight + gyro bias 2900 deg/h + vibration 2 m/s^2": lambda f, rng: (
         faults.white_vibration(faults.gyro_bias(faults.cut_start(
@@ -111,8 +119,19 @@ def _faulty(name: str, flight, seed: int):
     return fault(flight)
 
 
-def run(name: str, seed: int, scratch: Path, config_args: tuple[str, ...] = ()) -> dict:
-    flight = simulate_flight(FlightPlan("sc", seed, 60.0, ("figure8",)), KINDS.get(name), seed)
+def _separation(summary: dict) -> float:
+    """The largest fraction of epochs outside 3 sigma over the axes (NaN without one)."""
+    sep = summary["quality"].get("separation") or {}
+    fractions = [sep[a]["fraction_outside"] for a in "ned"
+                 if a in sep and sep[a]["fraction_outside"] is not None]
+    return max(fractions) if fractions else float("nan")
+
+
+def run(name: str, seed: int, scratch: Path, config_args: tuple[str, ...] = (),
+        duration_s: float = 60.0) -> dict:
+    zone = (seed - 1) % 3 + 1  # the simulator's three zones, in turn
+    flight = simulate_flight(FlightPlan("sc", zone, duration_s, ("figure8",)), KINDS.get(name),
+                             seed)
     run_dir, out = scratch / f"{seed}-run", scratch / f"{seed}-out"
     write_insane(dataclasses.replace(_faulty(name, flight, seed), truth=None, rtk=None),
                  run_dir)
@@ -120,8 +139,10 @@ def run(name: str, seed: int, scratch: Path, config_args: tuple[str, ...] = ()) 
                                    "--methods", "ekf,tfs", *config_args])
     row = {"exit": res.exit_code}
     if (out / "summary.json").exists():
-        q = json.loads((out / "summary.json").read_text())["quality"]
+        summary = json.loads((out / "summary.json").read_text())
+        q = summary["quality"]
         row.update(ekf=error_ratio(flight, out), tfs=error_ratio(flight, out, "tfs"),
+                   separation=_separation(summary),
                    ekf_m=own_error_m(flight, out, "ekf"), tfs_m=own_error_m(flight, out, "tfs"),
                    resets=len(q["resets"]),
                    reason="" if q["verdict"] == "ok" else q["verdict"][0])
@@ -134,13 +155,14 @@ def run(name: str, seed: int, scratch: Path, config_args: tuple[str, ...] = ()) 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=60.0, help="flight length [s]")
     parser.add_argument("--faults", default=",".join([*FAULTS, *KINDS]))
     parser.add_argument("--adaptive-gnss-noise", action="store_true",
                         help="filter.adaptive_gnss_noise on")
     args = parser.parse_args()
     print("| fault | seed | exit | EKF / fixes RMS | TFS / fixes RMS | EKF, offset off [m] | "
-          "TFS, offset off [m] | resets | reason |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "TFS, offset off [m] | resets | separation | reason |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         config_args = ()
         if args.adaptive_gnss_noise:
@@ -150,9 +172,10 @@ def main() -> None:
         for name in args.faults.split(","):
             for seed in range(1, args.seeds + 1):
                 r = run(name, seed, Path(tmp) / f"{len(name)}-{hash(name) & 0xffff}",
-                        config_args)
+                        config_args, args.duration)
                 fig = (f"{r['ekf']:.2f} | {r['tfs']:.2f} | {r['ekf_m']:.2f} | {r['tfs_m']:.2f} | "
-                       f"{r['resets']}" if "ekf" in r else "- | - | - | - | -")
+                       f"{r['resets']} | {100 * r['separation']:.1f} %" if "ekf" in r
+                       else "- | - | - | - | - | -")
                 print(f"| {name} | {seed} | {r['exit']} | {fig} | {r['reason'][:90]} |",
                       flush=True)
 

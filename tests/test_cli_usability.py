@@ -52,7 +52,7 @@ def test_filter_logs_its_stages_and_the_in_outage_figures(tmp_path):
     assert "Inside the outages" in res.output and "outage end [m]" in res.output
     assert "forward/backward separation outside ±3σ: N" in res.output
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert 0.0 <= summary["separation"]["e"]["fraction_outside"] <= 1.0
+    assert 0.0 <= summary["quality"]["separation"]["e"]["fraction_outside"] <= 1.0
     assert summary["timings_s"]["warm_up_s"] > 0 and "charged to no method" in res.output
 
 

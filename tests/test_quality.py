@@ -89,3 +89,49 @@ def test_the_track_finding_of_a_large_turn_on_bias_goes_once_the_filter_estimate
     q = assemble_quality(run_classical(f, FilterConfig(), methods=("ekf",)), findings)
     assert q["verdict"] == "ok", q["verdict"]
     assert any("agrees with the IMU once the estimated biases" in w for w in q["warnings"])
+
+
+def test_a_gnss_clock_offset_the_innovations_hide_fails_on_the_two_filters_separation():
+    """GPS time against UTC (18 s) on a gentle 60 s flight: the input check and the
+    innovations pass it, the trajectory is about 3x worse than the fixes, and only the
+    forward and backward filters, each consistent with its own past, disagree."""
+    from blends.data import faults
+    from blends.data.plausibility import check_flight
+    from blends.data.simulator import FlightPlan, simulate_flight
+    from blends.evaluation.metrics import position_ned
+
+    clean = simulate_flight(FlightPlan("sc", 1, 60.0, ("figure8",)), None, 3)
+    good = assemble_quality(run_classical(clean, FilterConfig(), methods=("ekf", "tfs")))
+    assert good["verdict"] == "ok", good["verdict"]
+    assert max(good["separation"][a]["fraction_outside"] for a in "ned") < 0.01
+    late = faults.gnss_clock_offset(clean, 18.0)
+    findings = check_flight(late)
+    assert findings == []
+    result = run_classical(late, FilterConfig(), methods=("ekf", "tfs"))
+    tfs = result.trajectories["tfs"]
+    p_true = np.column_stack([np.interp(tfs.t, clean.truth.t, clean.truth.p_ned[:, j])
+                              for j in range(3)])
+    error = np.sqrt(np.mean(np.sum((position_ned(tfs.x, clean.ref) - p_true) ** 2, axis=1)))
+    assert error > 2.0 * faults.fixes_rms(clean, float(tfs.t[0]))  # a wrong answer
+    q = assemble_quality(result, findings)
+    assert q["verdict"] != "ok"
+    assert not any("windows" in r for r in q["verdict"])  # the innovations pass it
+    (reason,) = [r for r in q["verdict"] if "forward and backward filters disagree" in r]
+    assert "clock offset" in reason and "where consistent filters give 0.3 %" in reason
+    # The EKF alone has no backward filter to compare with: no separation, no reason.
+    ekf_only = assemble_quality(run_classical(late, FilterConfig(), methods=("ekf",)))
+    assert ekf_only["separation"] is None
+
+
+def test_the_separation_reason_names_the_worst_axis_and_needs_enough_epochs():
+    from blends.quality import SEPARATION_MAX_FRACTION, SEPARATION_MIN_EPOCHS, _separation_reason
+
+    def summary(fractions, n=SEPARATION_MIN_EPOCHS):
+        return {a: {"n_epochs": n, "fraction_outside": f}
+                for a, f in zip("ned", fractions, strict=True)}
+
+    assert _separation_reason(summary((0.0, SEPARATION_MAX_FRACTION, 0.05))) is None
+    reason = _separation_reason(summary((0.12, 0.31, 0.0)))
+    assert "their E positions differ by more than 3 sigma at 31 % of the epochs" in reason
+    assert _separation_reason(summary((0.5, 0.5, 0.5), n=SEPARATION_MIN_EPOCHS - 1)) is None
+    assert _separation_reason(summary((None, None, None), n=0)) is None

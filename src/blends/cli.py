@@ -184,7 +184,7 @@ def _report_job(console, job, force):
         _print_table({"flights": {job.flight.name: job.metrics}})
         if job.metrics.get("outages"):
             _print_outage_table({"flights": {job.flight.name: job.metrics}})
-    sep = job.summary.get("separation")
+    sep = job.summary["quality"]["separation"]
     if sep:
         console.print("forward/backward separation outside ±3σ: " + ", ".join(
             f"{a.upper()} {100 * sep[a]['fraction_outside']:.1f} %" for a in "ned"

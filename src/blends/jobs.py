@@ -16,7 +16,6 @@ from pathlib import Path
 from blends.config import Config, to_dict
 from blends.data.flight import Flight
 from blends.data.plausibility import Finding, require_plausible
-from blends.evaluation.separation import forward_backward_separation, separation_summary
 from blends.evaluation.trajectory_io import atomic_open, write_trajectory_csvs
 from blends.navigation import gnss_error
 from blends.navigation.records import Trajectory
@@ -105,9 +104,6 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
         if flight.truth is not None:
             metrics = evaluate_methods(flight, trajectories, list(outages), timings=timings)
         summary = flight_summary(flight, classical, timings, config, metrics, findings)
-        if classical.backward is not None:  # the truth-free check of the two filters
-            summary["separation"] = separation_summary(forward_backward_separation(
-                classical.forward.records, classical.backward, flight.ref))
         staged = write_trajectory_csvs(stage, trajectories, flight.ref,
                                        flight.imu.t if imu_rate else None)
         with atomic_open(stage / "summary.json", "w") as fh:

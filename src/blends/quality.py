@@ -15,6 +15,13 @@ innovations follow its own covariance (DESIGN.md, "Verdict"):
   NIS_MAX_FAR_FRACTION of such windows fails the verdict;
 * a divergence the filter did not resolve, a heading left unknown on a vehicle that
   moves horizontally, and every non-fatal plausibility finding;
+* the forward/backward separation (:mod:`blends.evaluation.separation`): the two filters
+  are independent estimates of each epoch, and a consistent pair differs by more than
+  3 sigma at 0.27 % of the epochs; more than SEPARATION_MAX_FRACTION on an axis fails the
+  verdict. No ground truth is needed, and the innovations need not show it: a GNSS clock
+  offset, steps in the fixes or a receiver that reports too small errors all leave the
+  innovations within their band (the filter takes the IMU's disagreement for biases and
+  attitude), and the two filters then explain the same stretch apart;
 * a heading never resolved (no motion to align it with, or a bank with no clear winner)
   on which the solution depends: somewhere (an outage, typically) one radian of heading
   error moves the position, by the filter's own covariance, farther than the distance
@@ -29,6 +36,7 @@ import numpy as np
 
 from blends.chisquare import chi2_ppf, chi2_sf
 from blends.data.plausibility import Finding, recheck_track
+from blends.evaluation.separation import forward_backward_separation, separation_summary
 from blends.navigation.filters import normalized_innovations
 from blends.navigation.records import FilterRecords
 from blends.pipeline import ClassicalResult
@@ -40,6 +48,13 @@ NIS_MAX_FAR_FRACTION = 0.1
 NIS_MIN_FIXES_PER_WINDOW = 3
 REJECTION_SIGMA_FACTOR = 2.0
 MIN_FIXES_FOR_VERDICT = 20  # fewer fixes after alignment: no rejection-rate verdict
+# 37 times a consistent pair's 0.27 %. Clean flights and the simulator's sensor kinds stay
+# at 0-6.4 % (a receiver noisier than it reports, a fast flight with an unmodelled 0.5 s
+# latency); GNSS clock offsets of 1 s and 18 s that navigated 1.6-8.8x worse than the
+# fixes with the verdict "ok" gave 14-53 % (docs/DESIGN.md, "Verdict").
+SEPARATION_N_SIGMA = 3.0
+SEPARATION_MAX_FRACTION = 0.10
+SEPARATION_MIN_EPOCHS = 50
 
 
 def rejection_limit(gating_probability: float) -> float:
@@ -201,6 +216,14 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
             f"the innovations are far larger than the filter's covariance allows in "
             f"{100 * nis['fraction_windows_far_above']:.0f} % of the {NIS_WINDOW_S:g} s "
             f"windows (mean NIS {nis['mean']:.1f}, expected 3)")
+    separation = None
+    if classical.backward is not None:
+        separation = separation_summary(forward_backward_separation(
+            classical.forward.records, classical.backward, classical.flight.ref),
+            SEPARATION_N_SIGMA)
+        reason = _separation_reason(separation)
+        if reason:
+            reasons.append(reason)
     return {
         "alignment": None if first is None else first["alignment"],
         "noise": None if first is None else first["noise"],
@@ -209,9 +232,24 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
         "resets": resets,
         "segments": segments,
         "nis": nis,
+        "separation": separation,
         "warnings": warnings,
         "verdict": reasons or "ok",
     }
+
+
+def _separation_reason(separation: dict) -> str | None:
+    axes = [(separation[a]["fraction_outside"], a) for a in "ned"
+            if (separation[a]["n_epochs"] or 0) >= SEPARATION_MIN_EPOCHS]
+    if not axes or max(axes)[0] <= SEPARATION_MAX_FRACTION:
+        return None
+    fraction, axis = max(axes)
+    return (f"the forward and backward filters disagree: their {'NED'['ned'.index(axis)]} "
+            f"positions differ by more than {SEPARATION_N_SIGMA:g} sigma at "
+            f"{100 * fraction:.0f} % of the epochs, where consistent filters give 0.3 %; the "
+            "fixes and the IMU do not fit the filters' model of them (a clock offset or "
+            "latency between the GNSS and the IMU, steps in the fixes, or fixes whose errors "
+            "are larger than reported)")
 
 
 def verdict_ok(quality: dict) -> bool:
