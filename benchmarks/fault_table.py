@@ -8,13 +8,13 @@ unfaulted fixes in the same span (pass: at most 1.25 with exit 0; a refusal is e
 or 3), the same errors in metres once the unfaulted fixes' mean error over the span is
 taken off (a flight's fixes share a slowly varying offset that every method inherits
 and that dominates the ratios; what remains is the navigation's own error), the resets,
-the forward/backward separation (the largest fraction of epochs, over the three axes,
-where the two filters' positions differ by more than 3 sigma; about 0.3 % for consistent
-filters) and the verdict's first reason. The flights are the simulator's figure-8 of
-``--duration`` seconds (default 60) with its default sensors (the faults of
-tests/test_cli_scenarios.py and :mod:`blends.data.faults`), or, for the sensor kinds, with
-one simulator setting changed
-(IMU and GNSS rates, IMU noise, turn-on biases, speed, latency, receiver noise).
+the forward/backward separation (the largest fraction of the epochs with a fix, over the
+three axes, where the two filters' positions differ by more than 3 sigma; about 0.3 % for
+consistent filters) and the verdict's first reason. The flights are the simulator's
+figure-8 of ``--duration`` seconds (default 60) with its default sensors (the faults of
+tests/test_cli_scenarios.py and :mod:`blends.data.faults`), or, for the sensor kinds,
+with one simulator setting changed (IMU and GNSS rates, IMU noise, turn-on biases,
+speed, latency, receiver noise).
 Prints a Markdown table.
 ``--adaptive-gnss-noise`` runs with ``filter.adaptive_gnss_noise`` on.
 """

@@ -123,6 +123,27 @@ def test_a_gnss_clock_offset_the_innovations_hide_fails_on_the_two_filters_separ
     assert ekf_only["separation"] is None
 
 
+def test_an_outage_leaves_the_separation_verdict_alone():
+    """Inside a 60 s outage both filters coast, and their separation tests the inertial
+    error model (39 % of the epochs beyond 3 sigma on this flight, whose heading the
+    outage leaves unresolved, a reason of its own): the verdict counts the epochs with a
+    fix only."""
+    from blends.data.simulator import FlightPlan, simulate_flight
+    from blends.evaluation.separation import forward_backward_separation, separation_summary
+
+    f = simulate_flight(FlightPlan("sc", 2, 120.0, ("figure8",)), None, 4)
+    result = run_classical(f, FilterConfig(), [(f.t0 + 30.0, f.t0 + 90.0)],
+                           methods=("ekf", "tfs"))
+    every = separation_summary(forward_backward_separation(result.forward.records,
+                                                           result.backward, f.ref))
+    assert max(every[a]["fraction_outside"] for a in "ned") > 0.2
+    q = assemble_quality(result)
+    assert q["verdict"] != "ok" and "heading was never resolved" in q["verdict"][0]
+    assert not any("filters disagree" in r for r in q["verdict"]), q["verdict"]
+    assert max(q["separation"][a]["fraction_outside"] for a in "ned") < 0.1
+    assert q["separation"]["e"]["n_epochs"] < 0.6 * every["e"]["n_epochs"]
+
+
 def test_the_separation_reason_names_the_worst_axis_and_needs_enough_epochs():
     from blends.quality import SEPARATION_MAX_FRACTION, SEPARATION_MIN_EPOCHS, _separation_reason
 

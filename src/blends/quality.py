@@ -15,13 +15,14 @@ innovations follow its own covariance (DESIGN.md, "Verdict"):
   NIS_MAX_FAR_FRACTION of such windows fails the verdict;
 * a divergence the filter did not resolve, a heading left unknown on a vehicle that
   moves horizontally, and every non-fatal plausibility finding;
-* the forward/backward separation (:mod:`blends.evaluation.separation`): the two filters
-  are independent estimates of each epoch, and a consistent pair differs by more than
-  3 sigma at 0.27 % of the epochs; more than SEPARATION_MAX_FRACTION on an axis fails the
-  verdict. No ground truth is needed, and the innovations need not show it: a GNSS clock
-  offset, steps in the fixes or a receiver that reports too small errors all leave the
-  innovations within their band (the filter takes the IMU's disagreement for biases and
-  attitude), and the two filters then explain the same stretch apart;
+* the forward/backward separation (:mod:`blends.evaluation.separation`) at the epochs
+  with a fix: the two filters are independent estimates of each epoch, and a consistent
+  pair differs by more than 3 sigma at 0.27 % of the epochs; more than
+  SEPARATION_MAX_FRACTION on an axis fails the verdict. No ground truth is needed, and
+  the innovations need not show it: a GNSS clock offset, steps in the fixes or a
+  receiver that reports too small errors all leave the innovations within their band
+  (the filter takes the IMU's disagreement for biases and attitude), and the two filters
+  then explain the same stretch apart;
 * a heading never resolved (no motion to align it with, or a bank with no clear winner)
   on which the solution depends: somewhere (an outage, typically) one radian of heading
   error moves the position, by the filter's own covariance, farther than the distance
@@ -37,7 +38,7 @@ import numpy as np
 from blends.chisquare import chi2_ppf, chi2_sf
 from blends.data.plausibility import Finding, recheck_track
 from blends.evaluation.separation import forward_backward_separation, separation_summary
-from blends.navigation.filters import normalized_innovations
+from blends.navigation.filters import normalized_innovations, offered_fixes
 from blends.navigation.records import FilterRecords
 from blends.pipeline import ClassicalResult
 
@@ -218,9 +219,12 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
             f"windows (mean NIS {nis['mean']:.1f}, expected 3)")
     separation = None
     if classical.backward is not None:
+        # Epochs with a fix: inside an outage both filters coast, and there the separation
+        # tests the inertial error model's covariance (the NEES's question), not the data.
+        records = classical.forward.records
         separation = separation_summary(forward_backward_separation(
-            classical.forward.records, classical.backward, classical.flight.ref),
-            SEPARATION_N_SIGMA)
+            records, classical.backward, classical.flight.ref), SEPARATION_N_SIGMA,
+            offered_fixes(records))
         reason = _separation_reason(separation)
         if reason:
             reasons.append(reason)

@@ -48,14 +48,18 @@ def forward_backward_separation(forward: FilterRecords, backward: FilterRecords,
     return Separation(forward.t.copy(), p_f - p_b, np.sqrt(np.clip(var, 0.0, None)))
 
 
-def separation_summary(separation: Separation, n_sigma: float = 3.0) -> dict:
+def separation_summary(separation: Separation, n_sigma: float = 3.0,
+                       where: np.ndarray | None = None) -> dict:
     """JSON-ready figures per axis: epochs, the fraction outside n_sigma, the largest
-    normalized separation and the RMS separation."""
+    normalized separation and the RMS separation; over the epochs ``where`` is true (all
+    by default)."""
     out = {"n_sigma": n_sigma}
     outside = separation.outside(n_sigma)
     for c, axis in enumerate("ned"):
         d, s = separation.diff_ned[:, c], separation.sigma_ned[:, c]
         ok = np.isfinite(d) & np.isfinite(s) & (s > 0)
+        if where is not None:
+            ok &= where
         n = int(np.count_nonzero(ok))
         out[axis] = {
             "n_epochs": n,

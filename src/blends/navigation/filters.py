@@ -281,10 +281,15 @@ def heading_sensitivity(records: FilterRecords, min_sigma: float) -> tuple[float
     return float(per_rad[worst]), float(records.t[loose[worst]])
 
 
+def offered_fixes(records: FilterRecords) -> np.ndarray:
+    """(K,) the epochs whose fix was offered to the filter (accepted or rejected)."""
+    return records.has_fix & np.isfinite(records.innovation).all(axis=1)
+
+
 def normalized_innovations(records: FilterRecords) -> np.ndarray:
     """NIS of every offered fix (accepted or rejected), NaN elsewhere."""
     nis = np.full(len(records), np.nan)
-    used = records.has_fix & np.isfinite(records.innovation).all(axis=1)
+    used = offered_fixes(records)
     nu, S = records.innovation[used], records.S[used]
     nis[used] = np.einsum("ki,ki->k", nu, np.linalg.solve(S, nu[..., None])[..., 0])
     return nis
