@@ -4,7 +4,10 @@ A reader of the output folder sees the previous complete set or the new complete
 never a mix, and an interrupted run (an exception, SIGINT, SIGTERM) leaves no temporary
 files: the staging folder is removed on the way out, and the swap itself runs with
 SIGINT and SIGTERM held back. :func:`raise_on_sigterm` turns SIGTERM into an exception
-so that this cleanup runs (Python's default for SIGTERM is to die on the spot).
+so that this cleanup runs (Python's default for SIGTERM is to die on the spot). A run
+killed outright (SIGKILL, power loss) cannot clean up: its staging folder names the host
+and process, and the next set written to the same folder removes it once that process is
+gone.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import contextlib
 import os
 import shutil
 import signal
+import socket
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -76,12 +80,42 @@ def _signals_held():
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+def _host() -> str:
+    return socket.gethostname().replace(".", "_")
+
+
+def _process_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # another user's process
+        return False
+    return False
+
+
+def remove_stale_stages(out: Path) -> list[Path]:
+    """Remove the staging folders of ``out`` that runs on this host left when they were
+    killed outright (their process is gone); returns them. A folder of a live process, of
+    another host (a shared file system) or without a process in its name is left."""
+    removed = []
+    for stage in out.parent.glob(f".{out.name}.*.tmp"):
+        parts = stage.name[len(out.name) + 2:].split(".")
+        if (len(parts) == 4 and parts[0] == _host() and parts[1].isdigit()
+                and _process_gone(int(parts[1]))):
+            shutil.rmtree(stage, ignore_errors=True)
+            removed.append(stage)
+    return removed
+
+
 @contextlib.contextmanager
 def output_set(out_dir: str | os.PathLike) -> Iterator[Path]:
     """Yield a staging folder beside ``out_dir``; on success it replaces ``out_dir``."""
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    remove_stale_stages(out)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.{_host()}.{os.getpid()}.",
+                                  suffix=".tmp", dir=out.parent))
     try:
         yield stage
         os.chmod(stage, 0o777 & ~_UMASK)  # mkdtemp makes 0700
