@@ -156,3 +156,38 @@ def test_the_separation_reason_names_the_worst_axis_and_needs_enough_epochs():
     assert "their E positions differ by more than 3 sigma at 31 % of the epochs" in reason
     assert _separation_reason(summary((0.5, 0.5, 0.5), n=SEPARATION_MIN_EPOCHS - 1)) is None
     assert _separation_reason(summary((None, None, None), n=0)) is None
+
+
+def test_a_scan_of_clock_offsets_names_the_one_at_which_the_filters_agree(monkeypatch):
+    """A 180 s flight whose GNSS stamps are 1 s late: the separation fails the verdict,
+    and the filters run again on shifted fixes agree at +1.0 s, which the reason names
+    with the latency to set. GNSS altitude steps, which no shift explains, get no offset.
+    (The scan is narrowed to +-4 s here for speed.)"""
+    from blends import quality
+    from blends.data import faults
+    from blends.data.simulator import FlightPlan, simulate_flight
+    from blends.quality import clock_offset_advice, explain_separation
+
+    monkeypatch.setattr(quality, "CLOCK_SCAN_S", 4.0)
+    clean = simulate_flight(FlightPlan("sc", 1, 180.0, ("figure8",)), None, 1)
+    config = FilterConfig()
+    late = run_classical(faults.gnss_clock_offset(clean, 1.0), config, methods=("tfs",))
+    q = assemble_quality(late)
+    explain_separation(q, late, config)
+    scan = q["gnss_clock_scan"]
+    assert scan["offset_s"] == 1.0 and scan["fraction_outside"] < 0.01
+    assert scan["fraction_outside_as_stamped"] > 0.2
+    (reason,) = [r for r in q["verdict"] if "filters disagree" in r]
+    assert reason.endswith("if the GNSS clock is off, set filter.gnss_latency_s to 1.11")
+    assert "stamps are taken as +1.0 s late" in reason
+    other = simulate_flight(FlightPlan("sc", 3, 180.0, ("figure8",)), None, 3)
+    stepped = run_classical(faults.gnss_altitude_steps(other, ((20.0, 6.0), (40.0, -9.0))),
+                            config, methods=("tfs",))
+    q = assemble_quality(stepped)
+    assert any("filters disagree" in r for r in q["verdict"])
+    explain_separation(q, stepped, config)
+    assert q["gnss_clock_scan"] is None
+    # Stamps early by more than the configured latency: no latency can express it.
+    early = {"offset_s": -1.0, "fraction_outside": 0.0, "fraction_outside_as_stamped": 0.5}
+    assert clock_offset_advice(early, 0.11).endswith(
+        "take that offset off the stamps of the GNSS file")

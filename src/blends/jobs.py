@@ -21,7 +21,7 @@ from blends.navigation import gnss_error
 from blends.navigation.records import Trajectory
 from blends.outputs import output_set
 from blends.pipeline import ClassicalResult, run_classical, warm_up_kernels
-from blends.quality import assemble_quality
+from blends.quality import assemble_quality, explain_separation
 
 
 @dataclasses.dataclass
@@ -37,9 +37,11 @@ class JobResult:
 
 def flight_summary(flight: Flight, classical: ClassicalResult, timings: dict[str, float],
                    config: Config, metrics: dict | None,
-                   findings: Sequence[Finding] = ()) -> dict:
+                   findings: Sequence[Finding] = (), progress=None) -> dict:
     """The JSON-ready summary.json of one processed flight, with its ``quality``."""
     forward = classical.forward
+    quality = assemble_quality(classical, list(findings), config.filter.gating_probability)
+    explain_separation(quality, classical, config.filter, progress)
     summary = {"flight": flight.name,
                "outages": [[a - flight.t0, b - a] for a, b in classical.outages],
                "timings_s": timings,
@@ -47,8 +49,7 @@ def flight_summary(flight: Flight, classical: ClassicalResult, timings: dict[str
                "alignment": {"heading_source": forward.alignment.heading_source,
                              "warnings": forward.alignment.warnings},
                "imu_gaps": forward.imu_gaps, "config": to_dict(config.filter),
-               "quality": assemble_quality(classical, list(findings),
-                                           config.filter.gating_probability)}
+               "quality": quality}
     estimated = gnss_error.summary(classical.trajectories)
     if estimated is not None:
         summary["gnss_error"] = estimated
@@ -103,7 +104,8 @@ def process_flight(flight: Flight, config: Config, out_dir: str | Path,
         metrics = None
         if flight.truth is not None:
             metrics = evaluate_methods(flight, trajectories, list(outages), timings=timings)
-        summary = flight_summary(flight, classical, timings, config, metrics, findings)
+        summary = flight_summary(flight, classical, timings, config, metrics, findings,
+                                 progress)
         staged = write_trajectory_csvs(stage, trajectories, flight.ref,
                                        flight.imu.t if imu_rate else None)
         with atomic_open(stage / "summary.json", "w") as fh:

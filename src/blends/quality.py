@@ -33,6 +33,8 @@ innovations follow its own covariance (DESIGN.md, "Verdict"):
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from blends.chisquare import chi2_ppf, chi2_sf
@@ -40,7 +42,7 @@ from blends.data.plausibility import Finding, recheck_track
 from blends.evaluation.separation import forward_backward_separation, separation_summary
 from blends.navigation.filters import normalized_innovations, offered_fixes
 from blends.navigation.records import FilterRecords
-from blends.pipeline import ClassicalResult
+from blends.pipeline import ClassicalResult, run_classical
 
 NIS_WINDOW_S = 10.0
 NIS_BAND_PROBABILITY = 0.99
@@ -217,14 +219,8 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
             f"the innovations are far larger than the filter's covariance allows in "
             f"{100 * nis['fraction_windows_far_above']:.0f} % of the {NIS_WINDOW_S:g} s "
             f"windows (mean NIS {nis['mean']:.1f}, expected 3)")
-    separation = None
-    if classical.backward is not None:
-        # Epochs with a fix: inside an outage both filters coast, and there the separation
-        # tests the inertial error model's covariance (the NEES's question), not the data.
-        records = classical.forward.records
-        separation = separation_summary(forward_backward_separation(
-            records, classical.backward, classical.flight.ref), SEPARATION_N_SIGMA,
-            offered_fixes(records))
+    separation = _separation(classical)
+    if separation is not None:
         reason = _separation_reason(separation)
         if reason:
             reasons.append(reason)
@@ -242,12 +238,29 @@ def assemble_quality(classical: ClassicalResult, findings: list[Finding] = (),
     }
 
 
-def _separation_reason(separation: dict) -> str | None:
+def _separation(classical: ClassicalResult) -> dict | None:
+    """The separation summary at the epochs with a fix (None without a backward filter):
+    inside an outage both filters coast, and there the separation tests the inertial error
+    model's covariance (the NEES's question), not the data."""
+    if classical.backward is None:
+        return None
+    records = classical.forward.records
+    return separation_summary(forward_backward_separation(
+        records, classical.backward, classical.flight.ref), SEPARATION_N_SIGMA,
+        offered_fixes(records))
+
+
+def _worst_axis(separation: dict) -> tuple[float, str] | None:
     axes = [(separation[a]["fraction_outside"], a) for a in "ned"
             if (separation[a]["n_epochs"] or 0) >= SEPARATION_MIN_EPOCHS]
-    if not axes or max(axes)[0] <= SEPARATION_MAX_FRACTION:
+    return max(axes) if axes else None
+
+
+def _separation_reason(separation: dict) -> str | None:
+    worst = _worst_axis(separation)
+    if worst is None or worst[0] <= SEPARATION_MAX_FRACTION:
         return None
-    fraction, axis = max(axes)
+    fraction, axis = worst
     return (f"the forward and backward filters disagree: their {'NED'['ned'.index(axis)]} "
             f"positions differ by more than {SEPARATION_N_SIGMA:g} sigma at "
             f"{100 * fraction:.0f} % of the epochs, where consistent filters give 0.3 %; the "
@@ -296,3 +309,87 @@ def format_quality(quality: dict) -> list[str]:
     if not verdict_ok(quality):
         lines += [f"  reason: {r}" for r in quality["verdict"]]
     return lines
+
+
+# The GNSS clock offsets the scan tries, beyond the leap seconds (18 s) of GPS time against
+# UTC: coarse steps, then half-second steps about the best.
+CLOCK_SCAN_S = 20.0
+CLOCK_SCAN_STEP_S = 2.0
+CLOCK_FINE_STEP_S = 0.5
+CLOCK_MIN_OFFSET_S = 0.5
+# An offset counts only where the flight navigates after the alignment with these many
+# fixes at least: shifted far enough, a short flight's overlap leaves the filters nothing
+# to disagree about (its alignment then takes the whole flight, the separation is 0 %).
+CLOCK_MIN_FIXES_AFTER_ALIGNMENT = 100
+
+
+def clock_offset_scan(classical: ClassicalResult, config, progress=None) -> dict | None:
+    """For a flight whose forward and backward filters disagree: the GNSS clock offset
+    (stamps taken as ``offset_s`` late) at which they agree best, found by running the
+    filters again on the fixes shifted by each offset of the scan. An offset counts where
+    its verdict is ok with CLOCK_MIN_FIXES_AFTER_ALIGNMENT fixes after the alignment;
+    None when no such offset brings the separation within SEPARATION_MAX_FRACTION and
+    below half of the stamped one. ``config``: the FilterConfig of the run. Costs a
+    forward and a backward pass per offset, so it runs only on the failure path."""
+    flight, outages = classical.flight, classical.outages
+    stamped = _worst_axis(_separation(classical) or {})
+    if stamped is None:
+        return None
+    g = flight.gnss
+
+    def worst_at(offset: float) -> float:
+        shifted = dataclasses.replace(flight, gnss=dataclasses.replace(g, t=g.t - offset))
+        try:
+            result = run_classical(shifted, config, outages, methods=("tfs",))
+        except ValueError:  # not navigable so shifted (AlignmentError, SegmentError)
+            return np.inf
+        quality = assemble_quality(result, [], config.gating_probability)
+        worst = _worst_axis(quality["separation"])
+        if (quality["verdict"] != "ok" or worst is None or quality["fixes"][
+                "offered_after_alignment"] < CLOCK_MIN_FIXES_AFTER_ALIGNMENT):
+            return np.inf
+        return worst[0]
+
+    if progress:
+        progress("the two filters disagree: scanning GNSS clock offsets")
+    tried = {float(o): worst_at(float(o)) for o in np.arange(
+        -CLOCK_SCAN_S, CLOCK_SCAN_S + 1e-9, CLOCK_SCAN_STEP_S)}
+    best = min(tried, key=lambda o: (tried[o], abs(o)))
+    for o in best + np.arange(-CLOCK_SCAN_STEP_S, CLOCK_SCAN_STEP_S + 1e-9, CLOCK_FINE_STEP_S):
+        tried.setdefault(float(o), worst_at(float(o)))
+    # Near the true offset the separation is often 0 over a stretch: its middle.
+    ties = sorted(o for o in tried if tried[o] <= min(tried.values()))
+    best = ties[len(ties) // 2]
+    if (abs(best) < CLOCK_MIN_OFFSET_S or tried[best] > SEPARATION_MAX_FRACTION
+            or tried[best] > 0.5 * stamped[0]):
+        return None
+    return {"offset_s": best, "fraction_outside": tried[best],
+            "fraction_outside_as_stamped": stamped[0], "offsets_tried": len(tried)}
+
+
+def clock_offset_advice(scan: dict, latency_s: float) -> str:
+    """The sentence that follows the separation reason when the scan found an offset."""
+    offset = scan["offset_s"]
+    fix = (f"if the GNSS clock is off, set filter.gnss_latency_s to {latency_s + offset:.2f}"
+           if latency_s + offset >= 0.0 else
+           "if the GNSS clock is off, take that offset off the stamps of the GNSS file")
+    return (f"the two filters agree when the GNSS stamps are taken as {offset:+.1f} s late "
+            f"({100 * scan['fraction_outside']:.1f} % of the epochs beyond 3 sigma, against "
+            f"{100 * scan['fraction_outside_as_stamped']:.0f} % as stamped): {fix}")
+
+
+def explain_separation(quality: dict, classical: ClassicalResult, config,
+                       progress=None) -> None:
+    """When the separation fails the verdict: scan for a GNSS clock offset
+    (:func:`clock_offset_scan`), record it as ``quality["gnss_clock_scan"]`` and name it in
+    the reason."""
+    reason = None if quality["separation"] is None else _separation_reason(
+        quality["separation"])
+    if reason is None or reason not in quality["verdict"]:
+        return
+    scan = clock_offset_scan(classical, config, progress)
+    quality["gnss_clock_scan"] = scan
+    if scan is not None:
+        advice = clock_offset_advice(scan, config.gnss_latency_s)
+        quality["verdict"] = [f"{r}; {advice}" if r == reason else r
+                              for r in quality["verdict"]]
