@@ -323,18 +323,17 @@ CLOCK_MIN_OFFSET_S = 0.5
 CLOCK_MIN_FIXES_AFTER_ALIGNMENT = 100
 
 
-def clock_offset_scan(classical: ClassicalResult, config, progress=None) -> dict | None:
+def clock_offset_scan(classical: ClassicalResult, config, stamped: float,
+                      progress=None) -> dict | None:
     """For a flight whose forward and backward filters disagree: the GNSS clock offset
     (stamps taken as ``offset_s`` late) at which they agree best, found by running the
     filters again on the fixes shifted by each offset of the scan. An offset counts where
     its verdict is ok with CLOCK_MIN_FIXES_AFTER_ALIGNMENT fixes after the alignment;
     None when no such offset brings the separation within SEPARATION_MAX_FRACTION and
-    below half of the stamped one. ``config``: the FilterConfig of the run. Costs a
-    forward and a backward pass per offset, so it runs only on the failure path."""
+    below half of the stamped one (``stamped``: the run's worst axis fraction). ``config``:
+    the FilterConfig of the run. Costs a forward and a backward pass per offset, so it
+    runs only on the failure path."""
     flight, outages = classical.flight, classical.outages
-    stamped = _worst_axis(_separation(classical) or {})
-    if stamped is None:
-        return None
     g = flight.gnss
 
     def worst_at(offset: float) -> float:
@@ -358,13 +357,14 @@ def clock_offset_scan(classical: ClassicalResult, config, progress=None) -> dict
     for o in best + np.arange(-CLOCK_SCAN_STEP_S, CLOCK_SCAN_STEP_S + 1e-9, CLOCK_FINE_STEP_S):
         tried.setdefault(float(o), worst_at(float(o)))
     # Near the true offset the separation is often 0 over a stretch: its middle.
-    ties = sorted(o for o in tried if tried[o] <= min(tried.values()))
+    lowest = min(tried.values())
+    ties = sorted(o for o in tried if tried[o] <= lowest)
     best = ties[len(ties) // 2]
-    if (abs(best) < CLOCK_MIN_OFFSET_S or tried[best] > SEPARATION_MAX_FRACTION
-            or tried[best] > 0.5 * stamped[0]):
+    if (abs(best) < CLOCK_MIN_OFFSET_S or lowest > SEPARATION_MAX_FRACTION
+            or lowest > 0.5 * stamped):
         return None
-    return {"offset_s": best, "fraction_outside": tried[best],
-            "fraction_outside_as_stamped": stamped[0], "offsets_tried": len(tried)}
+    return {"offset_s": best, "fraction_outside": lowest,
+            "fraction_outside_as_stamped": stamped, "offsets_tried": len(tried)}
 
 
 def clock_offset_advice(scan: dict, latency_s: float) -> str:
@@ -374,7 +374,8 @@ def clock_offset_advice(scan: dict, latency_s: float) -> str:
            if latency_s + offset >= 0.0 else
            "if the GNSS clock is off, take that offset off the stamps of the GNSS file")
     return (f"the two filters agree when the GNSS stamps are taken as {offset:+.1f} s late "
-            f"({100 * scan['fraction_outside']:.1f} % of the epochs beyond 3 sigma, against "
+            f"({100 * scan['fraction_outside']:.1f} % of the epochs beyond "
+            f"{SEPARATION_N_SIGMA:g} sigma, against "
             f"{100 * scan['fraction_outside_as_stamped']:.0f} % as stamped): {fix}")
 
 
@@ -383,11 +384,11 @@ def explain_separation(quality: dict, classical: ClassicalResult, config,
     """When the separation fails the verdict: scan for a GNSS clock offset
     (:func:`clock_offset_scan`), record it as ``quality["gnss_clock_scan"]`` and name it in
     the reason."""
-    reason = None if quality["separation"] is None else _separation_reason(
-        quality["separation"])
+    separation = quality["separation"]
+    reason = None if separation is None else _separation_reason(separation)
     if reason is None or reason not in quality["verdict"]:
         return
-    scan = clock_offset_scan(classical, config, progress)
+    scan = clock_offset_scan(classical, config, _worst_axis(separation)[0], progress)
     quality["gnss_clock_scan"] = scan
     if scan is not None:
         advice = clock_offset_advice(scan, config.gnss_latency_s)

@@ -297,13 +297,15 @@ def _after_fix_gaps(imu: ImuData, fixes: PositionFixes, config: FilterConfig,
     fixes; else the in-motion alignment from the first fix after the window's last such
     gap, when it starts before the rest at ``t_rest``, has no such gap itself and resolves
     the heading to FALLBACK_MAX_HEADING_SIGMA; else None."""
-    for _ in range(2):
+    for refit in (True, False):
         inside = fixes.t[(fixes.t >= moving.window[0]) & (fixes.t <= moving.window[1])]
         if inside.size < 2:
             return None
         gaps = np.flatnonzero(np.diff(inside) > FALLBACK_MAX_FIX_GAP_S)
         if not gaps.size:
             return moving
+        if not refit:  # the fit after the gap holds a gap itself
+            return None
         t_after = float(inside[gaps[-1] + 1])
         if t_after >= t_rest or moving.t0 >= t_after:
             return None
